@@ -1,0 +1,1 @@
+"""hyloc shared library: messages, bus, recording, geometry, NCLT format. Imports nothing of services/."""

@@ -1,0 +1,421 @@
+"""The Zenoh bus (DESIGN §5): config from flags and env, session lifetime, publishers, non-blocking
+subscribers, liveliness tokens, and per-service message counters.
+
+Config precedence: built-in defaults (peer mode, multicast scouting off, connect
+tcp/127.0.0.1:7447, listen on an ephemeral loopback port) are used when no Zenoh config file is
+given; a file (`--bus-config` or $ZENOH_CONFIG) replaces them; then $HYLOC_CONNECT / $HYLOC_LISTEN,
+then `--mode/--connect/--listen`, then `--cfg KEY:VALUE` (JSON5 values) override.
+
+Subscriptions never block the Zenoh callback thread: samples go into a bounded in-process queue;
+when it is full the sample is dropped and counted (the recorder reports those counts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import zenoh
+from pydantic import BaseModel, Field
+
+from common import topics
+from common.errors import BusError, ConfigError
+from common.log import get_logger
+from common.messages import Message
+
+log = get_logger("bus")
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+MODES = ("peer", "client", "router")
+
+
+class BusConfig(BaseModel):
+    """How a process joins the bus. Printed by every bus command's --dump-config."""
+
+    mode: str = Field("peer", description="peer, client or router")
+    connect: list[str] = Field(default_factory=lambda: [DEFAULT_ROUTER])
+    listen: list[str] = Field(default_factory=lambda: [DEFAULT_LISTEN])
+    bus_config: str | None = Field(None, description="Zenoh JSON5 config file replacing the defaults")
+    cfg: list[str] = Field(default_factory=list, description="KEY:VALUE overrides, VALUE in JSON5")
+    robot: str = topics.DEFAULT_ROBOT
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The bus flags every bus command accepts (DESIGN §8)."""
+    g = parser.add_argument_group("bus (Zenoh)")
+    g.add_argument("--connect", action="append", metavar="EP",
+                   help=f"endpoint to connect to, repeatable (default {DEFAULT_ROUTER}; env HYLOC_CONNECT)")
+    g.add_argument("--listen", action="append", metavar="EP",
+                   help=f"endpoint to listen on, repeatable (default {DEFAULT_LISTEN}; env HYLOC_LISTEN)")
+    g.add_argument("--mode", choices=MODES, help="Zenoh mode (default peer)")
+    g.add_argument("--bus-config", metavar="FILE.json5", help="Zenoh config file (env ZENOH_CONFIG)")
+    g.add_argument("--cfg", action="append", metavar="KEY:VALUE", default=None,
+                   help="Zenoh config override, e.g. --cfg 'scouting/multicast/enabled:true'")
+    g.add_argument("--robot", help=f"robot name, the key prefix hyloc/<robot>/ (default {topics.DEFAULT_ROBOT})")
+
+
+def _split_env(name: str) -> list[str] | None:
+    v = os.environ.get(name)
+    return [s.strip() for s in v.split(",") if s.strip()] if v else None
+
+
+def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
+                         listen: list[str] | None = None, connect: list[str] | None = None) -> BusConfig:
+    """Flags > env > the caller's defaults (e.g. the router listens on 7447) > BusConfig defaults."""
+    data: dict[str, Any] = {}
+    if mode:
+        data["mode"] = mode
+    if listen is not None:
+        data["listen"] = listen
+    if connect is not None:
+        data["connect"] = connect
+    if os.environ.get("ZENOH_CONFIG"):
+        data["bus_config"] = os.environ["ZENOH_CONFIG"]
+    for env, k in (("HYLOC_CONNECT", "connect"), ("HYLOC_LISTEN", "listen")):
+        v = _split_env(env)
+        if v is not None:
+            data[k] = v
+    for k in ("mode", "connect", "listen", "bus_config", "cfg", "robot"):
+        v = getattr(args, k, None)
+        if v is not None:
+            data[k] = v
+    try:
+        bc = BusConfig.model_validate(data)
+    except Exception as e:
+        raise ConfigError(f"bus flags: {e}") from e
+    if bc.mode not in MODES:
+        raise ConfigError(f"--mode: expected one of {list(MODES)}, found {bc.mode!r}")
+    for flag, eps in (("--connect", bc.connect), ("--listen", bc.listen)):
+        for ep in eps:
+            _check_endpoint(ep, flag)
+    topics.check_name(bc.robot, "--robot")
+    return bc
+
+
+def _check_endpoint(ep: str, flag: str) -> None:
+    proto, sep, addr = ep.partition("/")
+    if not sep or proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not addr:
+        raise ConfigError(f"{flag}: expected an endpoint like tcp/127.0.0.1:7447, found {ep!r}")
+
+
+def zenoh_config(bc: BusConfig) -> zenoh.Config:
+    """Build the zenoh.Config for `bc` (see the module docstring for precedence)."""
+    if bc.bus_config:
+        path = Path(bc.bus_config)
+        if not path.is_file():
+            raise ConfigError(f"{path}: Zenoh config file not found (from --bus-config or ZENOH_CONFIG)")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except Exception as e:
+            raise ConfigError(f"{path}: invalid Zenoh config: {e}") from e
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        conf.insert_json5("mode", json.dumps(bc.mode))
+        conf.insert_json5("connect/endpoints", json.dumps(bc.connect))
+        conf.insert_json5("listen/endpoints", json.dumps(bc.listen))
+    except Exception as e:
+        raise ConfigError(f"bus flags: Zenoh rejected mode/connect/listen: {e}") from e
+    for item in bc.cfg:
+        k, sep, v = item.partition(":")
+        if not sep or not k:
+            raise ConfigError(f"--cfg: expected KEY:VALUE, found {item!r}")
+        try:
+            conf.insert_json5(k, v)
+        except Exception as e:
+            raise ConfigError(f"--cfg {k}: Zenoh rejected value {v!r}: {e}") from e
+    return conf
+
+
+# ---------------------------------------------------------------- counters
+@dataclass
+class KeyCounters:
+    messages: int = 0
+    bytes: int = 0
+
+
+@dataclass
+class ServiceStats:
+    """Messages in/out/dropped/bad, per key and in total: the exit summary of every service."""
+
+    inbound: dict[str, KeyCounters] = field(default_factory=lambda: collections.defaultdict(KeyCounters))
+    outbound: dict[str, KeyCounters] = field(default_factory=lambda: collections.defaultdict(KeyCounters))
+    dropped: int = 0
+    bad: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def count_in(self, key: str, nbytes: int) -> None:
+        with self._lock:
+            c = self.inbound[key]
+            c.messages += 1
+            c.bytes += nbytes
+
+    def count_out(self, key: str, nbytes: int) -> None:
+        with self._lock:
+            c = self.outbound[key]
+            c.messages += 1
+            c.bytes += nbytes
+
+    def count_dropped(self, n: int = 1) -> None:
+        with self._lock:
+            self.dropped += n
+
+    def count_bad(self, n: int = 1) -> None:
+        with self._lock:
+            self.bad += n
+
+    def totals(self) -> dict[str, int]:
+        with self._lock:
+            return {"in": sum(c.messages for c in self.inbound.values()),
+                    "out": sum(c.messages for c in self.outbound.values()),
+                    "dropped": self.dropped, "bad": self.bad}
+
+    def summary(self, service: str) -> str:
+        t = self.totals()
+        return f"{service}: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}"
+
+
+# ---------------------------------------------------------------- publish / subscribe
+class Publisher:
+    """Publishes messages on one key with a per-publisher `seq` counter and the schema's encoding.
+
+    block=True uses congestion control BLOCK (scans and BEV images: large messages are otherwise
+    dropped under load).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, stats: ServiceStats, *, block: bool,
+                 encoding: str | None = None) -> None:
+        self.key = key
+        self._stats = stats
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        kwargs: dict[str, Any] = {"congestion_control": cc}
+        if encoding:
+            kwargs["encoding"] = zenoh.Encoding(encoding)
+        self._pub = session.declare_publisher(key, **kwargs)
+        self.seq = 0
+
+    def publish(self, msg: Message) -> Message:
+        """Stamp the next seq on `msg`, encode and put it. Returns the message as sent."""
+        sent = replace(msg, seq=self.seq)
+        payload = sent.encode()
+        self._pub.put(payload, encoding=zenoh.Encoding(msg.encoding()))
+        self.seq += 1
+        self._stats.count_out(self.key, len(payload))
+        return sent
+
+    def put_raw(self, payload: bytes, encoding: str | None = None) -> None:
+        """Put bytes as they are (replay: byte-identical payloads)."""
+        if encoding:
+            self._pub.put(payload, encoding=zenoh.Encoding(encoding))
+        else:
+            self._pub.put(payload)
+        self._stats.count_out(self.key, len(payload))
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+@dataclass(frozen=True)
+class Received:
+    """One sample as it came off the bus: key, payload bytes, encoding string, receive time (ns)."""
+
+    key: str
+    payload: bytes
+    encoding: str
+    recv_ns: int
+
+
+class Subscription:
+    """A bounded queue fed from the Zenoh callback thread; never blocks that thread.
+
+    capacity bounds the number of queued samples and max_bytes their total size; a sample that
+    does not fit is dropped and counted in `dropped` (and in the service's stats). capacity 0 keeps
+    no queue: only `on_sample` (which must be quick) sees the samples.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expr: str, stats: ServiceStats, *,
+                 capacity: int = 1024, max_bytes: int = 512 * 2**20,
+                 on_sample: Callable[[Received], None] | None = None) -> None:
+        self.key_expr = key_expr
+        self.capacity = capacity
+        self.max_bytes = max_bytes
+        self.dropped = 0
+        self._stats = stats
+        self._queue: collections.deque[Received] = collections.deque()
+        self._bytes = 0
+        self._cond = threading.Condition()
+        self._on_sample = on_sample
+        self._sub = session.declare_subscriber(key_expr, self._callback)
+
+    def _callback(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        rec = Received(str(sample.key_expr), payload, str(sample.encoding), time.time_ns())
+        self._stats.count_in(rec.key, len(payload))
+        if self._on_sample is not None:
+            self._on_sample(rec)
+        if self.capacity == 0:
+            return
+        with self._cond:
+            if len(self._queue) >= self.capacity or self._bytes + len(payload) > self.max_bytes:
+                self.dropped += 1
+                self._stats.count_dropped()
+                return
+            self._queue.append(rec)
+            self._bytes += len(payload)
+            self._cond.notify()
+
+    def get(self, timeout: float | None = None) -> Received | None:
+        """The oldest queued sample, waiting up to `timeout` s (None: forever); None if none came."""
+        with self._cond:
+            if not self._queue and not self._cond.wait_for(lambda: bool(self._queue), timeout):
+                return None
+            rec = self._queue.popleft()
+            self._bytes -= len(rec.payload)
+            return rec
+
+    def drain(self) -> list[Received]:
+        with self._cond:
+            out = list(self._queue)
+            self._queue.clear()
+            self._bytes = 0
+            return out
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+# ---------------------------------------------------------------- the session
+class Bus:
+    """One process's membership of the bus: the Zenoh session, its liveliness token, signal handling.
+
+    Use as a context manager; SIGINT/SIGTERM set `stop` (a threading.Event) so the main loop ends
+    and `close()` runs. A second signal raises KeyboardInterrupt. Always closes the session:
+    an open one hangs interpreter exit.
+    """
+
+    def __init__(self, service: str, config: BusConfig, *, token: bool = True,
+                 handle_signals: bool = True) -> None:
+        self.service = topics.check_name(service, "service")
+        self.config = config
+        self.robot = config.robot
+        self.stats = ServiceStats()
+        self.stop = threading.Event()
+        self._closables: list[Any] = []
+        self._old_handlers: dict[int, Any] = {}
+        try:
+            self.session = zenoh.open(zenoh_config(config))
+        except ConfigError:
+            raise
+        except Exception as e:
+            raise BusError(f"{service}: cannot open a Zenoh session (mode {config.mode}, connect "
+                           f"{config.connect}, listen {config.listen}): {e}") from e
+        self._token = self.session.liveliness().declare_token(topics.alive_key(service, self.robot)) \
+            if token else None
+        if handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+        self._closed = False
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        if self.stop.is_set():
+            raise KeyboardInterrupt
+        log.info("%s: %s received, stopping", self.service, signal.Signals(signum).name)
+        self.stop.set()
+
+    def key(self, suffix: str) -> str:
+        return topics.key(suffix, self.robot)
+
+    def publisher(self, key: str, *, block: bool = False, encoding: str | None = None) -> Publisher:
+        pub = Publisher(self.session, key, self.stats, block=block, encoding=encoding)
+        self._closables.append(pub)
+        return pub
+
+    def subscribe(self, key_expr: str, **kwargs: Any) -> Subscription:
+        sub = Subscription(self.session, key_expr, self.stats, **kwargs)
+        self._closables.append(sub)
+        return sub
+
+    def queryable(self, key_expr: str, handler: Callable[[zenoh.Query], None]) -> Any:
+        q = self.session.declare_queryable(key_expr, handler)
+        self._closables.append(q)
+        return q
+
+    def alive_services(self, timeout: float = 1.0) -> list[tuple[str, str]]:
+        """(robot, service) of every liveliness token on the bus now."""
+        out = []
+        for reply in self.session.liveliness().get(topics.ALIVE_ALL, timeout=timeout):
+            if reply.ok is not None:
+                parsed = topics.parse_alive_key(str(reply.ok.key_expr))
+                if parsed:
+                    out.append(parsed)
+        return sorted(set(out))
+
+    def endpoints(self) -> str:
+        """A short description of how this session is attached (for start-up status lines)."""
+        return (f"zid {self.session.info.zid()} mode {self.config.mode} "
+                f"connect {','.join(self.config.connect) or '-'} listen {','.join(self.config.listen)}")
+
+    def wait(self, timeout: float) -> bool:
+        """Sleep up to `timeout` s; True when asked to stop."""
+        return self.stop.wait(timeout)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for c in reversed(self._closables):
+            try:
+                c.undeclare()
+            except Exception as e:  # the session may already be half-down at exit
+                log.debug("undeclare failed: %s", e)
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception as e:
+                log.debug("token undeclare failed: %s", e)
+        self.session.close()
+        for sig, h in self._old_handlers.items():
+            signal.signal(sig, h)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def wait_for_subscribers(bus: Bus, key: str, timeout: float) -> bool:
+    """Wait until someone subscribes to `key` (publisher matching status). True if matched."""
+    probe = bus.session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if probe.matching_status.matching:
+                return True
+            if bus.wait(0.05):
+                return False
+        return False
+    finally:
+        probe.undeclare()
+
+
+def iter_until_stopped(bus: Bus, items: Iterable[Any]) -> Iterable[Any]:
+    for it in items:
+        if bus.stop.is_set():
+            return
+        yield it

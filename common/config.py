@@ -1,0 +1,64 @@
+"""Validated service configuration: one pydantic model per service.
+
+A config comes from the model's defaults, then an optional `--config FILE` (JSON or TOML),
+then command-line overrides. Invalid values raise `ConfigError` naming the file and key.
+`--dump-config` prints the effective config as JSON; results save it beside themselves.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from common.errors import ConfigError
+
+
+class ServiceConfig(BaseModel):
+    """Base for service configs: unknown keys are errors, values are validated on assignment."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+C = TypeVar("C", bound=BaseModel)
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a JSON or TOML config file into a dict; ConfigError naming the file on failure."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read config file ({e.strerror})") from e
+    try:
+        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'}: {e}") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a JSON/TOML object at the top level, found {type(data).__name__}")
+    return data
+
+
+def build_config(model: type[C], file: str | Path | None = None, overrides: dict[str, Any] | None = None) -> C:
+    """Defaults <- file <- overrides (None values in overrides are ignored: flag not given)."""
+    data: dict[str, Any] = read_config_file(file) if file else {}
+    for k, v in (overrides or {}).items():
+        if v is not None:
+            data[k] = v
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        where = str(file) if file else "command line"
+        parts = []
+        for err in e.errors():
+            key = ".".join(str(x) for x in err["loc"]) or "<root>"
+            parts.append(f"{key}: {err['msg']} (found {err.get('input')!r})")
+        raise ConfigError(f"{where}: invalid {model.__name__}: " + "; ".join(parts)) from e
+
+
+def dump_config(cfg: BaseModel) -> str:
+    """The effective config as indented JSON (what `--dump-config` prints and results store)."""
+    return json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True)

@@ -1,0 +1,517 @@
+"""Every bus message (DESIGN §4): frozen dataclasses with symmetric `encode()` / `decode()`.
+
+Wire format: a msgpack map (packed with use_bin_type=True, unpacked with raw=False) that starts
+with the common header `schema`, `version`, `stamp_ns`, `seq`, `frame_id`, followed by the
+message's own fields in declaration order. Arrays travel as
+`{"dtype": "<f4", "shape": [N, 3], "data": <bytes>}` (little-endian, C order) and decode with
+`np.frombuffer` (zero-copy, read-only views of the payload). Poses travel as
+`{"position": [x, y, z], "orientation": [x, y, z, w]}` (float64).
+
+Decoding validates everything: garbage, a wrong schema, a wrong version, a missing field, a wrong
+dtype or shape raise `DecodeError` naming the schema and field. Keys the decoder does not know are
+ignored, so a later minor addition of a field does not break old readers (fields are added, never
+renamed; a breaking change bumps the version).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+from common.errors import DecodeError
+from common.geometry import Pose
+
+HEADER_KEYS = ("schema", "version", "stamp_ns", "seq", "frame_id")
+STATUS_VALUES = ("initialising", "converging", "localised", "lost")
+
+M = TypeVar("M", bound="Message")
+
+
+# ---------------------------------------------------------------- field specifications
+@dataclass(frozen=True)
+class ArraySpec:
+    """An array field: exact dtype, and a shape whose entries are ints or names.
+
+    A name ("N", "H", ...) matches any size but must agree across the fields of one message
+    (the intensity of a cloud has as many entries as its points).
+    """
+
+    dtype: str
+    shape: tuple[int | str, ...]
+    optional: bool = False
+
+
+@dataclass(frozen=True)
+class ScalarSpec:
+    kind: type  # int, float, str, bool
+    choices: tuple[Any, ...] | None = None
+    optional: bool = False
+
+
+@dataclass(frozen=True)
+class PoseSpec:
+    pass
+
+
+@dataclass(frozen=True)
+class EventsSpec:
+    """A list of small maps (str keys, scalar values), e.g. replay events."""
+
+
+Spec = ArraySpec | ScalarSpec | PoseSpec | EventsSpec
+
+
+def _arr(dtype: str, *shape: int | str, optional: bool = False) -> Any:
+    return field(metadata={"spec": ArraySpec(dtype, tuple(shape), optional)})
+
+
+def _scalar(kind: type, default: Any = dataclasses.MISSING, choices: tuple[Any, ...] | None = None,
+            optional: bool = False) -> Any:
+    return field(default=default, metadata={"spec": ScalarSpec(kind, choices, optional)})
+
+
+def _pose() -> Any:
+    return field(metadata={"spec": PoseSpec()})
+
+
+def _events() -> Any:
+    return field(default=(), metadata={"spec": EventsSpec()})
+
+
+# ---------------------------------------------------------------- value codecs
+def encode_array(a: NDArray[Any]) -> dict[str, Any]:
+    """numpy array -> the wire map (little-endian, C order)."""
+    a = np.ascontiguousarray(a)
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def decode_array(obj: Any, where: str) -> NDArray[Any]:
+    """The wire map -> a read-only numpy view of its bytes. DecodeError names `where`."""
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise DecodeError(f"{where}: expected an array map {{dtype, shape, data}}, found {_describe(obj)}")
+    dt, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if not isinstance(dt, str) or not isinstance(shape, list) or not isinstance(data, bytes):
+        raise DecodeError(f"{where}: array map has wrong member types "
+                          f"(dtype {type(dt).__name__}, shape {type(shape).__name__}, data {type(data).__name__})")
+    try:
+        dtype = np.dtype(dt)
+    except TypeError as e:
+        raise DecodeError(f"{where}: unknown dtype {dt!r}") from e
+    if not all(isinstance(s, int) and s >= 0 for s in shape):
+        raise DecodeError(f"{where}: shape must be non-negative ints, found {shape!r}")
+    n = math.prod(shape)
+    if len(data) != n * dtype.itemsize:
+        raise DecodeError(f"{where}: shape {tuple(shape)} of {dt} needs {n * dtype.itemsize} bytes, "
+                          f"found {len(data)}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def encode_pose(p: Pose) -> dict[str, Any]:
+    return {"position": [float(v) for v in p.position], "orientation": [float(v) for v in p.quaternion]}
+
+
+def decode_pose(obj: Any, where: str) -> Pose:
+    if not isinstance(obj, dict) or "position" not in obj or "orientation" not in obj:
+        raise DecodeError(f"{where}: expected a pose map {{position, orientation}}, found {_describe(obj)}")
+    pos, ori = obj["position"], obj["orientation"]
+    if (not isinstance(pos, list) or len(pos) != 3 or not isinstance(ori, list) or len(ori) != 4
+            or not all(isinstance(v, float | int) and not isinstance(v, bool) for v in pos + ori)):
+        raise DecodeError(f"{where}: expected position [3 floats] and orientation [4 floats x, y, z, w], "
+                          f"found {pos!r} and {ori!r}")
+    q = np.asarray(ori, dtype=np.float64)
+    norm = float(np.linalg.norm(q))
+    if not math.isfinite(norm) or abs(norm - 1.0) > 1e-3 or not all(math.isfinite(v) for v in pos):
+        raise DecodeError(f"{where}: orientation must be a finite unit quaternion, found norm {norm:.6g}")
+    return Pose(np.asarray(pos, dtype=np.float64), q)
+
+
+def _describe(obj: Any) -> str:
+    if isinstance(obj, bytes | str):
+        return f"{type(obj).__name__} of length {len(obj)}"
+    if isinstance(obj, dict):
+        return f"map with keys {sorted(map(str, obj))[:8]}"
+    return type(obj).__name__
+
+
+# ---------------------------------------------------------------- the base class
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Message:
+    """Common header. Subclasses set SCHEMA, VERSION and DEFAULT_FRAME and declare their fields.
+
+    stamp_ns: sensor time of the data (int ns since the Unix epoch); seq: per-publisher counter
+    (the bus publisher fills it in); frame_id: the frame the data is expressed in.
+    """
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    DEFAULT_FRAME: ClassVar[str] = ""
+
+    stamp_ns: int
+    seq: int = 0
+    frame_id: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.stamp_ns, int | np.integer) or self.stamp_ns < 0:
+            raise ValueError(f"{self.SCHEMA}.stamp_ns: expected a non-negative int, found {self.stamp_ns!r}")
+        object.__setattr__(self, "stamp_ns", int(self.stamp_ns))
+        object.__setattr__(self, "seq", int(self.seq))
+        if not self.frame_id:
+            object.__setattr__(self, "frame_id", self.DEFAULT_FRAME)
+        sizes: dict[str, int] = {}
+        for f in self._body_fields():
+            spec = f.metadata["spec"]
+            value = getattr(self, f.name)
+            where = f"{self.SCHEMA}.{f.name}"
+            if isinstance(spec, ArraySpec):
+                if value is None:
+                    if not spec.optional:
+                        raise ValueError(f"{where}: required array is None")
+                    continue
+                arr = np.asarray(value)
+                if arr.dtype != np.dtype(spec.dtype):
+                    arr = arr.astype(spec.dtype)
+                _check_shape(arr, spec, sizes, where, ValueError)
+                object.__setattr__(self, f.name, arr)
+            elif isinstance(spec, PoseSpec):
+                if not isinstance(value, Pose):
+                    raise ValueError(f"{where}: expected a geometry.Pose, found {type(value).__name__}")
+            elif isinstance(spec, ScalarSpec):
+                _check_scalar(value, spec, where, ValueError)
+                if spec.kind is float and value is not None:
+                    object.__setattr__(self, f.name, float(value))
+                elif spec.kind is int and value is not None:
+                    object.__setattr__(self, f.name, int(value))
+            elif isinstance(spec, EventsSpec):
+                object.__setattr__(self, f.name, tuple(dict(e) for e in value))
+
+    @classmethod
+    def _body_fields(cls) -> list[dataclasses.Field[Any]]:
+        return [f for f in dataclasses.fields(cls) if "spec" in f.metadata]
+
+    @classmethod
+    def encoding(cls) -> str:
+        """Zenoh encoding string: `application/msgpack;<Schema>/<version>`."""
+        return f"application/msgpack;{cls.SCHEMA}/{cls.VERSION}"
+
+    def to_wire(self) -> dict[str, Any]:
+        """The msgpack-ready map (header first, then fields in declaration order)."""
+        out: dict[str, Any] = {"schema": self.SCHEMA, "version": self.VERSION, "stamp_ns": self.stamp_ns,
+                               "seq": self.seq, "frame_id": self.frame_id}
+        for f in self._body_fields():
+            spec, value = f.metadata["spec"], getattr(self, f.name)
+            if isinstance(spec, ArraySpec):
+                out[f.name] = None if value is None else encode_array(value)
+            elif isinstance(spec, PoseSpec):
+                out[f.name] = encode_pose(value)
+            elif isinstance(spec, EventsSpec):
+                out[f.name] = [dict(e) for e in value]
+            else:
+                out[f.name] = value
+        return out
+
+    def encode(self) -> bytes:
+        return msgpack.packb(self.to_wire(), use_bin_type=True)
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+        """bytes -> message of this type; DecodeError on anything else."""
+        return cls.from_wire(unpack_payload(payload, cls.SCHEMA or "message"))
+
+    @classmethod
+    def from_wire(cls: type[M], obj: Any) -> M:
+        name = cls.SCHEMA
+        header = _check_header(obj, name)
+        if header["schema"] != cls.SCHEMA:
+            raise DecodeError(f"{name}.schema: expected {cls.SCHEMA!r}, found {header['schema']!r}")
+        if header["version"] != cls.VERSION:
+            raise DecodeError(f"{name}.version: expected {cls.VERSION}, found {header['version']!r}")
+        kwargs: dict[str, Any] = {k: header[k] for k in ("stamp_ns", "seq", "frame_id")}
+        sizes: dict[str, int] = {}
+        for f in cls._body_fields():
+            spec = f.metadata["spec"]
+            where = f"{name}.{f.name}"
+            if f.name not in obj:
+                if isinstance(spec, ScalarSpec | EventsSpec) and f.default is not dataclasses.MISSING:
+                    continue
+                raise DecodeError(f"{where}: missing field")
+            raw = obj[f.name]
+            if isinstance(spec, ArraySpec):
+                if raw is None and spec.optional:
+                    kwargs[f.name] = None
+                    continue
+                arr = decode_array(raw, where)
+                if arr.dtype != np.dtype(spec.dtype):
+                    raise DecodeError(f"{where}: expected dtype {np.dtype(spec.dtype).str}, found {arr.dtype.str}")
+                _check_shape(arr, spec, sizes, where, DecodeError)
+                kwargs[f.name] = arr
+            elif isinstance(spec, PoseSpec):
+                kwargs[f.name] = decode_pose(raw, where)
+            elif isinstance(spec, EventsSpec):
+                if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
+                    raise DecodeError(f"{where}: expected a list of maps, found {_describe(raw)}")
+                kwargs[f.name] = tuple(raw)
+            else:
+                _check_scalar(raw, spec, where, DecodeError)
+                kwargs[f.name] = raw
+        try:
+            return cls(**kwargs)
+        except ValueError as e:  # cross-field checks in subclasses
+            raise DecodeError(str(e)) from e
+
+
+def _check_shape(arr: NDArray[Any], spec: ArraySpec, sizes: dict[str, int], where: str,
+                 exc: type[Exception]) -> None:
+    want = "(" + ", ".join(str(s) for s in spec.shape) + ")"
+    if arr.ndim != len(spec.shape):
+        raise exc(f"{where}: expected shape {want}, found {tuple(arr.shape)}")
+    for dim, s in zip(arr.shape, spec.shape, strict=True):
+        if isinstance(s, int):
+            if dim != s:
+                raise exc(f"{where}: expected shape {want}, found {tuple(arr.shape)}")
+        elif sizes.setdefault(s, dim) != dim:
+            raise exc(f"{where}: expected shape {want} with {s}={sizes[s]} as in the other fields, "
+                      f"found {tuple(arr.shape)}")
+
+
+def _check_scalar(value: Any, spec: ScalarSpec, where: str, exc: type[Exception]) -> None:
+    if value is None and spec.optional:
+        return
+    kind = spec.kind
+    ok = (isinstance(value, int | np.integer) and not isinstance(value, bool)) if kind is int else \
+        (isinstance(value, float | int | np.floating | np.integer) and not isinstance(value, bool)) \
+        if kind is float else isinstance(value, kind)
+    if not ok:
+        raise exc(f"{where}: expected {kind.__name__}, found {type(value).__name__} {value!r}")
+    if spec.choices is not None and value not in spec.choices:
+        raise exc(f"{where}: expected one of {list(spec.choices)}, found {value!r}")
+
+
+def _check_header(obj: Any, name: str) -> dict[str, Any]:
+    if not isinstance(obj, dict):
+        raise DecodeError(f"{name}: expected a msgpack map, found {_describe(obj)}")
+    for key, kind in (("schema", str), ("version", int), ("stamp_ns", int), ("seq", int), ("frame_id", str)):
+        if key not in obj:
+            raise DecodeError(f"{name}.{key}: missing header field")
+        if not isinstance(obj[key], kind) or isinstance(obj[key], bool):
+            raise DecodeError(f"{name}.{key}: expected {kind.__name__}, found {type(obj[key]).__name__}")
+    if obj["stamp_ns"] < 0:
+        raise DecodeError(f"{name}.stamp_ns: expected a non-negative int, found {obj['stamp_ns']}")
+    return obj
+
+
+def unpack_payload(payload: bytes | bytearray | memoryview, what: str = "message") -> Any:
+    """msgpack bytes -> Python object, DecodeError on garbage or trailing bytes."""
+    try:
+        return msgpack.unpackb(bytes(payload) if isinstance(payload, memoryview) else payload, raw=False)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as e:
+        raise DecodeError(f"{what}: payload of {len(payload)} bytes is not a msgpack map ({e})") from e
+
+
+def peek_header(payload: bytes) -> dict[str, Any]:
+    """Read only the header (schema, version, stamp_ns, seq, frame_id) without touching the body.
+
+    The recorder uses this to fill MCAP publish_time without decoding a 1 MB cloud.
+    """
+    up = msgpack.Unpacker(io.BytesIO(payload), raw=False, read_size=64)
+    try:
+        n = up.read_map_header()
+        head: dict[str, Any] = {}
+        for _ in range(min(n, len(HEADER_KEYS))):
+            k = up.unpack()
+            head[k] = up.unpack()
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, msgpack.OutOfData,
+            ValueError, TypeError) as e:
+        raise DecodeError(f"message: payload of {len(payload)} bytes has no msgpack header ({e})") from e
+    return _check_header(head, str(head.get("schema", "message")))
+
+
+# ---------------------------------------------------------------- the messages
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PointCloud(Message):
+    """One lidar scan. points (N, 3) float32 metres in `base_link`; intensity (N,) u8; ring (N,) u8
+    (the laser id)."""
+
+    SCHEMA = "PointCloud"
+    DEFAULT_FRAME = "base_link"
+    points: NDArray[np.float32] = _arr("<f4", "N", 3)
+    intensity: NDArray[np.uint8] = _arr("|u1", "N")
+    ring: NDArray[np.uint8] = _arr("|u1", "N")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Odometry(Message):
+    """Wheel odometry: T_odom_base, with its (6, 6) covariance over x, y, z, roll, pitch, yaw or None."""
+
+    SCHEMA = "Odometry"
+    DEFAULT_FRAME = "odom"
+    T_odom_base: Pose = _pose()
+    covariance: NDArray[np.float64] | None = _arr("<f8", 6, 6, optional=True)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PoseStamped(Message):
+    """Ground truth T_map_base at a scan's stamp (evaluation only)."""
+
+    SCHEMA = "PoseStamped"
+    DEFAULT_FRAME = "map"
+    T_map_base: Pose = _pose()
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class BevImage(Message):
+    """Bird's-eye-view height image centred on the robot (DESIGN §7 bev).
+
+    image (H, W) u8: 0 empty, 1-255 the highest point's z scaled over [z_min_m, z_max_m];
+    resolution_m metres per pixel; size_m the window side; n_scans superimposed;
+    source_stamp_ns the newest scan in it.
+    """
+
+    SCHEMA = "BevImage"
+    DEFAULT_FRAME = "base_link"
+    image: NDArray[np.uint8] = _arr("|u1", "H", "W")
+    resolution_m: float = _scalar(float)
+    size_m: float = _scalar(float)
+    z_min_m: float = _scalar(float)
+    z_max_m: float = _scalar(float)
+    n_scans: int = _scalar(int)
+    source_stamp_ns: int = _scalar(int)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PoseSeed(Message):
+    """System 1's pose distribution for one scan, in `map`.
+
+    position (3,) m and position_cov (3, 3) m²; quaternion (4,) x, y, z, w and orientation_cov
+    (3, 3) rad² over roll, pitch, yaw; world_id of the model; latency_ms from scan to seed.
+    """
+
+    SCHEMA = "PoseSeed"
+    DEFAULT_FRAME = "map"
+    source_stamp_ns: int = _scalar(int)
+    position: NDArray[np.float64] = _arr("<f8", 3)
+    position_cov: NDArray[np.float64] = _arr("<f8", 3, 3)
+    quaternion: NDArray[np.float64] = _arr("<f8", 4)
+    orientation_cov: NDArray[np.float64] = _arr("<f8", 3, 3)
+    world_id: str = _scalar(str)
+    latency_ms: float = _scalar(float, 0.0)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class PoseEstimate(Message):
+    """System 2's estimate for one scan: T_map_base with covariance (6, 6) over x, y, z, roll, pitch,
+    yaw; status one of STATUS_VALUES; n_particles, n_eff; update_ms of compute."""
+
+    SCHEMA = "PoseEstimate"
+    DEFAULT_FRAME = "map"
+    source_stamp_ns: int = _scalar(int)
+    T_map_base: Pose = _pose()
+    covariance: NDArray[np.float64] = _arr("<f8", 6, 6)
+    status: str = _scalar(str, choices=STATUS_VALUES)
+    n_particles: int = _scalar(int)
+    n_eff: float = _scalar(float)
+    update_ms: float = _scalar(float)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ParticleSet(Message):
+    """Decimated particles for viewing: poses (M, 7) f4 as x, y, z, qx, qy, qz, qw; weights (M,) f4."""
+
+    SCHEMA = "ParticleSet"
+    DEFAULT_FRAME = "map"
+    source_stamp_ns: int = _scalar(int)
+    poses: NDArray[np.float32] = _arr("<f4", "M", 7)
+    weights: NDArray[np.float32] = _arr("<f4", "M")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Transform(Message):
+    """T_map_odom (frame_id `map`, child `odom`), so consumers get map poses at odometry rate."""
+
+    SCHEMA = "Transform"
+    DEFAULT_FRAME = "map"
+    child_frame_id: str = _scalar(str, "odom")
+    T_map_odom: Pose = _pose()
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ReplayStatus(Message):
+    """Replayer progress. source `nclt` or `mcap`; session (date or file); progress 0..1;
+    sensor_stamp_ns the newest published stamp; rate (None = as fast as possible); state
+    `playing`/`finished`; events: maps such as {"type": "kidnap", "from_stamp_ns": .., "to_stamp_ns": ..}
+    (evaluation only)."""
+
+    SCHEMA = "ReplayStatus"
+    DEFAULT_FRAME = ""
+    source: str = _scalar(str, choices=("nclt", "mcap"))
+    session: str = _scalar(str)
+    progress: float = _scalar(float)
+    sensor_stamp_ns: int = _scalar(int)
+    rate: float | None = _scalar(float, None, optional=True)
+    state: str = _scalar(str, "playing", choices=("playing", "finished"))
+    messages_published: int = _scalar(int, 0)
+    events: tuple[dict[str, Any], ...] = _events()
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.SCHEMA: cls
+    for cls in (PointCloud, Odometry, PoseStamped, BevImage, PoseSeed, PoseEstimate, ParticleSet,
+                Transform, ReplayStatus)
+}
+
+
+def decode_message(payload: bytes | bytearray | memoryview) -> Message:
+    """Decode any hyloc message by its header's schema; DecodeError for unknown schemas."""
+    obj = unpack_payload(payload)
+    header = _check_header(obj, "message")
+    cls = MESSAGE_TYPES.get(header["schema"])
+    if cls is None:
+        raise DecodeError(f"message.schema: expected one of {sorted(MESSAGE_TYPES)}, found {header['schema']!r}")
+    return cls.from_wire(obj)
+
+
+def parse_encoding(encoding: str) -> tuple[str, int] | None:
+    """`application/msgpack;PoseSeed/1` -> ("PoseSeed", 1); None for any other encoding."""
+    prefix = "application/msgpack;"
+    if not encoding.startswith(prefix):
+        return None
+    schema, _, version = encoding[len(prefix):].rpartition("/")
+    if not schema or not version.isdigit():
+        return None
+    return schema, int(version)
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    """A JSON Schema describing the decoded message (stored in MCAP schema records)."""
+    props: dict[str, Any] = {k: {"type": t} for k, t in (
+        ("schema", "string"), ("version", "integer"), ("stamp_ns", "integer"), ("seq", "integer"),
+        ("frame_id", "string"))}
+    for f in cls._body_fields():
+        spec = f.metadata["spec"]
+        if isinstance(spec, ArraySpec):
+            props[f.name] = {"type": "object", "description": f"array {spec.dtype} shape {list(spec.shape)}",
+                             "properties": {"dtype": {"const": np.dtype(spec.dtype).str},
+                                            "shape": {"type": "array"}, "data": {"type": "string",
+                                                                                 "contentEncoding": "binary"}}}
+        elif isinstance(spec, PoseSpec):
+            props[f.name] = {"type": "object", "properties": {
+                "position": {"type": "array", "minItems": 3, "maxItems": 3},
+                "orientation": {"type": "array", "minItems": 4, "maxItems": 4,
+                                "description": "quaternion x, y, z, w"}}}
+        elif isinstance(spec, EventsSpec):
+            props[f.name] = {"type": "array", "items": {"type": "object"}}
+        else:
+            t = {int: "integer", float: "number", str: "string", bool: "boolean"}[spec.kind]
+            props[f.name] = {"type": [t, "null"] if spec.optional else t}
+            if spec.choices:
+                props[f.name]["enum"] = list(spec.choices)
+    return {"title": f"hyloc.{cls.SCHEMA}", "description": (cls.__doc__ or "").strip(),
+            "type": "object", "properties": props, "required": list(props)}
