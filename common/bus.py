@@ -257,7 +257,7 @@ class Subscription:
         self._bytes = 0
         self._cond = threading.Condition()
         self._on_sample = on_sample
-        self._sub = session.declare_subscriber(key_expr, self._callback)
+        self._sub: Any = session.declare_subscriber(key_expr, self._callback)
 
     def _callback(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
@@ -296,7 +296,10 @@ class Subscription:
         return len(self._queue)
 
     def undeclare(self) -> None:
-        self._sub.undeclare()
+        """Stop receiving (idempotent); what is queued stays readable with get()/drain()."""
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
 
 
 # ---------------------------------------------------------------- the session
@@ -405,7 +408,8 @@ def wait_for_subscribers(bus: Bus, key: str, timeout: float) -> bool:
     try:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if probe.matching_status.matching:
+            status: Any = probe.matching_status  # a MatchingStatus at runtime (the stub says bool)
+            if getattr(status, "matching", status):
                 return True
             if bus.wait(0.05):
                 return False

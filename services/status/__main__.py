@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -43,10 +44,8 @@ def _main(argv: Sequence[str] | None) -> int:
         def on_sample(rec) -> None:  # type: ignore[no-untyped-def]
             seq = None
             if parse_encoding(rec.encoding) is not None:
-                try:
+                with contextlib.suppress(DecodeError):  # a bad header is counted as a message all the same
                     seq = peek_header(rec.payload)["seq"]
-                except DecodeError:
-                    pass
             tracker.add(rec.key, len(rec.payload), seq)
 
         bus.subscribe(topics.ALL_KEYS, capacity=0, on_sample=on_sample)
