@@ -83,7 +83,7 @@ class RecordingWriter:
         sid = self._schemas.get((schema, version))
         if sid is None:
             cls = MESSAGE_TYPES.get(schema)
-            doc = json_schema(cls) if cls is not None and cls.VERSION == version else \
+            doc = json_schema(cls) if cls is not None and version == cls.VERSION else \
                 {"title": f"hyloc.{schema}", "description": f"unknown to this recorder (version {version})"}
             sid = self._writer.register_schema(f"hyloc.{schema}", "jsonschema", json.dumps(doc).encode())
             self._schemas[(schema, version)] = sid
