@@ -21,15 +21,15 @@ from common.topics import key_matches
 
 @dataclass(frozen=True)
 class ReplayItem:
-    """One message to publish: its sensor time t_ns (the clock of the timeline), the key suffix or
-    full key, and either payload bytes (MCAP: byte-identical) or a factory that encodes the message
-    with stamps shifted by `shift_ns` (NCLT looping)."""
+    """One message to publish: its sensor time t_ns (the clock of the timeline), the full key, and
+    either payload bytes (MCAP: byte-identical) or a factory `build(shift_ns, pass_index)` that makes
+    the message with stamps shifted by `shift_ns` (NCLT looping)."""
 
     t_ns: int
     key: str
     payload: bytes | None = None
     encoding: str = ""
-    build: Callable[[int], Any] | None = field(default=None, compare=False)
+    build: Callable[[int, int], Any] | None = field(default=None, compare=False)
     is_scan: bool = False
 
 

@@ -47,7 +47,7 @@ class ReplayNode:
             self.last_stamp_ns = max(self.last_stamp_ns, it.t_ns)
         else:
             assert it.build is not None
-            msg: Message = it.build(s.shift_ns)
+            msg: Message = it.build(s.shift_ns, s.pass_index)
             self._publisher(it.key, msg.encoding()).publish(msg)
             self.last_stamp_ns = max(self.last_stamp_ns, msg.stamp_ns)
         self.published += 1

@@ -1,0 +1,116 @@
+"""NCLT source of the replayer: a session's scans, odometry and ground truth as bus messages.
+
+Order (DESIGN §4): odometry at 100 Hz from odometry_mu_100hz; for every scan, first an odometry
+sample at the scan's exact stamp, then ground truth at that stamp, then the scan. The stream starts
+at the first kept scan and ends with the last one, so --start/--end count from the first scan.
+
+On --loop, every pass shifts stamps by the session span (monotonic) and re-bases odometry so it
+stays continuous; ground truth jumps back to the start, which `replay/status` announces as an event
+(the robot was "kidnapped" to the session start).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterator
+from functools import partial
+
+import numpy as np
+
+from common import topics
+from common.bus import Bus, BusConfig
+from common.geometry import Pose, invert_transform
+from common.messages import Message, Odometry, PointCloud, PoseStamped
+from common.nclt import NcltSession
+from services.replayer.core import ReplayItem, ReplayTimingConfig, Timeline
+
+ODOM, SCAN_ODOM, GT, SCAN = 0, 1, 2, 3
+
+
+class NcltSource:
+    """Builds ReplayItems for one session lazily (a scan is decoded only when it is published)."""
+
+    def __init__(self, session: NcltSession, robot: str = topics.DEFAULT_ROBOT) -> None:
+        self.session = session
+        self.keys = {k: topics.key(s, robot) for k, s in (
+            (ODOM, topics.ODOM), (SCAN_ODOM, topics.ODOM), (GT, topics.GROUND_TRUTH), (SCAN, topics.LIDAR_POINTS))}
+        s = session
+        t_first, t_last = int(s.stamps_ns[0]), int(s.stamps_ns[-1])
+        o = s.odometry.stamps_ns
+        odom_idx = np.nonzero((o >= t_first) & (o <= t_last))[0]
+        n = len(s)
+        # merged schedule: (stamp, order-within-stamp, kind, index); at equal stamps the 100 Hz sample
+        # comes first, then the scan's odometry, ground truth and the scan itself
+        stamps = np.concatenate([o[odom_idx], np.repeat(s.stamps_ns, 3)])
+        kinds = np.concatenate([np.full(len(odom_idx), ODOM), np.tile([SCAN_ODOM, GT, SCAN], n)])
+        index = np.concatenate([odom_idx, np.repeat(np.arange(n), 3)])
+        order = np.lexsort((kinds, stamps))
+        self.stamps, self.kinds, self.index = stamps[order], kinds[order], index[order]
+        self.span_T_odom = s.T_odom_base[-1] @ invert_transform(s.T_odom_base[0])  # odometry over one pass
+        self._odom_cov = s.odometry.cov
+
+    def count_in_window(self, cfg: ReplayTimingConfig) -> int:
+        rel = self.stamps - self.stamps[0]
+        keep = rel >= int(cfg.start_s * 1e9)
+        if cfg.end_s is not None:
+            keep &= rel < int(cfg.end_s * 1e9)
+        if cfg.topics is not None:
+            from common.topics import key_matches
+            ok = {k: any(key_matches(e, key) for e in cfg.topics) for k, key in self.keys.items()}
+            keep &= np.array([ok[int(k)] for k in self.kinds]) if len(self.kinds) else keep
+        return int(np.count_nonzero(keep))
+
+    def _rebase(self, T: np.ndarray, pass_index: int) -> np.ndarray:
+        if pass_index == 0:
+            return T
+        return np.linalg.matrix_power(self.span_T_odom, pass_index) @ T
+
+    def _odom(self, i: int, shift_ns: int, pass_index: int) -> Message:
+        od = self.session.odometry
+        cov = None if self._odom_cov is None else self._odom_cov[i]
+        return Odometry(stamp_ns=int(od.stamps_ns[i]) + shift_ns, T_odom_base=Pose.from_matrix(
+            self._rebase(od.T[i], pass_index)), covariance=cov)
+
+    def _scan_odom(self, i: int, shift_ns: int, pass_index: int) -> Message:
+        s = self.session
+        return Odometry(stamp_ns=int(s.stamps_ns[i]) + shift_ns,
+                        T_odom_base=Pose.from_matrix(self._rebase(s.T_odom_base[i], pass_index)), covariance=None)
+
+    def _gt(self, i: int, shift_ns: int, pass_index: int) -> Message:
+        s = self.session
+        return PoseStamped(stamp_ns=int(s.stamps_ns[i]) + shift_ns, T_map_base=Pose.from_matrix(s.T_map_base[i]))
+
+    def _scan(self, i: int, shift_ns: int, pass_index: int) -> Message:
+        sc = self.session.scan(i)
+        return PointCloud(stamp_ns=sc.stamp_ns + shift_ns, points=sc.points_base, intensity=sc.intensity,
+                          ring=sc.laser_id)
+
+    def __call__(self) -> Iterator[ReplayItem]:
+        makers = {ODOM: self._odom, SCAN_ODOM: self._scan_odom, GT: self._gt, SCAN: self._scan}
+        for t, k, i in zip(self.stamps.tolist(), self.kinds.tolist(), self.index.tolist(), strict=True):
+            yield ReplayItem(t_ns=t, key=self.keys[k], build=partial(makers[k], i), is_scan=k == SCAN)
+
+
+def run_nclt_replay(args: argparse.Namespace, timing: ReplayTimingConfig, bus_cfg: BusConfig) -> int:
+    from services.replayer.node import ReplayNode
+
+    session = NcltSession.open(args.data, args.session)
+    with Bus("replayer", bus_cfg) as bus:
+        src = NcltSource(session, bus.robot)
+        total = src.count_in_window(timing)
+        node = ReplayNode(bus, source="nclt", session=args.session, total=total, rate=timing.rate)
+        skipped = {k: v for k, v in session.skipped.items() if v}
+        print(f"replayer: NCLT {args.data} session {args.session}: {len(session)} scans "
+              f"({session.duration_s:.0f} s), {total} messages at rate {timing.rate or 'max'}"
+              f"{f', skipped {skipped}' if skipped else ''} ({bus.endpoints()})", flush=True)
+        last_pass = [0]
+
+        def on_published(s) -> None:  # type: ignore[no-untyped-def]
+            if s.pass_index != last_pass[0]:
+                last_pass[0] = s.pass_index
+                node.events.append({"type": "loop", "pass": s.pass_index, "stamp_ns": s.item.t_ns + s.shift_ns})
+
+        rc = node.run(Timeline(src, timing), wait_key=src.keys[SCAN], wait_s=args.wait_subscribers,
+                      on_published=on_published, progress=not args.no_progress)
+        print(f"replayer: done: messages in 0, out {node.published}, dropped 0, bad 0", flush=True)
+        return rc
