@@ -21,6 +21,11 @@ def _add_timing(p: argparse.ArgumentParser) -> None:
     g.add_argument("--loop", action="store_true", default=None, help="start again at the end")
     g.add_argument("--wait-subscribers", type=float, default=5.0, metavar="S",
                    help="wait up to S seconds for a subscriber before starting (default 5)")
+    g.add_argument("--lockstep", action="store_true",
+                   help="publish the next scan only after the mcl/pose of the previous one arrived (as fast as "
+                        "the slowest service; ignores --rate)")
+    g.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
+                   help="under --lockstep, go on after S seconds without a pose (default 10)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -56,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     timing = resolve_config(ReplayTimingConfig, args, {
-        "rate": args.rate, "start_s": args.start, "end_s": args.end, "loop": args.loop, "topics": args.topics})
+        "rate": "max" if args.lockstep else args.rate, "start_s": args.start, "end_s": args.end,
+        "loop": args.loop, "topics": args.topics})
     bus_cfg = bus_config_from_args(args)
     if maybe_dump(timing, args):
         return 0
@@ -68,6 +74,8 @@ def _main(argv: Sequence[str] | None) -> int:
             from services.replayer.node import ReplayNode
             node = ReplayNode(bus, source="mcap", session=str(args.file), total=src.total, rate=timing.rate,
                               publish_status=own_status)
+            if args.lockstep:
+                node.enable_lockstep(args.lockstep_timeout)
             print(f"replayer: {args.file} ({src.total} messages, {len(src.keys)} keys) at rate "
                   f"{timing.rate or 'max'} ({bus.endpoints()})", flush=True)
             rc = node.run(Timeline(src, timing), wait_key=src.keys[0] if src.keys else None,

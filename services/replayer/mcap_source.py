@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+from common import topics
 from common.recording import read_recording, recording_summary
 from services.replayer.core import ReplayItem
 
@@ -20,4 +21,5 @@ class McapSource:
 
     def __call__(self) -> Iterator[ReplayItem]:
         for m in read_recording(self.path):
-            yield ReplayItem(t_ns=m.log_time_ns, key=m.key, payload=m.payload, encoding=m.encoding)
+            yield ReplayItem(t_ns=m.log_time_ns, key=m.key, payload=m.payload, encoding=m.encoding,
+                             is_scan=m.key.endswith("/" + topics.LIDAR_POINTS))

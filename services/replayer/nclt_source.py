@@ -99,6 +99,8 @@ def run_nclt_replay(args: argparse.Namespace, timing: ReplayTimingConfig, bus_cf
         src = NcltSource(session, bus.robot)
         total = src.count_in_window(timing)
         node = ReplayNode(bus, source="nclt", session=args.session, total=total, rate=timing.rate)
+        if args.lockstep:
+            node.enable_lockstep(args.lockstep_timeout)
         skipped = {k: v for k, v in session.skipped.items() if v}
         print(f"replayer: NCLT {args.data} session {args.session}: {len(session)} scans "
               f"({session.duration_s:.0f} s), {total} messages at rate {timing.rate or 'max'}"

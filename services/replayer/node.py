@@ -10,8 +10,9 @@ from tqdm import tqdm
 
 from common import topics
 from common.bus import Bus, Publisher, wait_for_subscribers
+from common.errors import DecodeError
 from common.log import get_logger
-from common.messages import Message, ReplayStatus
+from common.messages import Message, PoseEstimate, ReplayStatus, peek_header
 from services.replayer.core import Scheduled, Timeline, sleep_needed_s
 
 log = get_logger("replay")
@@ -32,6 +33,34 @@ class ReplayNode:
         self.published = 0
         self.last_stamp_ns = 0
         self.events: list[dict[str, Any]] = []
+        self.lockstep_timeouts = 0
+        self._poses: Any = None
+
+    def enable_lockstep(self, timeout_s: float) -> None:
+        """After each scan, wait for the `mcl/pose` whose source_stamp_ns is that scan's stamp."""
+        self._lockstep_timeout_s = timeout_s
+        self._poses = self.bus.subscribe(self.bus.key(topics.MCL_POSE), capacity=4096)
+
+    def _await_pose(self, scan_stamp_ns: int) -> None:
+        deadline = time.monotonic() + self._lockstep_timeout_s
+        while not self.bus.stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.lockstep_timeouts += 1
+                log.warning("lockstep: no mcl/pose for scan %d within %.1f s; going on",
+                            scan_stamp_ns, self._lockstep_timeout_s)
+                return
+            rec = self._poses.get(timeout=min(left, 0.1))
+            if rec is None:
+                continue
+            try:
+                pose = PoseEstimate.decode(rec.payload)
+            except DecodeError as e:
+                self.bus.stats.count_bad()
+                log.warning("lockstep: bad mcl/pose payload: %s", e)
+                continue
+            if pose.source_stamp_ns >= scan_stamp_ns:
+                return
 
     def _publisher(self, key: str, encoding: str) -> Publisher:
         pub = self._pubs.get((key, encoding))
@@ -44,13 +73,21 @@ class ReplayNode:
         it = s.item
         if it.payload is not None:
             self._publisher(it.key, it.encoding).put_raw(it.payload, it.encoding or None)
-            self.last_stamp_ns = max(self.last_stamp_ns, it.t_ns)
+            stamp = it.t_ns
+            if self._poses is not None and it.is_scan:
+                try:
+                    stamp = peek_header(it.payload)["stamp_ns"]
+                except DecodeError:
+                    self.bus.stats.count_bad()
         else:
             assert it.build is not None
             msg: Message = it.build(s.shift_ns, s.pass_index)
             self._publisher(it.key, msg.encoding()).publish(msg)
-            self.last_stamp_ns = max(self.last_stamp_ns, msg.stamp_ns)
+            stamp = msg.stamp_ns
+        self.last_stamp_ns = max(self.last_stamp_ns, stamp)
         self.published += 1
+        if self._poses is not None and it.is_scan:
+            self._await_pose(stamp)
 
     def status(self, state: str) -> None:
         if self._status_pub is None:

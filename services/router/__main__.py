@@ -6,12 +6,10 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from common.bus import Bus, add_bus_arguments, bus_config_from_args
+from common.bus import add_bus_arguments, bus_config_from_args
 from common.cli_support import add_common_arguments, run_main
-from common.log import get_logger
-from services.router.core import DEFAULT_ROUTER_LISTEN, ConnectionTracker
-
-log = get_logger("router")
+from services.router.core import DEFAULT_ROUTER_LISTEN
+from services.router.node import run_router
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,19 +29,7 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.dump_config:
         print(bus_cfg.model_dump_json(indent=2))
         return 0
-    tracker = ConnectionTracker()
-    with Bus("router", bus_cfg) as bus:
-        print(f"router: listening on {', '.join(bus_cfg.listen)} ({bus.endpoints()})", flush=True)
-        while not bus.wait(0.5):
-            info = bus.session.info
-            joined, left = tracker.update([str(z) for z in info.peers_zid()] + [str(z) for z in info.routers_zid()])
-            for z in sorted(joined):
-                log.debug("session %s connected", z)
-            for z in sorted(left):
-                log.debug("session %s left", z)
-        print(f"router: done: {len(tracker.seen)} sessions seen, {len(tracker.now)} connected at exit",
-              flush=True)
-    return 0
+    return run_router(bus_cfg)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -3,19 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import sys
-import time
 from collections.abc import Sequence
-from dataclasses import asdict
 
-from common import topics
-from common.bus import Bus, add_bus_arguments, bus_config_from_args
+from common.bus import add_bus_arguments, bus_config_from_args
 from common.cli_support import add_common_arguments, run_main
-from common.errors import DecodeError
-from common.messages import parse_encoding, peek_header
-from services.status.core import RateTracker, format_table
+from services.status.node import run_status
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,31 +32,7 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.dump_config:
         print(json.dumps({"window": args.window, "watch": args.watch, "bus": bus_cfg.model_dump()}, indent=2))
         return 0
-    with Bus("status", bus_cfg, token=False) as bus:
-        tracker = RateTracker(time.time_ns())
-
-        def on_sample(rec) -> None:  # type: ignore[no-untyped-def]
-            seq = None
-            if parse_encoding(rec.encoding) is not None:
-                with contextlib.suppress(DecodeError):  # a bad header is counted as a message all the same
-                    seq = peek_header(rec.payload)["seq"]
-            tracker.add(rec.key, len(rec.payload), seq)
-
-        bus.subscribe(topics.ALL_KEYS, capacity=0, on_sample=on_sample)
-        while True:
-            if bus.wait(args.window):
-                break
-            services = bus.alive_services(timeout=1.0)
-            rates = tracker.report(time.time_ns())
-            if args.json:
-                print(json.dumps({"services": [f"{r}/{s}" for r, s in services],
-                                  "keys": [asdict(r) for r in rates]}), flush=True)
-            else:
-                print(format_table(services, rates, args.window), flush=True)
-            if not args.watch:
-                break
-            tracker = RateTracker(time.time_ns())
-    return 0
+    return run_status(bus_cfg, window_s=args.window, watch=args.watch, as_json=args.json)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
