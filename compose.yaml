@@ -1,0 +1,34 @@
+# hyloc on one host with containers: zenohd is the router, every service connects to it.
+#   docker compose up zenohd recorder          # then: docker compose run --rm replayer
+# Data and recordings are bind-mounted from ./data and ./recordings.
+x-hyloc: &hyloc
+  image: hyloc:latest
+  build: .
+  environment:
+    HYLOC_CONNECT: tcp/zenohd:7447
+    HYLOC_LISTEN: tcp/0.0.0.0:0
+  depends_on: [zenohd]
+  volumes:
+    - ./data:/data
+    - ./recordings:/recordings
+  init: true            # forwards SIGTERM so services close their sessions and finish MCAP files
+  stop_grace_period: 5s
+
+services:
+  zenohd:
+    image: eclipse/zenoh:1.0.0
+    command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports: ["127.0.0.1:7447:7447"]
+
+  recorder:
+    <<: *hyloc
+    command: ["record", "-o", "/recordings/hyloc.mcap"]
+
+  replayer:
+    <<: *hyloc
+    command: ["replay", "nclt", "--data", "/data/nclt", "--session", "2012-02-12", "--no-progress"]
+
+  status:
+    <<: *hyloc
+    command: ["status", "--watch"]
+    profiles: [tools]
