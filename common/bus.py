@@ -85,6 +85,8 @@ def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
     for env, k in (("HYLOC_CONNECT", "connect"), ("HYLOC_LISTEN", "listen")):
         v = _split_env(env)
         if v is not None:
+            for ep in v:
+                _check_endpoint(ep, f"${env}")
             data[k] = v
     for k in ("mode", "connect", "listen", "bus_config", "cfg", "robot"):
         v = getattr(args, k, None)
@@ -122,10 +124,14 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+    given = bc.model_fields_set  # with a file, only what flags/env/the caller set overrides it
     try:
-        conf.insert_json5("mode", json.dumps(bc.mode))
-        conf.insert_json5("connect/endpoints", json.dumps(bc.connect))
-        conf.insert_json5("listen/endpoints", json.dumps(bc.listen))
+        if not bc.bus_config or "mode" in given:
+            conf.insert_json5("mode", json.dumps(bc.mode))
+        if not bc.bus_config or "connect" in given:
+            conf.insert_json5("connect/endpoints", json.dumps(bc.connect))
+        if not bc.bus_config or "listen" in given:
+            conf.insert_json5("listen/endpoints", json.dumps(bc.listen))
     except Exception as e:
         raise ConfigError(f"bus flags: Zenoh rejected mode/connect/listen: {e}") from e
     for item in bc.cfg:

@@ -104,8 +104,10 @@ def decode_array(obj: Any, where: str) -> NDArray[Any]:
                           f"(dtype {type(dt).__name__}, shape {type(shape).__name__}, data {type(data).__name__})")
     try:
         dtype = np.dtype(dt)
-    except TypeError as e:
+    except (TypeError, ValueError) as e:
         raise DecodeError(f"{where}: unknown dtype {dt!r}") from e
+    if dtype.kind not in "biuf" or dtype.byteorder == ">":
+        raise DecodeError(f"{where}: expected a little-endian numeric dtype, found {dt!r}")
     if not all(isinstance(s, int) and s >= 0 for s in shape):
         raise DecodeError(f"{where}: shape must be non-negative ints, found {shape!r}")
     n = math.prod(shape)
@@ -403,6 +405,15 @@ class PoseSeed(Message):
     orientation_cov: NDArray[np.float64] = _arr("<f8", 3, 3)
     world_id: str = _scalar(str)
     latency_ms: float = _scalar(float, 0.0)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        norm = float(np.linalg.norm(self.quaternion))
+        if not math.isfinite(norm) or abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"PoseSeed.quaternion: expected a unit quaternion, found norm {norm:.6g}")
+        for name in ("position", "position_cov", "orientation_cov"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"PoseSeed.{name}: expected finite values")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,7 @@ from typing import IO, Any
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -160,12 +161,14 @@ def read_recording(path: str | Path, *, keys: Iterable[str] | None = None, start
         raise RecordingError(f"{p}: recording not found")
     with open(p, "rb") as f:
         try:
-            reader = make_reader(f)
+            reader = make_reader(f, validate_crcs=True)
             it = reader.iter_messages(topics=list(keys) if keys is not None else None,
-                                      start_time=start_ns, end_time=end_ns, log_time_order=True)
+                                      starting_at=start_ns, ending_before=end_ns, log_time_order=True)
             for _schema, channel, message in it:
                 yield _to_recorded(channel, message)
-        except (McapError, ValueError, EOFError, OSError) as e:
+        except Exception as e:  # the mcap library raises many types (McapError, zstd, struct, OSError)
+            if isinstance(e, RecordingError):
+                raise
             raise RecordingError(f"{p}: not a readable MCAP recording ({type(e).__name__}: {e}); "
                                  f"if its writer was killed, try `hyloc recording recover`") from e
 
@@ -173,10 +176,12 @@ def read_recording(path: str | Path, *, keys: Iterable[str] | None = None, start
 def recording_summary(path: str | Path) -> dict[str, Any]:
     """Statistics from the summary section: message count, per-topic counts, time span."""
     p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"{p}: recording not found")
     with open(p, "rb") as f:
         try:
             summary = make_reader(f).get_summary()
-        except (McapError, ValueError, EOFError) as e:
+        except (McapError, ValueError, EOFError, OSError, struct.error) as e:
             raise RecordingError(f"{p}: cannot read MCAP summary ({e})") from e
     if summary is None or summary.statistics is None:
         raise RecordingError(f"{p}: MCAP has no summary statistics (unfinished? try `hyloc recording recover`)")
@@ -232,7 +237,9 @@ def recover_recording(broken: str | Path, fixed: str | Path) -> RecoverReport:
                 if first:
                     w.start(profile=getattr(rec, "profile", PROFILE), library="hyloc recover")
                     first = False
-                if isinstance(rec, Schema):
+                if isinstance(rec, Metadata):  # e.g. the recorder's config: keep it
+                    w.add_metadata(rec.name, dict(rec.metadata))
+                elif isinstance(rec, Schema):
                     schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
                     channels[rec.id] = rec

@@ -86,8 +86,13 @@ def _match(e: list[str], k: list[str]) -> bool:
     if not e:
         return not k
     head = e[0]
-    if head == "**":
-        return any(_match(e[1:], k[i:]) for i in range(len(k) + 1))
+    if head == "**":  # any number of chunks, but never a verbatim '@' chunk (Zenoh)
+        for i in range(len(k) + 1):
+            if _match(e[1:], k[i:]):
+                return True
+            if i < len(k) and k[i].startswith("@"):
+                return False
+        return False
     if not k:
         return False
     if head == "*":

@@ -103,6 +103,7 @@ def hyloc(*args: str, port: int, env: dict[str, str] | None = None, name: str = 
 
 
 def router(port: int) -> Proc:
-    p = hyloc("router", "--listen", f"tcp/127.0.0.1:{port}", port=port, name="router")
+    # HYLOC_CONNECT emptied: the router listens, it does not connect to itself
+    p = hyloc("router", "--listen", f"tcp/127.0.0.1:{port}", port=port, env={"HYLOC_CONNECT": ""}, name="router")
     p.wait_for("router: listening")
     return p
