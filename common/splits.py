@@ -97,3 +97,10 @@ def load_split(path: str | os.PathLike[str] | None = None) -> Split:
 def paper_split() -> Split:
     """The shipped paper split (DESIGN §7)."""
     return load_split(None)
+
+
+def world_id(root: str | os.PathLike[str], split: Split) -> str:
+    """DESIGN §3: an artifact's world — the dataset root's folder name and a hash of the training
+    split, e.g. `nclt:3f1c0a9e2b4d5c6f`. NDT maps, GP models and recordings carry it; a service
+    refuses an artifact of another world."""
+    return f"{Path(root).resolve().name}:{split.train_digest()}"

@@ -57,3 +57,16 @@ def test_bad_split_is_config_error_naming_the_file(tmp_path: Path, text: str, ne
 def test_missing_split_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"nope\.json"):
         load_split(tmp_path / "nope.json")
+
+
+def test_world_id_names_the_root_and_the_training_split(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from common.splits import Split, paper_split, world_id
+
+    a = world_id(tmp_path / "campus", paper_split())
+    assert a.startswith("campus:") and len(a.split(":")[1]) == 16
+    # the order of training dates does not matter; another training set does
+    shuffled = Split("x", tuple(reversed(paper_split().train)), ())
+    assert world_id(tmp_path / "campus", shuffled) == a
+    other = Split("y", paper_split().train[:-1], ())
+    assert world_id(tmp_path / "campus", other) != a
+    assert world_id(tmp_path / "elsewhere", paper_split()) != a
