@@ -57,7 +57,7 @@ class ScalarSpec:
 
 @dataclass(frozen=True)
 class PoseSpec:
-    pass
+    optional: bool = False
 
 
 @dataclass(frozen=True)
@@ -77,8 +77,8 @@ def _scalar(kind: type, default: Any = dataclasses.MISSING, choices: tuple[Any, 
     return field(default=default, metadata={"spec": ScalarSpec(kind, choices, optional)})
 
 
-def _pose() -> Any:
-    return field(metadata={"spec": PoseSpec()})
+def _pose(optional: bool = False) -> Any:
+    return field(metadata={"spec": PoseSpec(optional)})
 
 
 def _events() -> Any:
@@ -184,6 +184,8 @@ class Message:
                 _check_shape(arr, spec, sizes, where, ValueError)
                 object.__setattr__(self, f.name, arr)
             elif isinstance(spec, PoseSpec):
+                if value is None and spec.optional:
+                    continue
                 if not isinstance(value, Pose):
                     raise ValueError(f"{where}: expected a geometry.Pose, found {type(value).__name__}")
             elif isinstance(spec, ScalarSpec):
@@ -213,7 +215,7 @@ class Message:
             if isinstance(spec, ArraySpec):
                 out[f.name] = None if value is None else encode_array(value)
             elif isinstance(spec, PoseSpec):
-                out[f.name] = encode_pose(value)
+                out[f.name] = None if value is None else encode_pose(value)
             elif isinstance(spec, EventsSpec):
                 out[f.name] = [dict(e) for e in value]
             else:
@@ -256,7 +258,7 @@ class Message:
                 _check_shape(arr, spec, sizes, where, DecodeError)
                 kwargs[f.name] = arr
             elif isinstance(spec, PoseSpec):
-                kwargs[f.name] = decode_pose(raw, where)
+                kwargs[f.name] = None if raw is None and spec.optional else decode_pose(raw, where)
             elif isinstance(spec, EventsSpec):
                 if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
                     raise DecodeError(f"{where}: expected a list of maps, found {_describe(raw)}")
@@ -419,17 +421,28 @@ class PoseSeed(Message):
 @dataclass(frozen=True, kw_only=True, eq=False)
 class PoseEstimate(Message):
     """System 2's estimate for one scan: T_map_base with covariance (6, 6) over x, y, z, roll, pitch,
-    yaw; status one of STATUS_VALUES; n_particles, n_eff; update_ms of compute."""
+    yaw; status one of STATUS_VALUES; n_particles, n_eff; update_ms of compute.
+
+    T_map_base and covariance are None exactly while `initialising` (no particles yet: there is no
+    estimate, and none is invented); the message is still sent, so lockstep replay can go on."""
 
     SCHEMA = "PoseEstimate"
     DEFAULT_FRAME = "map"
     source_stamp_ns: int = _scalar(int)
-    T_map_base: Pose = _pose()
-    covariance: NDArray[np.float64] = _arr("<f8", 6, 6)
+    T_map_base: Pose | None = _pose(optional=True)
+    covariance: NDArray[np.float64] | None = _arr("<f8", 6, 6, optional=True)
     status: str = _scalar(str, choices=STATUS_VALUES)
     n_particles: int = _scalar(int)
     n_eff: float = _scalar(float)
     update_ms: float = _scalar(float)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if (self.T_map_base is None) != (self.status == "initialising") or \
+                (self.covariance is None) != (self.T_map_base is None):
+            raise ValueError(f"PoseEstimate.T_map_base: a pose and covariance exactly when status is not "
+                             f"initialising, found status {self.status!r} with pose "
+                             f"{'None' if self.T_map_base is None else 'set'}")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -513,7 +526,7 @@ def json_schema(cls: type[Message]) -> dict[str, Any]:
                                             "shape": {"type": "array"}, "data": {"type": "string",
                                                                                  "contentEncoding": "binary"}}}
         elif isinstance(spec, PoseSpec):
-            props[f.name] = {"type": "object", "properties": {
+            props[f.name] = {"type": ["object", "null"] if spec.optional else "object", "properties": {
                 "position": {"type": "array", "minItems": 3, "maxItems": 3},
                 "orientation": {"type": "array", "minItems": 4, "maxItems": 4,
                                 "description": "quaternion x, y, z, w"}}}

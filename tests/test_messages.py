@@ -475,8 +475,27 @@ def test_invalid_status_value(schema: str, key: str, value: str) -> None:
 def test_every_status_value_is_accepted() -> None:
     base = golden_messages()["PoseEstimate"]
     for status in STATUS_VALUES:
-        msg = dataclasses.replace(base, status=status)
-        assert PoseEstimate.decode(msg.encode()).status == status
+        if status == "initialising":  # no particles yet: no pose, no covariance
+            msg = dataclasses.replace(base, status=status, T_map_base=None, covariance=None)
+        else:
+            msg = dataclasses.replace(base, status=status)
+        back = PoseEstimate.decode(msg.encode())
+        assert back.status == status
+        assert (back.T_map_base is None) == (status == "initialising")
+
+
+def test_pose_estimate_has_a_pose_exactly_when_not_initialising() -> None:
+    base = golden_messages()["PoseEstimate"]
+    with pytest.raises(ValueError, match="T_map_base"):
+        dataclasses.replace(base, status="initialising")  # a pose while initialising would be invented
+    with pytest.raises(ValueError, match="T_map_base"):
+        dataclasses.replace(base, T_map_base=None, covariance=None)  # localised without a pose
+    with pytest.raises(ValueError, match="T_map_base"):
+        dataclasses.replace(base, covariance=None)
+    wire = base.to_wire()
+    wire["status"] = "initialising"
+    with pytest.raises(DecodeError, match="T_map_base"):
+        PoseEstimate.decode(msgpack.packb(wire, use_bin_type=True))
 
 
 def test_peek_header_reads_only_the_header() -> None:
