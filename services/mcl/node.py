@@ -1,0 +1,194 @@
+"""MCL node: lidar/points + odom + gp/seed in; mcl/pose, mcl/particles, tf/map_odom out; the
+mcl/reset queryable (DESIGN §4, §6).
+
+Each scan is paired with odometry at its exact stamp and, in gp/fixed mode, with the seed whose
+source_stamp_ns is the scan's (waiting up to seed_wait_s for it, then the newest seed not older than
+seed_max_age_s). A pose is published for every scan, `initialising` ones included, so a lockstep
+replayer always gets its answer.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import zenoh
+
+from common import topics
+from common.bus import Bus, BusConfig, Received
+from common.errors import DecodeError, HylocError
+from common.geometry import Pose, euler_to_matrix, invert_transform, make_transform
+from common.log import get_logger
+from common.messages import Odometry, ParticleSet, PointCloud, PoseEstimate, PoseSeed, Transform
+from services.mcl.core import Estimate, NdtMcl
+from services.mcl.ndt_map import NdtMap
+from services.mcl.node_config import MclServiceConfig
+from services.mcl.seeding import Seed
+from services.mcl.sync import OdometryBuffer, SeedBuffer
+
+log = get_logger("mcl")
+
+
+def seed_from_message(m: PoseSeed) -> Seed:
+    return Seed(position=np.array(m.position), position_cov=np.array(m.position_cov),
+                quaternion=np.array(m.quaternion), orientation_cov=np.array(m.orientation_cov),
+                source_stamp_ns=m.source_stamp_ns)
+
+
+def pose_matrix(xyz_yaw: list[float]) -> np.ndarray:
+    x, y, z, yaw = xyz_yaw
+    return make_transform(euler_to_matrix(0.0, 0.0, yaw), np.array([x, y, z]))
+
+
+def estimate_message(est: Estimate, stamp_ns: int) -> PoseEstimate:
+    pose = None if est.T_map_base is None else Pose.from_matrix(est.T_map_base)
+    return PoseEstimate(stamp_ns=stamp_ns, source_stamp_ns=stamp_ns, T_map_base=pose, covariance=est.covariance,
+                        status=est.status, n_particles=est.n_particles, n_eff=float(est.n_eff),
+                        update_ms=est.update_ms)
+
+
+class MclNode:
+    def __init__(self, bus: Bus, cfg: MclServiceConfig, ndt_map: NdtMap) -> None:
+        self.bus, self.cfg, self.map = bus, cfg, ndt_map
+        self.core = NdtMcl(ndt_map, cfg.filter, np.random.default_rng(cfg.rng_seed))
+        if cfg.filter.init == "pose":
+            if cfg.pose is None:
+                raise HylocError("mcl: --init pose needs --pose X,Y,Z,YAW")
+            self.core.initialise_pose(pose_matrix(cfg.pose))
+        self.odom = OdometryBuffer()
+        self.seeds: SeedBuffer[Seed] = SeedBuffer()
+        self.updates = 0
+        self.status_counts: dict[str, int] = {}
+        self.no_odometry = 0
+        self.seeds_of_other_world = 0
+        self._resets: list[Seed | None] = []
+        self._reset_lock = threading.Lock()
+        self.scans = bus.subscribe(bus.key(topics.LIDAR_POINTS), capacity=64)
+        bus.subscribe(bus.key(topics.ODOM), capacity=0, on_sample=self._on_odom)
+        bus.subscribe(bus.key(topics.GP_SEED), capacity=0, on_sample=self._on_seed)
+        self.pub_pose = bus.publisher(bus.key(topics.MCL_POSE))
+        self.pub_particles = bus.publisher(bus.key(topics.MCL_PARTICLES))
+        self.pub_tf = bus.publisher(bus.key(topics.TF_MAP_ODOM))
+        bus.queryable(bus.key(topics.MCL_RESET), self._on_reset)
+
+    # -------------------------------------------------------------- callbacks (Zenoh threads: quick)
+    def _bad(self, rec: Received, e: Exception) -> None:
+        self.bus.stats.count_bad()
+        log.warning("%s: dropped a bad message: %s", rec.key, e)
+
+    def _on_odom(self, rec: Received) -> None:
+        try:
+            m = Odometry.decode(rec.payload)
+        except DecodeError as e:
+            self._bad(rec, e)
+            return
+        if not self.odom.add(m.stamp_ns, m.T_odom_base.matrix()):
+            log.debug("odometry out of order at %d", m.stamp_ns)
+
+    def _on_seed(self, rec: Received) -> None:
+        try:
+            m = PoseSeed.decode(rec.payload)
+        except DecodeError as e:
+            self._bad(rec, e)
+            return
+        if m.world_id != self.map.world_id:
+            self.seeds_of_other_world += 1
+            if self.seeds_of_other_world == 1:
+                log.error("gp/seed of world %r ignored: the map is of world %r", m.world_id, self.map.world_id)
+            return
+        self.seeds.add(m.source_stamp_ns, seed_from_message(m))
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            seed = seed_from_message(PoseSeed.decode(payload)) if payload else None
+        except DecodeError as e:
+            query.reply_err(f"mcl/reset: payload must be empty or a PoseSeed: {e}".encode())
+            return
+        with self._reset_lock:
+            self._resets.append(seed)
+        kind = "seed" if seed is not None else "global"
+        log.info("mcl/reset requested (%s)", kind)
+        query.reply(query.key_expr, msgpack.packb({"accepted": True, "reset": kind}, use_bin_type=True))
+
+    # -------------------------------------------------------------- main loop
+    def _apply_resets(self) -> None:
+        with self._reset_lock:
+            pending, self._resets = self._resets, []
+        for seed in pending:
+            self.core.reset(seed)
+            if seed is None and self.cfg.filter.init == "pose" and self.cfg.pose is not None:
+                self.core.initialise_pose(pose_matrix(self.cfg.pose))
+
+    def _odometry_at(self, stamp_ns: int) -> np.ndarray | None:
+        deadline = time.monotonic() + self.cfg.odom_wait_s
+        while True:
+            T = self.odom.at(stamp_ns)
+            if T is not None or time.monotonic() >= deadline or self.bus.stop.is_set():
+                return T
+            time.sleep(0.005)
+
+    def _seed_for(self, stamp_ns: int) -> Seed | None:
+        if self.cfg.filter.init not in ("gp", "fixed"):
+            return None
+        seed = self.seeds.wait_exact(stamp_ns, self.cfg.seed_wait_s)
+        if seed is None:
+            seed = self.seeds.newest_not_after(stamp_ns)
+            if seed is not None and stamp_ns - seed.source_stamp_ns > self.cfg.seed_max_age_s * 1e9:
+                seed = None
+        return seed
+
+    def process(self, rec: Received) -> Estimate | None:
+        """One scan through the filter; returns the estimate (None when the scan was dropped)."""
+        try:
+            scan = PointCloud.decode(rec.payload)
+        except DecodeError as e:
+            self._bad(rec, e)
+            return None
+        t = scan.stamp_ns
+        T_odom = self._odometry_at(t)
+        if T_odom is None:
+            self.no_odometry += 1
+            log.warning("scan %d: no odometry at its stamp (newest %s); skipped", t, self.odom.newest_stamp())
+            return None
+        est = self.core.update(scan.points, t, T_odom, self._seed_for(t))
+        self.updates += 1
+        self.status_counts[est.status] = self.status_counts.get(est.status, 0) + 1
+        self.pub_pose.publish(estimate_message(est, t))
+        if est.T_map_base is not None:
+            T_map_odom = est.T_map_base @ invert_transform(T_odom)
+            self.pub_tf.publish(Transform(stamp_ns=t, T_map_odom=Pose.from_matrix(T_map_odom)))
+        if self.updates % self.cfg.particles_every == 0 and self.core.n_particles:
+            poses, weights = self.core.particles(self.cfg.particles_max)
+            self.pub_particles.publish(ParticleSet(stamp_ns=t, source_stamp_ns=t, poses=poses, weights=weights))
+        return est
+
+    def run(self) -> None:
+        while not self.bus.stop.is_set():
+            self._apply_resets()
+            rec = self.scans.get(timeout=0.1)
+            if rec is not None:
+                self.process(rec)
+
+    def summary(self) -> str:
+        t = self.bus.stats.totals()
+        return (f"mcl: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
+                f"{self.updates} updates {self.status_counts}, {self.no_odometry} scans without odometry, "
+                f"{self.seeds_of_other_world} seeds of another world")
+
+
+def run_mcl(cfg: MclServiceConfig, bus_cfg: BusConfig, expected_world_id: str | None = None) -> int:
+    ndt_map = NdtMap.load(cfg.map, expected_world_id)
+    with Bus("mcl", bus_cfg) as bus:
+        node = MclNode(bus, cfg, ndt_map)
+        print(f"mcl: init {cfg.filter.init}, map {cfg.map} ({len(ndt_map.fine)} cells at "
+              f"{ndt_map.fine.resolution} m, world {ndt_map.world_id}); in {bus.key(topics.LIDAR_POINTS)}, "
+              f"{bus.key(topics.ODOM)}, {bus.key(topics.GP_SEED)}; out {bus.key(topics.MCL_POSE)} "
+              f"({bus.endpoints()})", flush=True)
+        try:
+            node.run()
+        finally:
+            print(node.summary(), flush=True)
+    return 0
