@@ -88,3 +88,25 @@ def test_missing_session_is_a_one_line_error(tmp_path: Path) -> None:
     assert p.wait(30) == 1
     assert "hyloc: error:" in p.output() and "2012-05-11" in p.output()
     assert "Traceback" not in p.output()
+
+
+def test_replay_of_a_simulated_tiny_session_records_every_scan(tmp_path_factory: pytest.TempPathFactory,
+                                                               tmp_path: Path) -> None:
+    from tests.mcl_fixtures import SIM_TEST, make_tiny_sim
+
+    tiny = make_tiny_sim(tmp_path_factory.getbasetemp() / "mcl_tiny_sim")
+    date = SIM_TEST[0]
+    n_bin = len(list((tiny.root / date / "velodyne_sync").glob("*.bin")))
+    session = NcltSession.open(tiny.root, date)
+    assert len(session) == n_bin  # the simulator writes scans inside the ground-truth span only
+    msgs = replay_and_record(tiny.root, date, tmp_path / "tiny.mcap", "--rate", "max")
+    scans = [decode_message(m.payload) for m in msgs if m.key.endswith("/lidar/points")]
+    gts = [decode_message(m.payload) for m in msgs if m.key.endswith("/ground_truth")]
+    assert len(scans) == n_bin and len(gts) == n_bin
+    assert all(isinstance(g, PoseStamped) for g in gts)
+    for g, T, s in zip(gts, session.T_map_base, scans, strict=True):
+        assert isinstance(g, PoseStamped) and isinstance(s, PointCloud)
+        assert g.stamp_ns == s.stamp_ns
+        np.testing.assert_allclose(g.T_map_base.matrix(), T, atol=1e-12)
+    # far returns (beyond the int16 wrap at 63.8 m) survive the whole path
+    assert max(float(np.abs(s.points).max()) for s in scans if isinstance(s, PointCloud)) > 63.8

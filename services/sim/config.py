@@ -1,0 +1,159 @@
+"""Configuration of `hyloc sim`: one validated model, three presets.
+
+A preset is a set of defaults (world size, path spacing, azimuth step, scans per session); a
+`--config FILE` and the command-line flags override it, key by key. The effective config is
+stored in `<out>/sim_world.json` so later tools know what they read.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import Field, model_validator
+
+from common.config import ServiceConfig
+from common.errors import ConfigError
+
+PresetName = Literal["tiny", "small", "campus"]
+
+
+class WorldConfig(ServiceConfig):
+    """The campus: extent, path network, density of each kind of object."""
+
+    size_x_m: float = Field(250.0, gt=10, description="extent along x (North), metres")
+    size_y_m: float = Field(250.0, gt=10, description="extent along y, metres")
+    outskirts_m: float = Field(40.0, ge=0, description="band around the paths' extent still built on")
+    terrain_margin_m: float = Field(110.0, ge=0, description="terrain beyond the extent: low rays hit ground")
+    terrain_res_m: float = Field(2.0, gt=0.1, description="terrain mesh grid step")
+    terrain_relief_m: float = Field(3.0, ge=0, description="typical height of terrain bumps")
+    path_spacing_m: float = Field(60.0, gt=5, description="mean spacing of the path grid")
+    path_removal: float = Field(0.15, ge=0, lt=0.6, description="share of grid edges removed")
+    path_curviness: float = Field(0.12, ge=0, le=0.4, description="lateral bow of curved paths / length")
+    held_out_fraction: float = Field(0.12, ge=0, le=0.5, description="edges never driven in training")
+    building_coverage: float = Field(0.2, ge=0, le=0.5, description="target share of ground under buildings")
+    building_size_m: tuple[float, float] = (8.0, 40.0)
+    building_height_m: tuple[float, float] = (4.0, 24.0)
+    path_clearance_m: float = Field(5.0, ge=1, description="buildings keep this far from a path's edge")
+    tree_row_spacing_m: float = Field(10.0, gt=1, description="mean spacing of trees along paths")
+    tree_grove_density: float = Field(1.5, ge=0, description="extra trees per 1000 m² of open ground")
+    conifer_share: float = Field(0.2, ge=0, le=1)
+    pole_spacing_m: float = Field(28.0, gt=2, description="lamp posts along paths")
+    wall_probability: float = Field(0.35, ge=0, le=1, description="per edge: a wall/fence/hedge beside it")
+    parking_lots: int = Field(3, ge=0)
+    street_parking_probability: float = Field(0.2, ge=0, le=1, description="per edge: cars along it")
+    construction_sites: int = Field(2, ge=0)
+
+
+class LidarConfig(ServiceConfig):
+    """The HDL-32E model (elevations and mounting are fixed: NCLT_FORMAT.md)."""
+
+    azimuth_step_deg: float = Field(0.5, ge=0.05, le=10, description="real sensor: ~0.16")
+    max_range_m: float = Field(100.0, gt=1, le=127.0, description="returns beyond are lost")
+    min_range_m: float = Field(1.0, ge=0, description="returns nearer are dropped")
+    range_noise_m: float = Field(0.02, ge=0, description="1-sigma range noise")
+    dropout: float = Field(0.01, ge=0, lt=1, description="random loss of any return")
+    intensity_noise: float = Field(0.12, ge=0, description="log-normal sigma of intensity")
+    foliage_depth_m: float = Field(0.35, ge=0, description="mean extra range of returns inside crowns")
+    scan_rate_hz: float = Field(5.0, gt=0, le=20, description="velodyne_sync rate (NCLT: ~5 Hz)")
+
+
+class RouteConfig(ServiceConfig):
+    """Session length and how the robot drives."""
+
+    scans_per_session: tuple[int, int] = (600, 800)
+    cruise_speed_mps: float = Field(1.35, gt=0.1, le=5)
+    lateral_accel_mps2: float = Field(0.35, gt=0)
+    accel_mps2: float = Field(0.5, gt=0)
+    stop_probability: float = Field(0.15, ge=0, le=1, description="per path node: a stop")
+    stop_duration_s: tuple[float, float] = (1.0, 6.0)
+    lateral_offset_m: float = Field(0.7, ge=0, description="max offset of a session from path centre")
+    new_segments_from: str = Field("2012-06-01", description="test sessions from this date drive held-out edges")
+    body_height_m: float = Field(0.35, gt=0, description="body origin above ground (sensor ~0.96 m above)")
+    start_pause_s: float = Field(2.0, ge=0, description="standing still at the start of a session")
+
+
+class OdometryConfig(ServiceConfig):
+    """Wheel odometry + gyro heading: bias and random walk give drift of a few % of distance."""
+
+    speed_scale_sigma: float = Field(0.01, ge=0, description="per-session wheel-radius scale error")
+    speed_noise: float = Field(0.02, ge=0, description="white speed noise as a share of speed")
+    yaw_rate_scale_sigma: float = Field(0.005, ge=0)
+    yaw_rate_bias_sigma: float = Field(1.5e-4, ge=0, description="rad/s, per-session initial bias")
+    yaw_rate_bias_walk: float = Field(3e-6, ge=0, description="rad/s/sqrt(s) bias random walk")
+    yaw_rate_noise: float = Field(2e-3, ge=0, description="rad/sqrt(s) white noise")
+    tilt_noise_deg: float = Field(0.15, ge=0, description="IMU roll/pitch error")
+
+
+class SimConfig(ServiceConfig):
+    """Everything `hyloc sim` needs; see `--dump-config`."""
+
+    preset: PresetName = "small"
+    seed: int = 0
+    out: str | None = Field(None, description="NCLT root to write (required to run)")
+    sessions: list[str] | None = Field(None, description="dates to write; default all 16 of the split")
+    batch_scans: int = Field(16, ge=1, le=256, description="scans ray-cast together")
+    world: WorldConfig = WorldConfig()
+    lidar: LidarConfig = LidarConfig()
+    route: RouteConfig = RouteConfig()
+    odometry: OdometryConfig = OdometryConfig()
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SimConfig:
+        lo, hi = self.route.scans_per_session
+        if not 1 <= lo <= hi:
+            raise ValueError(f"route.scans_per_session must be 1 <= min <= max, found {lo, hi}")
+        return self
+
+
+#: preset -> overrides of the defaults above.
+PRESETS: dict[str, dict[str, Any]] = {
+    # Tests: seconds to generate all 16 sessions.
+    "tiny": {
+        "world": {"size_x_m": 60.0, "size_y_m": 60.0, "outskirts_m": 15.0, "terrain_margin_m": 60.0,
+                  "path_spacing_m": 25.0, "building_size_m": (6.0, 14.0), "building_height_m": (3.0, 12.0),
+                  "path_clearance_m": 3.0, "tree_row_spacing_m": 8.0, "pole_spacing_m": 15.0,
+                  "parking_lots": 1, "street_parking_probability": 0.6, "construction_sites": 1,
+                  "terrain_relief_m": 1.0,
+                  "held_out_fraction": 0.1},
+        "lidar": {"azimuth_step_deg": 1.5},
+        "route": {"scans_per_session": (20, 40), "start_pause_s": 0.6},
+    },
+    # The demo: about 250 x 250 m.
+    "small": {},
+    # Benchmarks: about 0.5 km², NCLT-sized in area.
+    "campus": {
+        "world": {"size_x_m": 800.0, "size_y_m": 640.0, "path_spacing_m": 95.0, "building_size_m": (10.0, 60.0),
+                  "building_height_m": (4.0, 30.0), "path_clearance_m": 6.0, "parking_lots": 8,
+                  "construction_sites": 5, "terrain_relief_m": 4.0},
+        "lidar": {"azimuth_step_deg": 0.3},
+        "route": {"scans_per_session": (1500, 2500)},
+    },
+}
+
+
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge; `over` wins; None values in `over` are ignored (flag not given)."""
+    out = dict(base)
+    for k, v in over.items():
+        if v is None:
+            continue
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def preset_data(name: str) -> dict[str, Any]:
+    if name not in PRESETS:
+        raise ConfigError(f"preset: expected one of {sorted(PRESETS)}, found {name!r}")
+    return deep_merge({"preset": name}, PRESETS[name])
+
+
+def config_for(preset: str = "small", **overrides: Any) -> SimConfig:
+    """The preset's config with (nested dict) overrides, validated; for tests and benches."""
+    data = deep_merge(preset_data(preset), overrides)
+    try:
+        return SimConfig.model_validate(data)
+    except ValueError as e:
+        raise ConfigError(f"invalid sim config: {e}") from e
