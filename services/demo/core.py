@@ -44,3 +44,60 @@ def plan(available: set[str]) -> DemoPlan:
     steps = [name for name, _ in PIPELINE if name in available]
     missing = [desc for name, desc in PIPELINE if name not in available]
     return DemoPlan(tuple(steps), tuple(missing))
+
+
+@dataclass(frozen=True)
+class LocalisationReport:
+    """System 2's estimates against ground truth, scan by scan (stamps in ns, errors in m and deg)."""
+
+    stamps_ns: tuple[int, ...]
+    error_m: tuple[float, ...]  # NaN where the filter had no estimate yet
+    error_deg: tuple[float, ...]
+    status: tuple[str, ...]
+    first_success: int | None  # index of the first estimate within 0.75 m (the paper's success)
+    first_localised: int | None  # index of the first `localised` status
+
+    def summary(self) -> str:
+        import numpy as np
+
+        n = len(self.stamps_ns)
+        if n == 0:
+            return "no estimates"
+        parts = [f"{n} scans"]
+        if self.first_success is None:
+            parts.append("never within 0.75 m")
+        else:
+            dt = (self.stamps_ns[self.first_success] - self.stamps_ns[0]) / 1e9
+            parts.append(f"within 0.75 m after {self.first_success + 1} updates ({dt:.1f} s of sensor time)")
+        if self.first_localised is not None:
+            after = np.array(self.error_m[self.first_localised:])
+            deg = np.array(self.error_deg[self.first_localised:])
+            parts.append(f"'localised' from update {self.first_localised + 1}, from then on median error "
+                         f"{np.nanmedian(after):.3f} m / {np.nanmedian(deg):.2f} deg, max {np.nanmax(after):.2f} m")
+        return "; ".join(parts)
+
+
+def localisation_report(estimates: list, ground_truth: list, success_m: float = 0.75) -> LocalisationReport:
+    """Pair `PoseEstimate`s with the `PoseStamped` ground truth of the same scan stamp."""
+    import numpy as np
+
+    from common.geometry import rotation_angle
+
+    gt = {g.stamp_ns: g.T_map_base.matrix() for g in ground_truth}
+    stamps, err, deg, status = [], [], [], []
+    for e in sorted(estimates, key=lambda m: m.source_stamp_ns):
+        T_gt = gt.get(e.source_stamp_ns)
+        if T_gt is None:
+            continue
+        stamps.append(e.source_stamp_ns)
+        status.append(e.status)
+        if e.T_map_base is None:
+            err.append(float("nan"))
+            deg.append(float("nan"))
+            continue
+        T = e.T_map_base.matrix()
+        err.append(float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3])))
+        deg.append(float(np.degrees(rotation_angle(T[:3, :3], T_gt[:3, :3]))))
+    first_success = next((i for i, x in enumerate(err) if x < success_m), None)
+    first_localised = next((i for i, s in enumerate(status) if s == "localised"), None)
+    return LocalisationReport(tuple(stamps), tuple(err), tuple(deg), tuple(status), first_success, first_localised)

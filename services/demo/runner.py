@@ -11,8 +11,9 @@ import sys
 import time
 from pathlib import Path
 
-from common.recording import recording_summary
-from services.demo.core import DemoConfig, plan
+from common.messages import PoseEstimate, PoseStamped
+from common.recording import read_recording, recording_summary
+from services.demo.core import DemoConfig, LocalisationReport, localisation_report, plan
 
 
 def _free_port() -> int:
@@ -29,8 +30,8 @@ class Services:
         self.log_dir = log_dir
         self.procs: list[tuple[str, subprocess.Popen[bytes], Path]] = []
 
-    def cmd(self, *args: str) -> list[str]:
-        return [sys.executable, "-m", "services.cli", *args]
+    def cmd(self, *args: str, module: str = "services.cli") -> list[str]:
+        return [sys.executable, "-m", module, *args]
 
     def env(self) -> dict[str, str]:
         import os
@@ -39,10 +40,11 @@ class Services:
         e["PYTHONUNBUFFERED"] = "1"
         return e
 
-    def start(self, name: str, *args: str, wait_for: str | None = None, timeout: float = 30.0) -> None:
+    def start(self, name: str, *args: str, wait_for: str | None = None, timeout: float = 30.0,
+              module: str = "services.cli") -> None:
         log = self.log_dir / f"{name}.log"
         f = open(log, "wb")  # noqa: SIM115 - owned by the child for its lifetime
-        p = subprocess.Popen(self.cmd(*args), stdout=f, stderr=subprocess.STDOUT, env=self.env())
+        p = subprocess.Popen(self.cmd(*args, module=module), stdout=f, stderr=subprocess.STDOUT, env=self.env())
         self.procs.append((name, p, log))
         if wait_for:
             deadline = time.monotonic() + timeout
@@ -74,6 +76,49 @@ class Services:
         self.procs.clear()
 
 
+def report_localisation(recording: Path, png: Path) -> LocalisationReport:
+    """Errors of the recorded mcl/pose against the recorded ground truth, and a PNG of them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    est, gt = [], []
+    for m in read_recording(recording):
+        if m.key.endswith("/mcl/pose"):
+            est.append(PoseEstimate.decode(m.payload))
+        elif m.key.endswith("/ground_truth"):
+            gt.append(PoseStamped.decode(m.payload))
+    rep = localisation_report(est, gt)
+    by_stamp = {e.source_stamp_ns: e for e in est}
+    gxy = np.array([g.T_map_base.position[:2] for g in gt])
+    exy = np.array([by_stamp[t].T_map_base.position[:2] for t in rep.stamps_ns
+                    if by_stamp[t].T_map_base is not None])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 5.5))
+    a.plot(gxy[:, 0], gxy[:, 1], "k-", lw=2, label="ground truth")
+    if len(exy):
+        a.plot(exy[:, 0], exy[:, 1], ".", ms=3, color="tab:red", label="mcl/pose")
+    a.set_aspect("equal")
+    a.set_xlabel("x (m, map)")
+    a.set_ylabel("y (m, map)")
+    a.legend()
+    a.set_title("trajectory")
+    t = (np.array(rep.stamps_ns) - rep.stamps_ns[0]) / 1e9 if rep.stamps_ns else np.zeros(0)
+    b.semilogy(t, rep.error_m, "-", color="tab:red")
+    b.axhline(0.75, ls="--", color="grey", label="success: 0.75 m")
+    b.set_xlabel("sensor time since start (s)")
+    b.set_ylabel("position error (m)")
+    b.set_title("System 2 error against ground truth")
+    b.legend()
+    import textwrap
+    fig.suptitle("\n".join(textwrap.wrap(rep.summary(), 140)), fontsize=9)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return rep
+
+
 def run_demo(cfg: DemoConfig, available: set[str]) -> int:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -98,29 +143,52 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
         svc.run("sim", "sim", "--preset", cfg.preset, "--out", str(data), "--seed", str(cfg.seed))
     print(f"    map of the world and routes: {data / 'sim_map.png'}", flush=True)
 
+    has_mcl = {"map", "mcl"} <= available
+    map_path = out / "ndt_map.npz"
+    if has_mcl:
+        if map_path.is_file() and map_path.stat().st_mtime > world.stat().st_mtime:
+            print(f"[2] NDT map already in {map_path}", flush=True)
+        else:
+            print(f"[2] building the NDT map of the 8 training sessions -> {map_path}", flush=True)
+            svc.run("map", "map", "build", "--data", str(data), "-o", str(map_path))
+        print(f"    top view of the map: {map_path.with_suffix('.png')}", flush=True)
+
     recording = out / "demo.mcap"
-    print(f"[2] services on a private bus tcp/127.0.0.1:{svc.port} "
+    print(f"[3] services on a private bus tcp/127.0.0.1:{svc.port} "
           f"(watch: hyloc status --connect tcp/127.0.0.1:{svc.port} --watch)", flush=True)
     try:
         svc.start("router", "router", "--listen", f"tcp/127.0.0.1:{svc.port}", wait_for="router: listening")
         svc.start("recorder", "record", "-o", str(recording), wait_for="recorder: recording")
-        print(f"[3] replaying {cfg.duration_s:.0f} s of session {cfg.session} "
-              f"at rate {cfg.rate or 'max'}", flush=True)
-        rate = "max" if cfg.rate is None else str(cfg.rate)
-        replay = subprocess.Popen(svc.cmd("replay", "nclt", "--data", str(data), "--session", cfg.session,
-                                          "--end", str(cfg.duration_s), "--rate", rate), env=svc.env())
-        time.sleep(2.0)
-        print("[4] hyloc status while replaying:", flush=True)
+        replay_args = ["replay", "nclt", "--data", str(data), "--session", cfg.session, "--end", str(cfg.duration_s)]
+        if has_mcl:
+            from services.mcl.ndt_map import NdtMap
+            wid = NdtMap.load(map_path).world_id
+            svc.start("mcl", "mcl", "--map", str(map_path), "--init", "fixed", wait_for="mcl: init", timeout=120)
+            # System 1 (bev + gp) is a later issue: until then seeds are ground truth + 10 m noise
+            svc.start("gt_seeder", "--world-id", wid, wait_for="gt_seeder:", module="services.demo.gt_seeder")
+            replay_args.append("--lockstep")
+            how = "in lockstep with the filter"
+        else:
+            replay_args += ["--rate", "max" if cfg.rate is None else str(cfg.rate)]
+            how = f"at rate {cfg.rate or 'max'}"
+        print(f"[4] replaying {cfg.duration_s:.0f} s of test session {cfg.session} {how}", flush=True)
+        replay = subprocess.Popen(svc.cmd(*replay_args), env=svc.env())
+        time.sleep(3.0)
+        print("[5] hyloc status while replaying:", flush=True)
         print(svc.run("status", "status", "--window", "1.5"), flush=True)
         replay.wait()
         time.sleep(0.5)
     finally:
-        print("[5] stopping services", flush=True)
+        print("[6] stopping services", flush=True)
         svc.stop_all()
     s = recording_summary(recording)
-    print(f"[6] recording {recording}: {s['message_count']} messages", flush=True)
+    print(f"[7] recording {recording}: {s['message_count']} messages", flush=True)
     for k, n in sorted(s["per_topic"].items()):
         print(f"      {k}: {n}", flush=True)
+    if has_mcl:
+        report = report_localisation(recording, out / "localisation.png")
+        print(f"[8] System 2 against ground truth: {report.summary()}", flush=True)
+        print(f"    plot: {out / 'localisation.png'}", flush=True)
     print(f"hyloc demo: done in {time.monotonic() - t0:.0f} s. Replay it with: "
           f"hyloc replay mcap {recording}", flush=True)
     return 0
