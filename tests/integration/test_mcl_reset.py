@@ -46,7 +46,7 @@ def test_reset_queryable_answers_and_reinitialises(tiny: TinySim) -> None:
         with Bus("mcl", conn, handle_signals=False) as mcl_bus, Bus("client", conn, token=False,
                                                                     handle_signals=False) as client:
             node = MclNode(mcl_bus, cfg, ndt_map)
-            assert node.core.status == "converging"
+            assert node.core.status == "localised"  # pose mode: the given start pose is trusted
             time.sleep(0.5)
             key = mcl_bus.key("mcl/reset")
             seed = PoseSeed(stamp_ns=1, source_stamp_ns=1, position=np.array([5.0, -3.0, 0.0]),

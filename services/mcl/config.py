@@ -1,0 +1,124 @@
+"""Validated configs of System 2: the NDT map build and the NDT-MCL filter (DESIGN §7 mcl).
+
+Defaults are the paper's where it gives a number (500 nominal particles, up to 1000 with seeds; the fixed
+covariance σ²x = σ²y = 70, σ²z = 3; orientation σ² 0.0225 roll/pitch, 0.25 yaw; the uniform baseline's
+3×3×3 grid at 0.2 m, 8 yaws, ×0.6 per resampling down to 1000) and hyloc's choice, named as such,
+elsewhere. `--dump-config` prints them; artifacts and results store them.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from common.config import ServiceConfig
+
+
+class NdtMapConfig(ServiceConfig):
+    """How `hyloc map build` turns training scans at ground-truth poses into an NDT map."""
+
+    resolutions: list[float] = Field(
+        default=[1.0], min_length=1, max_length=4,
+        description="cell sizes (m) of the map levels; the first is the one the filter scores against")
+    min_points: int = Field(default=5, ge=3, description="points a voxel needs to become a cell")
+    eig_ratio: float = Field(default=0.01, gt=0, le=1,
+                             description="eigenvalues of a cell covariance are raised to >= eig_ratio·λmax")
+    eig_floor: float = Field(default=1e-4, gt=0, description="absolute eigenvalue floor (m²)")
+    min_range: float = Field(default=1.5, ge=0, description="drop points closer to base_link (m): the robot")
+    max_range: float = Field(default=80.0, gt=0, description="drop points farther than this (m)")
+    scan_stride: int = Field(default=1, ge=1, description="use every k-th scan of a session")
+    min_travel_m: float = Field(
+        default=0.5, ge=0,
+        description="skip a scan until the robot moved this far since the last used one (no standstill bias)")
+    max_cells: int = Field(default=30_000_000, ge=1000,
+                           description="per level; the build stops with MapError beyond it (memory bound)")
+
+    @model_validator(mode="after")
+    def _check(self) -> NdtMapConfig:
+        if any(r <= 0 for r in self.resolutions):
+            raise ValueError(f"resolutions must be > 0, found {self.resolutions}")
+        if self.max_range <= self.min_range:
+            raise ValueError(f"max_range ({self.max_range}) must exceed min_range ({self.min_range})")
+        return self
+
+
+class MotionConfig(ServiceConfig):
+    """Odometry motion model noise (see services.mcl.motion): std = floor + a·|Δt| + b·|Δθ| per axis."""
+
+    trans_per_m: float = Field(default=0.10, ge=0, description="x/y std per metre travelled")
+    trans_per_rad: float = Field(default=0.05, ge=0, description="x/y std (m) per radian turned")
+    z_per_m: float = Field(default=0.02, ge=0, description="z std per metre travelled")
+    rot_per_rad: float = Field(default=0.10, ge=0, description="yaw std per radian turned")
+    rot_per_m: float = Field(default=0.02, ge=0, description="yaw std (rad) per metre travelled")
+    tilt_per_m: float = Field(default=0.01, ge=0, description="roll/pitch std (rad) per metre travelled")
+    floor_xy: float = Field(default=0.02, ge=0, description="x/y std (m) per update even at standstill")
+    floor_z: float = Field(default=0.01, ge=0, description="z std (m) per update")
+    floor_yaw: float = Field(default=0.004, ge=0, description="yaw std (rad) per update")
+    floor_tilt: float = Field(default=0.003, ge=0, description="roll/pitch std (rad) per update")
+    unlocalised_gain: float = Field(
+        default=8.0, ge=1.0,
+        description="noise multiplier while not localised: the set explores around partial matches")
+
+
+class ScoreConfig(ServiceConfig):
+    """Scan -> NDT cells and the D2D score -> weight (see services.mcl.ndt_score)."""
+
+    scan_min_points: int = Field(default=3, ge=3, description="points a scan voxel needs to become a cell")
+    scan_min_range: float = Field(default=1.5, ge=0, description="m; closer points are the robot")
+    scan_max_range: float = Field(default=80.0, gt=0, description="m")
+    max_scan_cells: int = Field(default=400, ge=10,
+                                description="random subset of scan cells scored per update (speed)")
+    outlier_ratio: float = Field(default=0.55, gt=0, lt=1,
+                                 description="Magnusson's outlier ratio that sets the D2D constants d1, d2")
+    temperature: float = Field(
+        default=0.1, gt=0,
+        description="log w = (s - s_max) / temperature, s = score per scan cell normalised to [0, 1]")
+    temperature_localised: float = Field(
+        default=0.05, gt=0, description="the temperature once localised (sharper: precise tracking)")
+    anneal_trans_std: float = Field(
+        default=0.3, ge=0,
+        description="while not localised: the particles' translation uncertainty (m) carried into the score")
+    anneal_rot_std: float = Field(
+        default=0.03, ge=0,
+        description="while not localised: their rotation uncertainty (rad); a cell at range r gets r·this more")
+    threads: int = Field(default=1, ge=1, description="numba threads of the kernel (1: the CPU-time figure)")
+
+
+class MclConfig(ServiceConfig):
+    """The NDT-MCL filter (Algorithm 1 of the paper, in the order DESIGN §7 gives)."""
+
+    init: Literal["gp", "fixed", "uniform", "pose"] = Field(default="gp", description="initialisation mode")
+    n_sys2: int = Field(default=500, ge=10, description="particles kept after resampling (nominal)")
+    n_sys1: int = Field(default=500, ge=0, description="seed particles drawn per update in gp/fixed mode")
+    fixed_position_var: list[float] = Field(default=[70.0, 70.0, 3.0], min_length=3, max_length=3,
+                                            description="fixed mode: σ² x, y, z (m²), the paper's")
+    orientation_var: list[float] = Field(
+        default=[0.0225, 0.0225, 0.25], min_length=3, max_length=3,
+        description="σ² roll, pitch, yaw (rad²) for gp and fixed seeds (the paper's values; yaw = 0.25)")
+    pose_position_std: float = Field(default=0.1, ge=0, description="pose mode: initial spread (m)")
+    pose_yaw_std: float = Field(default=0.02, ge=0, description="pose mode: initial yaw spread (rad)")
+    pose_tilt_std: float = Field(default=0.005, ge=0, description="pose mode: initial roll/pitch spread")
+    uniform_grid_step: float = Field(default=0.2, gt=0, description="uniform: grid step and voxel filter (m)")
+    uniform_grid_half: int = Field(default=1, ge=0, description="uniform: grid of (2h+1)³ points (h=1: 3×3×3)")
+    uniform_yaws: int = Field(default=8, ge=1, description="uniform: evenly spaced yaws per point")
+    uniform_decay: float = Field(default=0.6, gt=0, lt=1, description="uniform: particles ×decay per resampling")
+    uniform_min_particles: int = Field(default=1000, ge=10, description="uniform: until this many remain")
+    neff_gate: float = Field(
+        default=0.5, ge=0, le=1,
+        description="once localised, resample only when n_eff < neff_gate·N (0: resample every update)")
+    mode_radius_m: float = Field(default=1.5, gt=0,
+                                 description="the estimate averages the particles this close to the dominant mode")
+    localised_mode_weight: float = Field(default=0.85, gt=0, le=1,
+                                         description="localised only if the dominant mode holds this weight")
+    localised_after: int = Field(default=3, ge=1, description="... for this many consecutive updates")
+    localised_spread_m: float = Field(default=0.75, gt=0,
+                                      description="localised when the position spread (1σ, largest axis) < this")
+    localised_yaw_deg: float = Field(default=8.0, gt=0, description="... and the yaw spread (1σ) < this")
+    lost_score_ratio: float = Field(
+        default=0.8, gt=0, lt=1,
+        description="lost when the best score falls below this fraction of its running value while localised")
+    lost_patience: int = Field(default=3, ge=1, description="consecutive collapsed updates that mean lost")
+    lost_spread_m: float = Field(default=2.0, gt=0, description="also lost when a localised set spreads past this")
+    motion: MotionConfig = Field(default_factory=MotionConfig)
+    score: ScoreConfig = Field(default_factory=ScoreConfig)

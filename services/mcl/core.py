@@ -1,0 +1,379 @@
+"""System 2 core: NDT Monte Carlo localisation with System 1 seeds (the paper's Algorithm 1).
+
+No bus, no files, no wall clock in the logic (compute times are measured for diagnostics only).
+The caller (the node, the evaluation, tests) feeds one scan at a time:
+
+    mcl = NdtMcl(ndt_map, MclConfig(init="gp"), rng=np.random.default_rng(0))
+    est = mcl.update(points_base, stamp_ns, T_odom_base, seed)      # -> Estimate
+
+One update, in the order DESIGN §7 gives:
+ 1. scan -> NDT cells (ScanVoxeliser at the map's resolution, >= scan_min_points points per cell; a random
+    subset of max_scan_cells of them, drawn with the filter's generator);
+ 2. propagate the previous set by the odometry motion u = T_odom(prev)⁻¹ T_odom(cur) with noise
+    (services.mcl.motion; MotionConfig.unlocalised_gain times more noise while not localised, so the set
+    explores around partial matches);
+ 3. draw N_sys1 fresh particles from this scan's seed, without motion: `gp` with the seed's own
+    position_cov and orientation_cov, `fixed` around the seed's mean with the paper's fixed covariance
+    (σ²x = σ²y = 70, σ²z = 3; orientation σ² 0.0225 roll/pitch, 0.25 yaw); `pose`/`uniform` draw none.
+    The very first seeded update (or the first after `lost`) draws N_sys1 + N_sys2;
+ 4. weight all by the D2D score (services.mcl.ndt_score): s = the score per scan cell (0..1) and
+    log w = log prior + s / τ, τ = ScoreConfig.temperature while not localised, temperature_localised once
+    localised (every prior is 1/N after a resampling, so this is Algorithm 1's w = p(o|s));
+ 5. normalise; the estimate is the weighted mean (position mean, chordal rotation mean) with the weighted
+    6x6 covariance over x, y, z, roll, pitch, yaw (deviations in the mean's body frame) of the dominant
+    mode: the particles within mode_radius_m of a mean shift started at the heaviest particle (the paper
+    averages all particles; fresh seeds spread over tens of metres would drag that mean and spread);
+ 6. resample (low variance) to N_sys2 every update (`uniform`: ×0.6 of the set per update, down to
+    uniform_min_particles). Only once localised, resampling is gated on n_eff: when the propagated set
+    still has n_eff >= neff_gate·N and no seed scores better than its best particle, it keeps its
+    (multiplied) weights, is not resampled, and that update's seeds are dropped.
+
+The score is smoothed by the particles' own pose uncertainty (Pfaff, Burgard, Fox 2006, "Robust Monte-Carlo
+localization using adaptive likelihood models"): each D2D covariance sum gets σ_t² + σ_θ²·|u_i|² more on
+its diagonal (a rotation error δθ moves a cell at range |u_i| by about |u_i|·δθ). While not localised
+σ_t, σ_θ = ScoreConfig.anneal_trans_std, anneal_rot_std: a wider basin of attraction for seeds close but not
+exact in all six dimensions (the exact score is sharpest in z, roll and pitch, where the ground plane and
+far cells decide). Once localised they shrink to half the set's own spreads (last update's mode, position
+and yaw 1σ; half, so that smoothing and spread do not hold each other up), so the score becomes exact as
+the set contracts.
+
+Status: `initialising` (no particles yet: waiting for a seed or a pose), `converging`, `localised` (the
+dominant mode's position spread, 1σ along its largest axis, < localised_spread_m, its yaw spread <
+localised_yaw_deg, and it holds >= localised_mode_weight of the weight, for localised_after updates in a
+row; `initialise_pose` starts localised), `lost` (while localised, the best particle's score fell below
+lost_score_ratio × its running value for lost_patience updates, or the mode spread beyond lost_spread_m).
+Lost triggers re-seeding: in `gp`/`fixed` the next update starts from its seed alone; `uniform`
+re-initialises over the explored positions; `pose` goes on converging from its set (nothing to re-seed
+from) until `reset`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.geometry import make_transform, matrix_to_euler, matrix_to_quat
+from services.mcl.cells import ScanVoxeliser
+from services.mcl.config import MclConfig
+from services.mcl.motion import motion_noise_std, propagate, relative_motion
+from services.mcl.ndt_map import NdtMap
+from services.mcl.ndt_score import ScoreMap, d2d_constants, scan_soa, score_particles
+from services.mcl.resampling import effective_sample_size, low_variance_resample, normalise_log_weights
+from services.mcl.seeding import Seed, sample_gaussian, sample_seed, uniform_particles
+
+F64 = NDArray[np.float64]
+
+STATUSES = ("initialising", "converging", "localised", "lost")
+#: Phases of `update`, in `Estimate.timings_ms` (compute time, for diagnostics and bench/mcl.py).
+PHASES = ("scan_cells", "motion", "seeds", "likelihood", "estimate", "resampling")
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """The filter's output for one scan.
+
+    T_map_base (4, 4) and covariance (6, 6) over x, y, z, roll, pitch, yaw are None only while
+    `initialising` (no particle yet: there is no estimate, and none is invented). n_particles is the
+    set's size at weighting (propagated + seeds); n_eff its effective sample size; score the best
+    particle's normalised D2D score (fraction of the scan explained, 0..1); spread_m and yaw_spread_deg
+    the dominant mode's 1σ spreads (largest position axis, yaw); mode_weight the share of the weight in
+    that mode; n_scan_cells the cells scored; resampled whether the set was resampled;
+    timings_ms the compute time per phase (see PHASES).
+    """
+
+    stamp_ns: int
+    status: str
+    T_map_base: F64 | None
+    covariance: F64 | None
+    n_particles: int
+    n_eff: float
+    score: float
+    spread_m: float
+    yaw_spread_deg: float
+    mode_weight: float
+    n_scan_cells: int
+    resampled: bool
+    n_seeds: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def update_ms(self) -> float:
+        return float(sum(self.timings_ms.values()))
+
+
+def dominant_mode(t: F64, w: F64, radius: float, iters: int = 3) -> NDArray[np.bool_]:
+    """Mask of the particles in the dominant mode: start at the heaviest particle, then `iters` times take
+    the particles within `radius` m (horizontal) of the weighted mean of the current ones (mean shift)."""
+    c = t[int(np.argmax(w)), :2]
+    r2 = radius * radius
+    mask = np.sum((t[:, :2] - c) ** 2, axis=1) <= r2
+    for _ in range(iters):
+        ww = w[mask]
+        c = (ww @ t[mask, :2]) / ww.sum()
+        new = np.sum((t[:, :2] - c) ** 2, axis=1) <= r2
+        if not new.any():
+            break
+        mask = new
+    return mask
+
+
+def weighted_pose_stats(R: F64, t: F64, w: F64) -> tuple[F64, F64]:
+    """Weighted mean pose (4, 4) and 6x6 covariance over x, y, z, roll, pitch, yaw of particles (R, t) with
+    normalised weights w. Rotation mean: the chordal L2 mean (Σ w R projected onto SO(3)); orientation
+    deviations are the roll, pitch, yaw of R_meanᵀ R_i."""
+    mean_t = w @ t
+    M = np.einsum("n,nij->ij", w, R)
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    mean_R = U @ D @ Vt
+    dev = np.empty((len(t), 6))
+    dev[:, :3] = t - mean_t
+    dev[:, 3:] = matrix_to_euler(np.einsum("ji,njk->nik", mean_R, R))
+    cov = (dev * w[:, None]).T @ dev
+    return make_transform(mean_R, mean_t), 0.5 * (cov + cov.T)
+
+
+class NdtMcl:
+    """The NDT-MCL filter core. Particles are arrays: R (N, 3, 3), t (N, 3) (T_map_base) and log
+    weights (N,). `rng` is the only source of randomness (same seed, same inputs -> same outputs)."""
+
+    def __init__(self, ndt_map: NdtMap, cfg: MclConfig, rng: np.random.Generator) -> None:
+        self.map = ndt_map
+        self.cfg = cfg
+        self.rng = rng
+        level = ndt_map.fine
+        self.score_map = ScoreMap.from_level(level)
+        self.d1, self.d2 = d2d_constants(level.resolution, cfg.score.outlier_ratio)
+        sc = cfg.score
+        eig_ratio = float(ndt_map.build_config.get("map", {}).get("eig_ratio", 0.01))
+        eig_floor = float(ndt_map.build_config.get("map", {}).get("eig_floor", 1e-4))
+        self.voxeliser = ScanVoxeliser(level.resolution, min_points=sc.scan_min_points, eig_ratio=eig_ratio,
+                                       eig_floor=eig_floor, min_range=sc.scan_min_range,
+                                       max_range=sc.scan_max_range)
+        self.fixed_position_cov = np.diag(cfg.fixed_position_var)
+        self.orientation_cov = np.diag(cfg.orientation_var)
+        self.updates = 0  # counters survive resets
+        self.seedless_updates = 0  # gp/fixed updates that had no seed
+        self._clear()
+
+    # ------------------------------------------------------------------ state
+
+    def _clear(self) -> None:
+        self.R = np.zeros((0, 3, 3))
+        self.t = np.zeros((0, 3))
+        self.log_w = np.zeros(0)
+        self.status = "initialising"
+        self._last_odom: F64 | None = None
+        self._ref_score: float | None = None
+        self._collapsed = 0
+        self._tight = 0
+        self._last_spread = (float("inf"), float("inf"))  # (position m, yaw rad) of the last update's mode
+        self._reseed = False
+        self._n_target = self.cfg.n_sys2
+
+    @property
+    def n_particles(self) -> int:
+        return len(self.t)
+
+    def _set(self, R: F64, t: F64) -> None:
+        self.R, self.t = R, t
+        self.log_w = np.full(len(t), -np.log(max(len(t), 1)))
+
+    def initialise_pose(self, T_map_base: F64) -> None:
+        """`pose` mode: N_sys2 particles around a known pose (pose_* spreads of the config). The pose is
+        trusted: the filter starts `localised` (tracking; lost detection applies from the next update)."""
+        c = self.cfg
+        pc = np.diag([c.pose_position_std**2, c.pose_position_std**2, (c.pose_position_std / 4) ** 2])
+        oc = np.diag([c.pose_tilt_std**2, c.pose_tilt_std**2, c.pose_yaw_std**2])
+        self._set(*sample_gaussian(np.asarray(T_map_base, float), pc, oc, c.n_sys2, self.rng))
+        self._n_target = c.n_sys2
+        self.status = "localised"
+        self._ref_score = None
+
+    def initialise_uniform(self) -> None:
+        """`uniform` mode: the paper's baseline over the map's explored training positions."""
+        c = self.cfg
+        R, t = uniform_particles(self.map.explored_positions, c.uniform_grid_step, c.uniform_grid_half,
+                                 c.uniform_yaws)
+        self._set(R, t)
+        self._n_target = len(t)
+        self.status = "converging"
+
+    def reset(self, seed: Seed | None = None) -> None:
+        """Global re-initialisation. Without a seed: drop the set (`gp`/`fixed` re-seed from the next
+        seed, `uniform` re-initialises over the explored positions, `pose` waits for a pose). With a seed:
+        restart from N_sys1 + N_sys2 particles drawn from it (its own covariances)."""
+        self._clear()
+        if seed is not None:
+            R, t = sample_seed(seed, self.cfg.n_sys1 + self.cfg.n_sys2, self.rng)
+            self._set(R, t)
+            self.status = "converging"
+
+    # ------------------------------------------------------------------ update
+
+    def _seed_particles(self, seed: Seed, n: int) -> tuple[F64, F64]:
+        if self.cfg.init == "fixed":
+            return sample_seed(seed, n, self.rng, self.fixed_position_cov, self.orientation_cov)
+        return sample_seed(seed, n, self.rng)
+
+    def _score(self, R: F64, t: F64, sc: NDArray[np.float32], n_cells: int) -> F64:
+        s = score_particles(R, t, sc, self.score_map, self.d1, self.d2, threads=self.cfg.score.threads)
+        return s / (-self.d1 * max(n_cells, 1))
+
+    def update(self, points_base: NDArray[np.floating], stamp_ns: int, T_odom_base: F64,
+               seed: Seed | None = None) -> Estimate:
+        """One filter update for a scan (N, 3) in base_link at stamp_ns, with the odometry pose
+        T_odom_base (4, 4) at that stamp and (gp/fixed) this scan's seed or None."""
+        cfg = self.cfg
+        tm: dict[str, float] = {}
+        clock = time.perf_counter
+        t0 = clock()
+        cells = self.voxeliser.cells(points_base, self.rng, cfg.score.max_scan_cells)
+        n_cells = len(cells)
+        localised = self.status == "localised"
+        st, sr = cfg.score.anneal_trans_std, cfg.score.anneal_rot_std
+        if localised:  # smoothing shrinks with the set's own spread (last update) down to the exact score
+            st, sr = min(st, 0.5 * self._last_spread[0]), min(sr, 0.5 * self._last_spread[1])
+        sc = scan_soa(cells.means, cells.covs, st, sr)
+        tm["scan_cells"] = clock() - t0
+
+        # 2. propagate the previous set
+        t0 = clock()
+        T_odom = np.asarray(T_odom_base, float)
+        if self._reseed:
+            if cfg.init in ("gp", "fixed"):
+                self.R, self.t, self.log_w = np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
+            elif cfg.init == "uniform":
+                self.initialise_uniform()
+            self._reseed = False
+        if cfg.init == "uniform" and self.n_particles == 0:
+            self.initialise_uniform()
+        if self.n_particles and self._last_odom is not None:
+            u = relative_motion(self._last_odom, T_odom)
+            gain = 1.0 if localised else cfg.motion.unlocalised_gain
+            self.R, self.t = propagate(self.R, self.t, u, motion_noise_std(u, cfg.motion, gain), self.rng)
+        self._last_odom = T_odom
+        tm["motion"] = clock() - t0
+
+        # 3. seeds (no motion)
+        t0 = clock()
+        R_seed, t_seed = np.zeros((0, 3, 3)), np.zeros((0, 3))
+        if cfg.init in ("gp", "fixed"):
+            if seed is not None:
+                n_new = cfg.n_sys1 if self.n_particles else cfg.n_sys1 + cfg.n_sys2
+                R_seed, t_seed = self._seed_particles(seed, n_new)
+            else:
+                self.seedless_updates += 1
+        tm["seeds"] = clock() - t0
+
+        # 4. weight all
+        t0 = clock()
+        prior = self.log_w - np.logaddexp.reduce(self.log_w) if self.n_particles else self.log_w
+        lik_prop = self._score(self.R, self.t, sc, n_cells) if self.n_particles else np.zeros(0)
+        lik_seed = self._score(R_seed, t_seed, sc, n_cells) if len(t_seed) else np.zeros(0)
+        tm["likelihood"] = clock() - t0
+        tau = cfg.score.temperature_localised if localised else cfg.score.temperature
+        keep_weights = False
+        if localised and cfg.neff_gate > 0 and self.n_particles > 0:
+            # n_eff gating (localised only): keep the propagated set and its weights unless they degenerate
+            # or a seed explains the scan better than every particle of the set (then Algorithm 1 resumes)
+            w_prop = normalise_log_weights(prior + lik_prop / tau)
+            seed_better = len(lik_seed) > 0 and lik_seed.max() > lik_prop.max()
+            keep_weights = effective_sample_size(w_prop) >= cfg.neff_gate * self.n_particles and not seed_better
+            if keep_weights:
+                R_seed, t_seed, lik_seed = R_seed[:0], t_seed[:0], lik_seed[:0]
+
+        self.updates += 1
+        if self.n_particles + len(t_seed) == 0:
+            tm = {k: 1e3 * v for k, v in tm.items()}
+            return Estimate(int(stamp_ns), "initialising", None, None, 0, 0.0, 0.0, float("inf"),
+                            float("inf"), 0.0, n_cells, False, 0, tm)
+
+        # 4.-5. weight all, normalise, estimate
+        t0 = clock()
+        R_all = np.concatenate([self.R, R_seed]) if len(t_seed) else self.R
+        t_all = np.concatenate([self.t, t_seed]) if len(t_seed) else self.t
+        lik = np.concatenate([lik_prop, lik_seed])
+        if len(prior) and len(t_seed):
+            # seeds enter with the average prior weight of a propagated particle (1/N after resampling)
+            prior_all = np.concatenate([prior, np.full(len(t_seed), -np.log(len(prior)))])
+        elif len(t_seed):
+            prior_all = np.zeros(len(t_seed))
+        else:
+            prior_all = prior
+        # Algorithm 1: after a resampling every prior is 1/N and the weights are this scan's likelihoods;
+        # a gated (not resampled) set carries its weights on
+        log_w = prior_all + lik / tau
+        w = normalise_log_weights(log_w)
+        n_eff = effective_sample_size(w)
+        mode = dominant_mode(t_all, w, cfg.mode_radius_m)
+        mode_weight = float(w[mode].sum())
+        T_est, cov = weighted_pose_stats(R_all[mode], t_all[mode], w[mode] / mode_weight)
+        spread = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
+        yaw_spread = float(np.degrees(np.sqrt(max(cov[5, 5], 0.0))))
+        best = float(lik.max())
+        n_all = len(t_all)
+        tm["estimate"] = clock() - t0
+
+        # 6. resample
+        t0 = clock()
+        if keep_weights:
+            self.R, self.t, self.log_w = R_all, t_all, np.log(np.maximum(w, 1e-300))
+            resampled = False
+        else:
+            if cfg.init == "uniform":  # the paper's schedule: ×0.6 per resampling until 1000 remain
+                self._n_target = max(cfg.uniform_min_particles, int(cfg.uniform_decay * self._n_target))
+                m = self._n_target
+            else:
+                m = cfg.n_sys2
+            idx = low_variance_resample(w, m, self.rng)
+            self._set(R_all[idx], t_all[idx])
+            resampled = True
+        tm["resampling"] = clock() - t0
+
+        self._last_spread = (spread, float(np.sqrt(max(cov[5, 5], 0.0))))
+        self._update_status(spread, yaw_spread, best, mode_weight)
+        tm = {k: 1e3 * v for k, v in tm.items()}
+        return Estimate(int(stamp_ns), self.status, T_est, cov, n_all, n_eff, best, spread, yaw_spread,
+                        mode_weight, n_cells, resampled, len(t_seed), tm)
+
+    def _update_status(self, spread: float, yaw_spread: float, best: float, mode_weight: float) -> None:
+        cfg = self.cfg
+        if self.status == "localised":
+            if self._ref_score is None:  # the first exact (not annealed) score since localising
+                self._ref_score = best
+            collapsed = best < cfg.lost_score_ratio * self._ref_score
+            self._collapsed = self._collapsed + 1 if collapsed else 0
+            if self._collapsed >= cfg.lost_patience or spread > cfg.lost_spread_m:
+                self.status = "lost"
+                self._reseed = cfg.init != "pose"
+                self._ref_score = None
+                self._collapsed = 0
+                return
+            if not collapsed:
+                self._ref_score = 0.9 * self._ref_score + 0.1 * best
+            return
+        tight = (spread < cfg.localised_spread_m and yaw_spread < cfg.localised_yaw_deg
+                 and mode_weight >= cfg.localised_mode_weight)
+        self._tight = self._tight + 1 if tight else 0
+        if self._tight >= cfg.localised_after:
+            self.status = "localised"
+            self._ref_score = None  # this update's score was annealed; the next one sets the reference
+            self._collapsed = 0
+            self._tight = 0
+        else:
+            self.status = "converging"
+
+    # ------------------------------------------------------------------ views
+
+    def particles(self, max_count: int | None = None) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Poses (M, 7) f4 as x, y, z, qx, qy, qz, qw and normalised weights (M,) f4 of the current set,
+        evenly decimated to at most max_count (for viewing: ParticleSet)."""
+        n = self.n_particles
+        idx = np.arange(n) if max_count is None or n <= max_count else np.linspace(0, n - 1, max_count).astype(int)
+        w = normalise_log_weights(self.log_w[idx]) if n else np.zeros(0)
+        poses = np.concatenate([self.t[idx], matrix_to_quat(self.R[idx])], axis=1) if n else np.zeros((0, 7))
+        return poses.astype(np.float32), w.astype(np.float32)

@@ -1,0 +1,207 @@
+"""The NDT-MCL filter core (services.mcl.core) end to end on a `tiny` simulated dataset.
+
+The map is built by `hyloc map build` from four training sessions; the filter runs on the two test
+sessions (a winter one like the training, and 2012-04-29 with foliage the map has not seen). Seeds are
+made from ground truth (System 1 does not exist here): that is what the `gp` and `fixed` modes take.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.geometry import euler_to_matrix, invert_transform, make_transform, rotation_angle
+from common.nclt import NcltSession
+from services.mcl.config import MclConfig
+from services.mcl.core import NdtMcl
+from services.mcl.ndt_map import NdtMap
+from services.mcl.seeding import Seed, uniform_particles
+from tests.mcl_fixtures import TinySim, make_tiny_sim, sim_available
+
+FIXED_POS = np.diag([70.0, 70.0, 3.0])
+FIXED_ORI = np.diag([0.0225, 0.0225, 0.25])
+
+
+class Drive:
+    """A test session's scans, ground truth and odometry, decoded once."""
+
+    def __init__(self, root, date: str) -> None:  # type: ignore[no-untyped-def]
+        s = NcltSession.open(root, date)
+        self.scans = [s.scan(i).points_base for i in range(len(s))]
+        self.T_map_base = s.T_map_base
+        self.T_odom_base = s.T_odom_base
+        self.stamps_ns = s.stamps_ns
+
+    def __len__(self) -> int:
+        return len(self.scans)
+
+    def error(self, T: np.ndarray, k: int) -> tuple[float, float]:
+        G = self.T_map_base[k]
+        return float(np.linalg.norm(T[:3, 3] - G[:3, 3])), float(np.degrees(rotation_angle(T[:3, :3], G[:3, :3])))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> TinySim:
+    if not sim_available():
+        pytest.skip("services.sim is not installed")
+    return make_tiny_sim(tmp_path_factory.getbasetemp() / "mcl_tiny_sim")
+
+
+@pytest.fixture(scope="module")
+def ndt_map(tiny: TinySim) -> NdtMap:
+    return NdtMap.load(tiny.map_path)
+
+
+@pytest.fixture(scope="module")
+def winter(tiny: TinySim) -> Drive:
+    return Drive(tiny.root, "2012-02-12")
+
+
+@pytest.fixture(scope="module")
+def spring(tiny: TinySim) -> Drive:
+    return Drive(tiny.root, "2012-04-29")
+
+
+def noisy_seed(d: Drive, k: int, rng: np.random.Generator, offset_m: float, pos_cov: np.ndarray,
+               ori_cov: np.ndarray) -> Seed:
+    """Ground truth moved `offset_m` horizontally in a random direction (new each call)."""
+    G = d.T_map_base[k]
+    a = rng.uniform(0.0, 2.0 * np.pi)
+    T = make_transform(G[:3, :3], G[:3, 3] + offset_m * np.array([np.cos(a), np.sin(a), 0.0]))
+    return Seed.from_pose(T, pos_cov, ori_cov, int(d.stamps_ns[k]))
+
+
+def test_tracking_from_a_known_pose_stays_within_20cm_and_1deg(ndt_map: NdtMap, spring: Drive) -> None:
+    mcl = NdtMcl(ndt_map, MclConfig(init="pose"), np.random.default_rng(0))
+    mcl.initialise_pose(spring.T_map_base[0])
+    worst = [0.0, 0.0]
+    for k in range(len(spring)):
+        est = mcl.update(spring.scans[k], int(spring.stamps_ns[k]), spring.T_odom_base[k])
+        assert est.status == "localised" and est.T_map_base is not None and est.covariance is not None
+        e, r = spring.error(est.T_map_base, k)
+        worst = [max(worst[0], e), max(worst[1], r)]
+        assert np.all(np.linalg.eigvalsh(est.covariance) >= -1e-12)
+        assert est.n_particles == 500 and est.n_seeds == 0
+    assert worst[0] < 0.2 and worst[1] < 1.0, f"worst tracking error {worst[0]:.3f} m, {worst[1]:.3f} deg"
+
+
+def test_same_seed_same_output(ndt_map: NdtMap, winter: Drive) -> None:
+    def run(seed: int) -> list[np.ndarray]:
+        mcl = NdtMcl(ndt_map, MclConfig(init="fixed"), np.random.default_rng(seed))
+        rng = np.random.default_rng(99)
+        out = []
+        for k in range(25):
+            s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+            assert est.T_map_base is not None
+            out.append(est.T_map_base)
+        return out
+
+    a, b, c = run(3), run(3), run(4)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, z) for x, z in zip(a, c, strict=True))
+
+
+def test_fixed_seeds_10m_off_localise_within_140_updates_in_19_of_20(ndt_map: NdtMap, spring: Drive) -> None:
+    """The paper's fixed covariance (σ²x = σ²y = 70, σ²z = 3) around ground truth moved 10 m."""
+    successes, updates_needed = 0, []
+    for attempt in range(20):
+        rng = np.random.default_rng(1000 + attempt)
+        start = int(rng.integers(0, len(spring) - 140))
+        mcl = NdtMcl(ndt_map, MclConfig(init="fixed"), np.random.default_rng(attempt))
+        for n, k in enumerate(range(start, start + 140)):
+            s = noisy_seed(spring, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+            est = mcl.update(spring.scans[k], int(spring.stamps_ns[k]), spring.T_odom_base[k], s)
+            assert est.T_map_base is not None and est.n_seeds in (0, 500, 1000)
+            if spring.error(est.T_map_base, k)[0] < 0.75:
+                successes += 1
+                updates_needed.append(n + 1)
+                break
+    assert successes >= 19, f"{successes}/20 localised; updates needed {updates_needed}"
+
+
+def test_gp_seeds_localise_and_keep_the_set_at_500_plus_500(ndt_map: NdtMap, winter: Drive) -> None:
+    """`gp`: each update's seed (noisy ground truth with its own covariance) adds N_sys1 = 500
+    particles to the propagated 500, resampled back to 500; the filter localises and holds."""
+    rng = np.random.default_rng(7)
+    mcl = NdtMcl(ndt_map, MclConfig(init="gp"), np.random.default_rng(7))
+    held, first = 0, None
+    for n, k in enumerate(range(20, 160)):
+        G = winter.T_map_base[k]
+        noisy = make_transform(G[:3, :3] @ euler_to_matrix(0.0, 0.0, rng.normal(0, 0.05)),
+                               G[:3, 3] + rng.normal(0, 2.0, 3) * [1, 1, 0.2])
+        s = Seed.from_pose(noisy, np.diag([4.0, 4.0, 0.2]), np.diag([0.0025, 0.0025, 0.01]), int(winter.stamps_ns[k]))
+        est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+        assert est.n_particles == (1000 if n == 0 else 500 + est.n_seeds)
+        assert mcl.n_particles == 500
+        e, _ = winter.error(est.T_map_base, k)  # type: ignore[arg-type]
+        if first is None and e < 0.75:
+            first = n
+        if first is not None and n > first:
+            held += e < 0.75
+    assert first is not None and first < 20, f"first success at {first}"
+    assert held >= 0.95 * (139 - first)
+    assert mcl.status == "localised"
+
+
+def test_uniform_baseline_localises_on_the_tiny_map(ndt_map: NdtMap, winter: Drive) -> None:
+    R0, _ = uniform_particles(ndt_map.explored_positions)
+    for start in (0, 120):
+        mcl = NdtMcl(ndt_map, MclConfig(init="uniform"), np.random.default_rng(start))
+        sizes, ok = [], None
+        for n, k in enumerate(range(start, start + 140)):
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k])
+            sizes.append(est.n_particles)
+            if winter.error(est.T_map_base, k)[0] < 0.75:  # type: ignore[arg-type]
+                ok = n
+                break
+        assert ok is not None, f"uniform from frame {start} did not localise in 140 updates"
+        assert sizes[0] == len(R0) > 10000
+        expect = [len(R0)]
+        while len(expect) < len(sizes):
+            expect.append(max(1000, int(0.6 * expect[-1])))
+        assert sizes == expect  # ×0.6 per resampling down to 1000
+
+
+def test_kidnap_is_detected_and_fixed_seeds_relocalise(ndt_map: NdtMap, winter: Drive) -> None:
+    """Localised, then the scans jump 60 frames ahead while odometry stays continuous."""
+    rng = np.random.default_rng(11)
+    mcl = NdtMcl(ndt_map, MclConfig(init="fixed"), np.random.default_rng(11))
+    mcl.initialise_pose(winter.T_map_base[0])
+    frames = list(range(0, 60)) + list(range(120, 260))
+    T_odom = winter.T_odom_base[0]
+    statuses, errors = [], []
+    for n, k in enumerate(frames):
+        if n:
+            prev = frames[n - 1]
+            step = invert_transform(winter.T_odom_base[prev]) @ winter.T_odom_base[k] if k == prev + 1 else np.eye(4)
+            T_odom = T_odom @ step
+        s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+        est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), T_odom, s)
+        statuses.append(est.status)
+        errors.append(winter.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+    assert all(st == "localised" for st in statuses[:60]) and max(errors[:60]) < 0.2
+    assert "lost" in statuses[60:65], statuses[58:66]
+    back = [i for i in range(61, len(frames)) if statuses[i] == "localised" and errors[i] < 0.75]
+    assert back and back[0] < 60 + 140
+    assert all(e < 0.75 for e, st in zip(errors[back[0]:], statuses[back[0]:], strict=True) if st == "localised")
+
+
+def test_initialising_until_a_seed_and_reset(ndt_map: NdtMap, winter: Drive) -> None:
+    mcl = NdtMcl(ndt_map, MclConfig(init="gp"), np.random.default_rng(0))
+    est = mcl.update(winter.scans[0], int(winter.stamps_ns[0]), winter.T_odom_base[0], None)
+    assert est.status == "initialising" and est.T_map_base is None and est.covariance is None
+    assert mcl.seedless_updates == 1 and mcl.n_particles == 0
+    s = noisy_seed(winter, 1, np.random.default_rng(1), 1.0, np.eye(3), np.diag([0.01, 0.01, 0.05]))
+    est = mcl.update(winter.scans[1], int(winter.stamps_ns[1]), winter.T_odom_base[1], s)
+    assert est.status == "converging" and est.n_particles == 1000 and mcl.n_particles == 500
+    mcl.reset(s)
+    assert mcl.status == "converging" and mcl.n_particles == 1000
+    assert np.linalg.norm(mcl.t.mean(axis=0) - s.position) < 0.2
+    poses, w = mcl.particles(100)
+    assert poses.shape == (100, 7) and poses.dtype == np.float32 and w.sum() == pytest.approx(1.0, rel=1e-5)
+    mcl.reset()
+    assert mcl.status == "initialising" and mcl.n_particles == 0
+    pose_mode = NdtMcl(ndt_map, MclConfig(init="pose"), np.random.default_rng(0))
+    assert pose_mode.update(winter.scans[0], 0, winter.T_odom_base[0]).status == "initialising"
