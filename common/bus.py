@@ -20,11 +20,12 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
+import msgpack
 import zenoh
 from pydantic import BaseModel, Field
 
@@ -210,16 +211,22 @@ class Publisher:
         if encoding:
             kwargs["encoding"] = zenoh.Encoding(encoding)
         self._pub = session.declare_publisher(key, **kwargs)
+        self._encodings: dict[str, zenoh.Encoding] = {}
         self.seq = 0
 
-    def publish(self, msg: Message) -> Message:
-        """Stamp the next seq on `msg`, encode and put it. Returns the message as sent."""
-        sent = replace(msg, seq=self.seq)
-        payload = sent.encode()
-        self._pub.put(payload, encoding=zenoh.Encoding(msg.encoding()))
+    def publish(self, msg: Message) -> int:
+        """Encode `msg` with this publisher's next seq (the message's own seq is ignored) and put it.
+        Returns the seq it was sent with."""
+        wire = msg.to_wire()
+        wire["seq"] = seq = self.seq
+        payload = msgpack.packb(wire, use_bin_type=True)
+        enc = self._encodings.get(msg.SCHEMA)
+        if enc is None:  # one Encoding object per schema, not one per message
+            enc = self._encodings[msg.SCHEMA] = zenoh.Encoding(msg.encoding())
+        self._pub.put(payload, encoding=enc)
         self.seq += 1
         self._stats.count_out(self.key, len(payload))
-        return sent
+        return seq
 
     def put_raw(self, payload: bytes, encoding: str | None = None) -> None:
         """Put bytes as they are (replay: byte-identical payloads)."""

@@ -11,6 +11,7 @@ Conventions (DESIGN §3):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +84,8 @@ def matrix_to_quat(R: Array) -> Array:
     Shepperd's method: picks the numerically largest of w, x, y, z per matrix.
     """
     R = np.asarray(R, float)
+    if R.shape == (3, 3):
+        return _matrix_to_quat_one(R)
     shape = R.shape[:-2]
     M = R.reshape(-1, 3, 3)
     tr = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
@@ -112,6 +115,31 @@ def matrix_to_quat(R: Array) -> Array:
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0
     return q.reshape(shape + (4,))
+
+
+def _matrix_to_quat_one(R: Array) -> Array:
+    """Shepperd's method for one matrix in plain floats: the batched path costs ~100 µs per call in
+    numpy overhead, and single poses are converted per message on hot paths (replay, nodes)."""
+    m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
+    m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
+    m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    tr = m00 + m11 + m22
+    k = max(range(4), key=(tr, m00, m11, m22).__getitem__)  # first maximum, as np.argmax
+    if k == 0:
+        s = math.sqrt(max(1.0 + tr, 1e-300)) * 2
+        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
+    elif k == 1:
+        s = math.sqrt(max(1.0 + m00 - m11 - m22, 1e-300)) * 2
+        q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
+    elif k == 2:
+        s = math.sqrt(max(1.0 + m11 - m00 - m22, 1e-300)) * 2
+        q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
+    else:
+        s = math.sqrt(max(1.0 + m22 - m00 - m11, 1e-300)) * 2
+        q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = -1.0 if q[3] < 0 else 1.0
+    return np.array([sign * q[0] / n, sign * q[1] / n, sign * q[2] / n, sign * q[3] / n])
 
 
 def quat_multiply(a: Array, b: Array) -> Array:

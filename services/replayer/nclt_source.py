@@ -19,7 +19,7 @@ import numpy as np
 
 from common import topics
 from common.bus import Bus, BusConfig
-from common.geometry import Pose, invert_transform
+from common.geometry import Pose, invert_transform, matrix_to_quat
 from common.messages import Message, Odometry, PointCloud, PoseStamped
 from common.nclt import NcltSession
 from services.replayer.core import ReplayItem, ReplayTimingConfig, Timeline
@@ -48,6 +48,10 @@ class NcltSource:
         self.stamps, self.kinds, self.index = stamps[order], kinds[order], index[order]
         self.span_T_odom = s.T_odom_base[-1] @ invert_transform(s.T_odom_base[0])  # odometry over one pass
         self._odom_cov = s.odometry.cov
+        # quaternions of every pose once, as batches: per message they would dominate the replay cost
+        self._q_odom = matrix_to_quat(s.odometry.T[:, :3, :3])
+        self._q_scan_odom = matrix_to_quat(s.T_odom_base[:, :3, :3])
+        self._q_gt = matrix_to_quat(s.T_map_base[:, :3, :3])
 
     def count_in_window(self, cfg: ReplayTimingConfig) -> int:
         rel = self.stamps - self.stamps[0]
@@ -60,25 +64,28 @@ class NcltSource:
             keep &= np.array([ok[int(k)] for k in self.kinds]) if len(self.kinds) else keep
         return int(np.count_nonzero(keep))
 
-    def _rebase(self, T: np.ndarray, pass_index: int) -> np.ndarray:
+    def _odom_pose(self, T: np.ndarray, q: np.ndarray, pass_index: int) -> Pose:
+        """T_odom_base on pass `pass_index`: re-based by the odometry of the passes before it."""
         if pass_index == 0:
-            return T
-        return np.linalg.matrix_power(self.span_T_odom, pass_index) @ T
+            return Pose(T[:3, 3], q)
+        return Pose.from_matrix(np.linalg.matrix_power(self.span_T_odom, pass_index) @ T)
 
     def _odom(self, i: int, shift_ns: int, pass_index: int) -> Message:
         od = self.session.odometry
         cov = None if self._odom_cov is None else self._odom_cov[i]
-        return Odometry(stamp_ns=int(od.stamps_ns[i]) + shift_ns, T_odom_base=Pose.from_matrix(
-            self._rebase(od.T[i], pass_index)), covariance=cov)
+        return Odometry(stamp_ns=int(od.stamps_ns[i]) + shift_ns,
+                        T_odom_base=self._odom_pose(od.T[i], self._q_odom[i], pass_index), covariance=cov)
 
     def _scan_odom(self, i: int, shift_ns: int, pass_index: int) -> Message:
         s = self.session
         return Odometry(stamp_ns=int(s.stamps_ns[i]) + shift_ns,
-                        T_odom_base=Pose.from_matrix(self._rebase(s.T_odom_base[i], pass_index)), covariance=None)
+                        T_odom_base=self._odom_pose(s.T_odom_base[i], self._q_scan_odom[i], pass_index),
+                        covariance=None)
 
     def _gt(self, i: int, shift_ns: int, pass_index: int) -> Message:
         s = self.session
-        return PoseStamped(stamp_ns=int(s.stamps_ns[i]) + shift_ns, T_map_base=Pose.from_matrix(s.T_map_base[i]))
+        return PoseStamped(stamp_ns=int(s.stamps_ns[i]) + shift_ns,
+                           T_map_base=Pose(s.T_map_base[i, :3, 3], self._q_gt[i]))
 
     def _scan(self, i: int, shift_ns: int, pass_index: int) -> Message:
         sc = self.session.scan(i)
