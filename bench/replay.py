@@ -15,7 +15,7 @@ find each other through the router and then connect directly (the router's CPU w
               bus costs for everything the replayer sends, without the replayer's per-message Python work.
 In process (this process, no bus):
   decode      `NcltSession.scan(i)` for every scan (scans/s; best of --repeat passes, warm page cache).
-  source      the replayer's NcltSource through the timing core: build, seq stamp (`dataclasses.replace`, as
+  source      the replayer's NcltSource through the timing core: build, seq stamp (the wire map with the seq, as
               `Publisher.publish` does) and encode every message (scans/s), timed per message kind, and profiled
               once with cProfile (where the time goes).
 While each bus run streams, /proc is sampled (every 20 ms, 10 ms ticks: coarse on the sub-second baseline
@@ -46,10 +46,10 @@ import tempfile
 import threading
 import time
 from collections import defaultdict
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -61,6 +61,13 @@ KIND_NAMES = ("odom_100hz", "scan_odom", "ground_truth", "scan")  # NcltSource k
 
 
 # ---------------------------------------------------------------- the session and its window
+
+def wire_bytes(msg: Any, seq: int = 0) -> bytes:
+    """Encode as `Publisher.publish` does: the wire map with the publisher's seq, packed once."""
+    wire = msg.to_wire()
+    wire["seq"] = seq
+    return msgpack.packb(wire, use_bin_type=True)
+
 def open_session(data: str, session: str) -> Any:
     from common.nclt import NcltSession
 
@@ -343,7 +350,7 @@ def run_source(session: Any, end_s: float | None, repeat: int) -> dict[str, Any]
         for s in Timeline(src, cfg):
             k = next(kinds)  # Timeline keeps source order; the window only cuts the tail (start 0, no topics)
             tk = time.perf_counter()
-            payload = replace(s.item.build(s.shift_ns, s.pass_index), seq=0).encode()  # as Publisher.publish
+            payload = wire_bytes(s.item.build(s.shift_ns, s.pass_index))  # as Publisher.publish
             per_kind_s[k] += time.perf_counter() - tk
             per_kind_n[k] += 1
             nbytes += len(payload)
@@ -370,7 +377,7 @@ def run_profile(session: Any, end_s: float | None, top: int) -> dict[str, Any]:
 
     def one_pass() -> None:
         for s in Timeline(src, cfg):
-            replace(s.item.build(s.shift_ns, s.pass_index), seq=0).encode()
+            wire_bytes(s.item.build(s.shift_ns, s.pass_index))
 
     prof = cProfile.Profile()
     t0 = time.perf_counter()
