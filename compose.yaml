@@ -32,3 +32,8 @@ services:
     <<: *hyloc
     command: ["status", "--watch"]
     profiles: [tools]
+
+  mcl:
+    <<: *hyloc
+    command: ["mcl", "--map", "/data/ndt_map.npz", "--init", "gp"]
+    profiles: [localisation]

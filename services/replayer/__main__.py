@@ -71,7 +71,7 @@ def _main(argv: Sequence[str] | None) -> int:
         src = McapSource(args.file)
         own_status = not any(k.endswith("/replay/status") for k in src.keys)
         with Bus("replayer", bus_cfg) as bus:
-            from services.replayer.node import ReplayNode
+            from services.replayer.node import ReplayNode, summary_line
             node = ReplayNode(bus, source="mcap", session=str(args.file), total=src.total, rate=timing.rate,
                               publish_status=own_status)
             if args.lockstep:
@@ -80,7 +80,7 @@ def _main(argv: Sequence[str] | None) -> int:
                   f"{timing.rate or 'max'} ({bus.endpoints()})", flush=True)
             rc = node.run(Timeline(src, timing), wait_key=src.keys[0] if src.keys else None,
                           wait_s=args.wait_subscribers, progress=not args.no_progress)
-            print(f"replayer: done: messages in 0, out {node.published}, dropped 0, bad 0", flush=True)
+            print(summary_line(node), flush=True)
             return rc
     from services.replayer.nclt_source import run_nclt_replay
     return run_nclt_replay(args, timing, bus_cfg)

@@ -99,7 +99,7 @@ class NcltSource:
 
 
 def run_nclt_replay(args: argparse.Namespace, timing: ReplayTimingConfig, bus_cfg: BusConfig) -> int:
-    from services.replayer.node import ReplayNode
+    from services.replayer.node import ReplayNode, summary_line
 
     session = NcltSession.open(args.data, args.session)
     with Bus("replayer", bus_cfg) as bus:
@@ -121,5 +121,5 @@ def run_nclt_replay(args: argparse.Namespace, timing: ReplayTimingConfig, bus_cf
 
         rc = node.run(Timeline(src, timing), wait_key=src.keys[SCAN], wait_s=args.wait_subscribers,
                       on_published=on_published, progress=not args.no_progress)
-        print(f"replayer: done: messages in 0, out {node.published}, dropped 0, bad 0", flush=True)
+        print(summary_line(node), flush=True)
         return rc

@@ -10,7 +10,7 @@ from tqdm import tqdm
 
 from common import topics
 from common.bus import Bus, Publisher, wait_for_subscribers
-from common.errors import DecodeError
+from common.errors import DecodeError, HylocError
 from common.log import get_logger
 from common.messages import Message, PoseEstimate, ReplayStatus, peek_header
 from services.replayer.core import Scheduled, Timeline, sleep_needed_s
@@ -34,6 +34,7 @@ class ReplayNode:
         self.last_stamp_ns = 0
         self.events: list[dict[str, Any]] = []
         self.lockstep_timeouts = 0
+        self.skipped: list[str] = []  # messages that could not be built (bad input), with the reason
         self._poses: Any = None
 
     def enable_lockstep(self, timeout_s: float) -> None:
@@ -70,6 +71,7 @@ class ReplayNode:
         return pub
 
     def publish(self, s: Scheduled) -> None:
+        """Publish one item; an item whose data is bad (HylocError) is logged, counted and skipped."""
         it = s.item
         if it.payload is not None:
             self._publisher(it.key, it.encoding).put_raw(it.payload, it.encoding or None)
@@ -81,7 +83,13 @@ class ReplayNode:
                     self.bus.stats.count_bad()
         else:
             assert it.build is not None
-            msg: Message = it.build(s.shift_ns, s.pass_index)
+            try:
+                msg: Message = it.build(s.shift_ns, s.pass_index)
+            except HylocError as e:  # e.g. a corrupt .bin: skip it, count it, keep replaying
+                self.bus.stats.count_bad()
+                self.skipped.append(str(e))
+                log.warning("skipped: %s", e)
+                return
             self._publisher(it.key, msg.encoding()).publish(msg)
             stamp = msg.stamp_ns
         self.last_stamp_ns = max(self.last_stamp_ns, stamp)
@@ -126,3 +134,10 @@ class ReplayNode:
         finally:
             bar.close()
         return 0
+
+
+def summary_line(node: ReplayNode) -> str:
+    t = node.bus.stats.totals()
+    extra = f", lockstep timeouts {node.lockstep_timeouts}" if node.lockstep_timeouts else ""
+    return (f"replayer: done: messages in {t['in']}, out {node.published}, dropped 0, bad {t['bad']}"
+            f"{extra}")

@@ -110,3 +110,25 @@ def test_replay_of_a_simulated_tiny_session_records_every_scan(tmp_path_factory:
         np.testing.assert_allclose(g.T_map_base.matrix(), T, atol=1e-12)
     # far returns (beyond the int16 wrap at 63.8 m) survive the whole path
     assert max(float(np.abs(s.points).max()) for s in scans if isinstance(s, PointCloud)) > 63.8
+
+
+def test_a_corrupt_scan_is_skipped_counted_and_named(tmp_path: Path) -> None:
+    root = write_session(tmp_path / "nclt", n_scans=8)
+    bad = sorted((root / "2012-02-12" / "velodyne_sync").glob("*.bin"))[3]
+    bad.write_bytes(bad.read_bytes() + b"\x00\x01\x02")  # size no longer a multiple of 8
+    port = free_port()
+    r = router(port)
+    rec = hyloc("record", "-o", str(tmp_path / "r.mcap"), port=port)
+    try:
+        rec.wait_for("recorder: recording")
+        rep = hyloc("replay", "nclt", "--data", str(root), "--session", "2012-02-12", "--rate", "max",
+                    "--no-progress", port=port)
+        assert rep.wait(120) == 0, rep.output()
+        time.sleep(0.5)
+        assert rec.stop(signal.SIGINT) == 0
+    finally:
+        rec.kill()
+        r.stop()
+    assert bad.name in rep.output() and "bad 1" in rep.output(), rep.output()
+    scans = [m for m in read_recording(tmp_path / "r.mcap") if m.key.endswith("/lidar/points")]
+    assert len(scans) == 7
