@@ -68,3 +68,38 @@ def test_reset_queryable_answers_and_reinitialises(tiny: TinySim) -> None:
             assert replies and not replies[0][0] and b"PoseSeed" in replies[0][1]
     finally:
         r.stop()
+
+
+def test_bad_messages_are_logged_counted_and_the_node_keeps_serving(tiny: TinySim) -> None:
+    from common.bus import Received
+    from common.geometry import Pose
+    from common.messages import Odometry, PointCloud
+
+    port = free_port()
+    r = router(port)
+    conn = BusConfig(connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        cfg = MclServiceConfig(map=str(tiny.map_path), pose=[0.0, 0.0, 0.0, 0.0], odom_wait_s=0.0)
+        cfg.filter.init = "pose"
+        with Bus("mcl", conn, handle_signals=False) as bus:
+            node = MclNode(bus, cfg, NdtMap.load(tiny.map_path))
+            key = bus.key("lidar/points")
+            assert node.process(Received(key, b"\x93garbage", "application/msgpack;PointCloud/1", 0)) is None
+            node._on_odom(Received(bus.key("odom"), b"", "", 0))
+            node._on_seed(Received(bus.key("gp/seed"), PointCloud(
+                stamp_ns=1, points=np.zeros((1, 3), np.float32), intensity=np.zeros(1, np.uint8),
+                ring=np.zeros(1, np.uint8)).encode(), "", 0))  # the wrong schema on gp/seed
+            assert bus.stats.bad == 3
+            # a scan without odometry is counted, not guessed
+            scan = PointCloud(stamp_ns=5_000, points=np.random.default_rng(0).uniform(-20, 20, (3000, 3)),
+                              intensity=np.zeros(3000, np.uint8), ring=np.zeros(3000, np.uint8))
+            assert node.process(Received(key, scan.encode(), scan.encoding(), 0)) is None
+            assert node.no_odometry == 1
+            # and a good scan with its odometry is served as usual
+            node._on_odom(Received(bus.key("odom"), Odometry(stamp_ns=5_000, T_odom_base=Pose.identity(),
+                                                               covariance=None).encode(), "", 0))
+            est = node.process(Received(key, scan.encode(), scan.encoding(), 0))
+            assert est is not None and est.T_map_base is not None and node.updates == 1
+            assert "bad 3" in node.summary() and "1 scans without odometry" in node.summary()
+    finally:
+        r.stop()
