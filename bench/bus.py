@@ -28,10 +28,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.metadata
 import json
-import os
-import platform
 import signal
 import socket
 import struct
@@ -47,6 +44,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from machine_info import machine  # noqa: E402 - bench/ is on sys.path when a script runs
 
 from common.messages import PointCloud, peek_header  # noqa: E402
 
@@ -345,19 +344,6 @@ def run_writer_only(tmp: Path, count: int, seed: int) -> dict[str, Any]:
             "compression_ratio": sum(map(len, payloads)) / path.stat().st_size}
 
 
-def machine() -> dict[str, Any]:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"nproc": os.cpu_count(), "cpu": model or platform.processor(), "python": platform.python_version(),
-            "zenoh": importlib.metadata.version("eclipse-zenoh"), "mcap": importlib.metadata.version("mcap")}
-
-
 def _fmt(r: dict[str, Any]) -> str:
     return (f"{r.get('msgs_per_s', float('nan')):7.1f} msg/s {r.get('mb_per_s', float('nan')):7.1f} MB/s  "
             f"latency median {r['latency_ms_median']:6.2f} ms  p90 {r['latency_ms_p90']:6.2f}  "
@@ -368,7 +354,7 @@ def _fmt(r: dict[str, Any]) -> str:
 def orchestrate(args: argparse.Namespace) -> int:
     from tests.support.procs import free_port, router
 
-    figures: dict[str, Any] = {"machine": machine(), "config": {
+    figures: dict[str, Any] = {"machine": machine("eclipse-zenoh", "mcap"), "config": {
         "count": args.count, "repeat": args.repeat, "paced": args.paced, "paced_rate": args.paced_rate,
         "rec_count": args.rec_count, "rec_rate": args.rec_rate, "points_1mb": CLOUD_1MB_POINTS,
         "points_rec": CLOUD_64K_POINTS}}

@@ -38,7 +38,6 @@ import cProfile
 import io
 import json
 import os
-import platform
 import pstats
 import subprocess
 import sys
@@ -51,6 +50,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+from machine_info import machine  # bench/ is on sys.path when a script runs
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -394,25 +394,6 @@ def run_profile(session: Any, end_s: float | None, top: int) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------- report
-def machine() -> dict[str, Any]:
-    import importlib.metadata
-
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = list(os.getloadavg())
-    except OSError:
-        load = []
-    return {"nproc": os.cpu_count(), "cpu": model or platform.processor(), "python": platform.python_version(),
-            "numpy": np.__version__, "zenoh": importlib.metadata.version("eclipse-zenoh"), "loadavg_at_start": load}
-
-
 def _best(runs: list[dict[str, Any]]) -> dict[str, Any]:
     b = dict(max(runs, key=lambda r: r.get("scans_per_s", 0.0)))
     b["all_scans_per_s"] = [r.get("scans_per_s") for r in runs]
@@ -453,7 +434,7 @@ def orchestrate(args: argparse.Namespace) -> int:
     from tests.support.procs import free_port, router
 
     t_all = time.monotonic()
-    fig: dict[str, Any] = {"machine": machine()}
+    fig: dict[str, Any] = {"machine": machine("numpy", "eclipse-zenoh")}
     m = fig["machine"]
     print(f"machine: {m['nproc']} cores, {m['cpu']}, Python {m['python']}, numpy {m['numpy']}, zenoh {m['zenoh']}, "
           f"load {', '.join(f'{x:.2f}' for x in m['loadavg_at_start'])}")
