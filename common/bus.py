@@ -342,6 +342,12 @@ class Bus:
                            f"{config.connect}, listen {config.listen}): {e}") from e
         self._token = self.session.liveliness().declare_token(topics.alive_key(service, self.robot)) \
             if token else None
+        self.started_ns = time.time_ns()
+        self._publishes: list[str] = []
+        self._subscribes: list[str] = []
+        # `hyloc status` asks every service what it publishes and subscribes, with its counters
+        self._info = self.session.declare_queryable(topics.info_key(service, self.robot), self._on_info) \
+            if token else None
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old_handlers[sig] = signal.signal(sig, self._on_signal)
@@ -353,23 +359,46 @@ class Bus:
         log.info("%s: %s received, stopping", self.service, signal.Signals(signum).name)
         self.stop.set()
 
+    def info(self) -> dict[str, Any]:
+        """This service's self-description, as `hyloc status` shows it."""
+        return {"service": self.service, "robot": self.robot, "pid": os.getpid(), "started_ns": self.started_ns,
+                "zid": str(self.session.info.zid()), "publishes": sorted(set(self._publishes)),
+                "subscribes": sorted(set(self._subscribes)), "counters": self.stats.totals()}
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        # reply on the concrete key: replies on the query's wildcard would be consolidated into one
+        query.reply(topics.info_key(self.service, self.robot), msgpack.packb(self.info(), use_bin_type=True))
+
     def key(self, suffix: str) -> str:
         return topics.key(suffix, self.robot)
 
     def publisher(self, key: str, *, block: bool = False, encoding: str | None = None) -> Publisher:
         pub = Publisher(self.session, key, self.stats, block=block, encoding=encoding)
         self._closables.append(pub)
+        self._publishes.append(key)
         return pub
 
     def subscribe(self, key_expr: str, **kwargs: Any) -> Subscription:
         sub = Subscription(self.session, key_expr, self.stats, **kwargs)
         self._closables.append(sub)
+        self._subscribes.append(key_expr)
         return sub
 
     def queryable(self, key_expr: str, handler: Callable[[zenoh.Query], None]) -> Any:
         q = self.session.declare_queryable(key_expr, handler)
         self._closables.append(q)
         return q
+
+    def service_infos(self, timeout: float = 1.0) -> list[dict[str, Any]]:
+        """The self-descriptions of every service on the bus (see `info`)."""
+        out = []
+        for reply in self.session.get(topics.INFO_ALL, timeout=timeout):
+            if reply.ok is not None:
+                try:
+                    out.append(msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False))
+                except (msgpack.ExtraData, msgpack.FormatError, ValueError):
+                    self.stats.count_bad()
+        return sorted(out, key=lambda d: (str(d.get("robot")), str(d.get("service")), int(d.get("pid", 0))))
 
     def alive_services(self, timeout: float = 1.0) -> list[tuple[str, str]]:
         """(robot, service) of every liveliness token on the bus now."""
@@ -399,6 +428,11 @@ class Bus:
                 c.undeclare()
             except Exception as e:  # the session may already be half-down at exit
                 log.debug("undeclare failed: %s", e)
+        if self._info is not None:
+            try:
+                self._info.undeclare()
+            except Exception as e:
+                log.debug("info undeclare failed: %s", e)
         if self._token is not None:
             try:
                 self._token.undeclare()

@@ -66,6 +66,13 @@ def alive_key(service: str, robot: str = DEFAULT_ROBOT) -> str:
 
 
 ALIVE_ALL = f"{ROOT}/@alive/**"
+INFO_ALL = f"{ROOT}/@info/**"
+
+
+def info_key(service: str, robot: str = DEFAULT_ROBOT) -> str:
+    """Queryable of a service's self-description (keys it publishes and subscribes, counters):
+    `hyloc/@info/<robot>/<service>`."""
+    return f"{ROOT}/@info/{check_name(robot, 'robot')}/{check_name(service, 'service')}"
 
 
 def parse_alive_key(k: str) -> tuple[str, str] | None:

@@ -80,3 +80,15 @@ def test_format_rate_and_table() -> None:
     assert "lost" not in odom_line
     empty = format_table([], [], 1.0)
     assert "(none)" in empty and "(no messages)" in empty
+
+
+def test_table_shows_what_each_service_publishes_and_subscribes() -> None:
+    from services.status.core import format_table
+
+    infos = [{"service": "mcl", "robot": "robot0", "pid": 42, "publishes": ["hyloc/robot0/mcl/pose"],
+              "subscribes": ["hyloc/robot0/lidar/points", "hyloc/robot0/odom"],
+              "counters": {"in": 10, "out": 3, "dropped": 0, "bad": 1}}]
+    text = format_table([("robot0", "mcl"), ("robot0", "router")], [], 1.0, infos)
+    assert "robot0/mcl  pid 42  in 10 out 3 dropped 0 bad 1" in text
+    assert "publishes mcl/pose; subscribes lidar/points, odom" in text
+    assert "  robot0/router" in text  # alive, but did not answer: still listed

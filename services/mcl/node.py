@@ -111,7 +111,7 @@ class MclNode:
             self._resets.append(seed)
         kind = "seed" if seed is not None else "global"
         log.info("mcl/reset requested (%s)", kind)
-        query.reply(query.key_expr, msgpack.packb({"accepted": True, "reset": kind}, use_bin_type=True))
+        query.reply(self.bus.key(topics.MCL_RESET), msgpack.packb({"accepted": True, "reset": kind}, use_bin_type=True))
 
     # -------------------------------------------------------------- main loop
     def _apply_resets(self) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass
@@ -48,9 +49,32 @@ def format_rate(bytes_per_s: float) -> str:
     return f"{bytes_per_s:.0f} B/s"
 
 
-def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s: float) -> str:
+def _short(keys: list[str], robot: str) -> str:
+    prefix = f"hyloc/{robot}/"
+    return ", ".join(k.removeprefix(prefix) for k in keys) or "-"
+
+
+def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s: float,
+                 infos: list[dict[str, Any]] | None = None) -> str:
+    """Services (with what they publish/subscribe and their counters when they answered hyloc/@info),
+    then the keys seen in the window with their rates."""
+    by_name: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for info in infos or []:
+        by_name.setdefault((str(info.get("robot")), str(info.get("service"))), []).append(info)
     lines = [f"services alive ({len(services)}):"]
-    lines += [f"  {robot}/{svc}" for robot, svc in services] or ["  (none)"]
+    for robot, svc in services:
+        found = by_name.get((robot, svc))
+        if not found:
+            lines.append(f"  {robot}/{svc}")
+            continue
+        for info in found:
+            c = info.get("counters", {})
+            lines.append(f"  {robot}/{svc}  pid {info.get('pid')}  in {c.get('in', 0)} out {c.get('out', 0)} "
+                         f"dropped {c.get('dropped', 0)} bad {c.get('bad', 0)}")
+            lines.append(f"      publishes {_short(info.get('publishes', []), robot)}; "
+                         f"subscribes {_short(info.get('subscribes', []), robot)}")
+    if not services:
+        lines.append("  (none)")
     lines.append(f"keys over the last {window_s:.1f} s ({len(rates)}):")
     if not rates:
         lines.append("  (no messages)")

@@ -30,13 +30,14 @@ def run_status(bus_cfg: BusConfig, *, window_s: float, watch: bool, as_json: boo
         while True:
             if bus.wait(window_s):
                 break
-            services = bus.alive_services(timeout=1.0)
             rates = tracker.report(time.time_ns())
+            services = bus.alive_services(timeout=1.0)
+            infos = bus.service_infos(timeout=1.0)
             if as_json:
-                print(json.dumps({"services": [f"{r}/{s}" for r, s in services],
+                print(json.dumps({"services": [f"{r}/{s}" for r, s in services], "infos": infos,
                                   "keys": [asdict(r) for r in rates]}), flush=True)
             else:
-                print(format_table(services, rates, window_s), flush=True)
+                print(format_table(services, rates, window_s, infos), flush=True)
             if not watch:
                 break
             tracker = RateTracker(time.time_ns())

@@ -166,6 +166,7 @@ def test_services_started_before_and_after_the_router_connect(tmp_path: Path) ->
         status = hyloc("status", "--window", "1", port=port)
         assert status.wait(30) == 0
         assert "robot0/recorder" in status.output()
+        assert "subscribes hyloc/**" in status.output()  # its hyloc/@info answer
         assert early.stop(signal.SIGINT) == 0
     finally:
         early.kill()
