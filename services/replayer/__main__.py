@@ -23,7 +23,7 @@ def _add_timing(p: argparse.ArgumentParser) -> None:
                    help="wait up to S seconds for a subscriber before starting (default 5)")
     g.add_argument("--lockstep", action="store_true",
                    help="publish the next scan only after the mcl/pose of the previous one arrived (as fast as "
-                        "the slowest service; ignores --rate)")
+                        "the slowest service; ignores --rate); the messages between two scans go out at once")
     g.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
                    help="under --lockstep, go on after S seconds without a pose (default 10)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")

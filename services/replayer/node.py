@@ -34,11 +34,12 @@ class ReplayNode:
         self.last_stamp_ns = 0
         self.events: list[dict[str, Any]] = []
         self.lockstep_timeouts = 0
+        self._pending_scan_ns: int | None = None  # lockstep: the scan whose pose is awaited
         self.skipped: list[str] = []  # messages that could not be built (bad input), with the reason
         self._poses: Any = None
 
     def enable_lockstep(self, timeout_s: float) -> None:
-        """After each scan, wait for the `mcl/pose` whose source_stamp_ns is that scan's stamp."""
+        """Publish the next scan only once the `mcl/pose` of the previous one has arrived (DESIGN §6)."""
         self._lockstep_timeout_s = timeout_s
         self._poses = self.bus.subscribe(self.bus.key(topics.MCL_POSE), capacity=4096)
 
@@ -71,16 +72,23 @@ class ReplayNode:
         return pub
 
     def publish(self, s: Scheduled) -> None:
-        """Publish one item; an item whose data is bad (HylocError) is logged, counted and skipped."""
+        """Publish one item; an item whose data is bad (HylocError) is logged, counted and skipped.
+
+        Under lockstep, a scan goes out only once the mcl/pose of the previous scan has arrived; what
+        lies between two scans (odometry, ground truth) goes out at once, so the filter never waits for
+        the odometry of a scan the replayer is holding back.
+        """
         it = s.item
+        lockstep = self._poses is not None and it.is_scan
         if it.payload is not None:
-            self._publisher(it.key, it.encoding).put_raw(it.payload, it.encoding or None)
             stamp = it.t_ns
-            if self._poses is not None and it.is_scan:
+            if lockstep:
                 try:
                     stamp = peek_header(it.payload)["stamp_ns"]
                 except DecodeError:
                     self.bus.stats.count_bad()
+                self._await_previous_pose()
+            self._publisher(it.key, it.encoding).put_raw(it.payload, it.encoding or None)
         else:
             assert it.build is not None
             try:
@@ -90,12 +98,19 @@ class ReplayNode:
                 self.skipped.append(str(e))
                 log.warning("skipped: %s", e)
                 return
+            if lockstep:
+                self._await_previous_pose()
             self._publisher(it.key, msg.encoding()).publish(msg)
             stamp = msg.stamp_ns
         self.last_stamp_ns = max(self.last_stamp_ns, stamp)
         self.published += 1
-        if self._poses is not None and it.is_scan:
-            self._await_pose(stamp)
+        if lockstep:
+            self._pending_scan_ns = stamp
+
+    def _await_previous_pose(self) -> None:
+        if self._pending_scan_ns is not None:
+            self._await_pose(self._pending_scan_ns)
+            self._pending_scan_ns = None
 
     def status(self, state: str) -> None:
         if self._status_pub is None:
@@ -130,6 +145,7 @@ class ReplayNode:
                     self.status("playing")
                     next_status = now + self.status_period_s
             else:
+                self._await_previous_pose()  # the last scan's pose, so its consumers see the whole run
                 self.status("finished")
         finally:
             bar.close()
