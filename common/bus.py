@@ -277,7 +277,11 @@ class Subscription:
         rec = Received(str(sample.key_expr), payload, str(sample.encoding), time.time_ns())
         self._stats.count_in(rec.key, len(payload))
         if self._on_sample is not None:
-            self._on_sample(rec)
+            try:
+                self._on_sample(rec)
+            except Exception:  # a handler bug must not kill Zenoh's thread: log it, count it, go on
+                self._stats.count_bad()
+                log.exception("%s: handler failed on a sample of %s", self.key_expr, rec.key)
         if self.capacity == 0:
             return
         with self._cond:
