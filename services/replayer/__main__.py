@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 from common.bus import Bus, add_bus_arguments, bus_config_from_args
 from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
+from common.topics import key_matches
 from services.replayer.core import ReplayTimingConfig, Timeline, parse_rate
 
 
@@ -78,7 +79,8 @@ def _main(argv: Sequence[str] | None) -> int:
                 node.enable_lockstep(args.lockstep_timeout)
             print(f"replayer: {args.file} ({src.total} messages, {len(src.keys)} keys) at rate "
                   f"{timing.rate or 'max'} ({bus.endpoints()})", flush=True)
-            rc = node.run(Timeline(src, timing), wait_key=src.keys[0] if src.keys else None,
+            replayed = [k for k in src.keys if timing.topics is None or any(key_matches(e, k) for e in timing.topics)]
+            rc = node.run(Timeline(src, timing), wait_key=replayed[0] if replayed else None,
                           wait_s=args.wait_subscribers, progress=not args.no_progress)
             print(summary_line(node), flush=True)
             return rc
