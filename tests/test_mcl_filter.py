@@ -12,9 +12,9 @@ import pytest
 
 from common.geometry import euler_to_matrix, invert_transform, make_transform, rotation_angle
 from common.nclt import NcltSession
+from common.ndt_map import NdtMap
 from services.mcl.config import MclConfig
 from services.mcl.core import NdtMcl
-from services.mcl.ndt_map import NdtMap
 from services.mcl.seeding import Seed, uniform_particles
 from tests.mcl_fixtures import TinySim, make_tiny_sim, sim_available
 
@@ -205,3 +205,48 @@ def test_initialising_until_a_seed_and_reset(ndt_map: NdtMap, winter: Drive) -> 
     assert mcl.status == "initialising" and mcl.n_particles == 0
     pose_mode = NdtMcl(ndt_map, MclConfig(init="pose"), np.random.default_rng(0))
     assert pose_mode.update(winter.scans[0], 0, winter.T_odom_base[0]).status == "initialising"
+
+
+def side_offset(T: np.ndarray, lateral_m: float) -> np.ndarray:
+    """T moved lateral_m along its own y axis (left of the robot: off the road, beside the truth)."""
+    return make_transform(T[:3, :3], T[:3, 3] + lateral_m * T[:3, 1])
+
+
+@pytest.mark.parametrize("start, lateral_m", [(40, 5.0), (40, -5.0), (160, 5.0), (160, -5.0)])
+def test_a_tight_cluster_5m_off_the_truth_is_found_out_and_lost(ndt_map: NdtMap, winter: Drive, start: int,
+                                                                   lateral_m: float) -> None:
+    """A tight set beside the truth (what a wrong convergence leaves) is trusted as `localised`: its own
+    score sets the running reference, so only the absolute floor localised_min_score finds it out."""
+
+    def statuses(min_score: float) -> list[str]:
+        mcl = NdtMcl(ndt_map, MclConfig(init="pose", localised_min_score=min_score), np.random.default_rng(start))
+        mcl.initialise_pose(side_offset(winter.T_map_base[start], lateral_m))
+        out = []
+        for k in range(start, start + 8):
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k])
+            assert est.T_map_base is not None and winter.error(est.T_map_base, k)[0] > 3.0  # still the wrong place
+            out.append(est.status)
+        return out
+
+    cfg = MclConfig()
+    with_floor = statuses(cfg.localised_min_score)
+    assert "lost" in with_floor[: cfg.lost_patience + 1], with_floor
+    assert statuses(0.0) == ["localised"] * 8  # without the floor it is trusted throughout
+
+
+def test_fixed_seeds_recover_from_a_wrong_tight_start(ndt_map: NdtMap, winter: Drive) -> None:
+    """Started tight and 5 m off, `fixed` mode finds out, re-seeds and localises where the truth is."""
+    rng = np.random.default_rng(21)
+    mcl = NdtMcl(ndt_map, MclConfig(init="fixed"), np.random.default_rng(21))
+    mcl.initialise_pose(side_offset(winter.T_map_base[40], 5.0))
+    statuses, errors = [], []
+    for k in range(40, 180):
+        s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+        est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+        statuses.append(est.status)
+        errors.append(winter.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+    assert "lost" in statuses[:5], statuses[:8]
+    lost_at = statuses.index("lost")
+    back = [i for i in range(lost_at, len(statuses)) if statuses[i] == "localised"]
+    assert back, "never localised again"
+    assert all(errors[i] < 0.75 for i in back), [(i, round(errors[i], 2)) for i in back if errors[i] >= 0.75]

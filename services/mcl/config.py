@@ -1,4 +1,4 @@
-"""Validated configs of System 2: the NDT map build and the NDT-MCL filter (DESIGN §7 mcl).
+"""Validated configs of System 2, the NDT-MCL filter (DESIGN §7 mcl; the map build's is common.ndt_map.NdtMapConfig).
 
 Defaults are the paper's where it gives a number (500 nominal particles, up to 1000 with seeds; the fixed
 covariance σ²x = σ²y = 70, σ²z = 3; orientation σ² 0.0225 roll/pitch, 0.25 yaw; the uniform baseline's
@@ -10,37 +10,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from common.config import ServiceConfig
-
-
-class NdtMapConfig(ServiceConfig):
-    """How `hyloc map build` turns training scans at ground-truth poses into an NDT map."""
-
-    resolutions: list[float] = Field(
-        default=[1.0], min_length=1, max_length=4,
-        description="cell sizes (m) of the map levels; the first is the one the filter scores against")
-    min_points: int = Field(default=5, ge=3, description="points a voxel needs to become a cell")
-    eig_ratio: float = Field(default=0.01, gt=0, le=1,
-                             description="eigenvalues of a cell covariance are raised to >= eig_ratio·λmax")
-    eig_floor: float = Field(default=1e-4, gt=0, description="absolute eigenvalue floor (m²)")
-    min_range: float = Field(default=1.5, ge=0, description="drop points closer to base_link (m): the robot")
-    max_range: float = Field(default=80.0, gt=0, description="drop points farther than this (m)")
-    scan_stride: int = Field(default=1, ge=1, description="use every k-th scan of a session")
-    min_travel_m: float = Field(
-        default=0.5, ge=0,
-        description="skip a scan until the robot moved this far since the last used one (no standstill bias)")
-    max_cells: int = Field(default=30_000_000, ge=1000,
-                           description="per level; the build stops with MapError beyond it (memory bound)")
-
-    @model_validator(mode="after")
-    def _check(self) -> NdtMapConfig:
-        if any(r <= 0 for r in self.resolutions):
-            raise ValueError(f"resolutions must be > 0, found {self.resolutions}")
-        if self.max_range <= self.min_range:
-            raise ValueError(f"max_range ({self.max_range}) must exceed min_range ({self.min_range})")
-        return self
 
 
 class MotionConfig(ServiceConfig):
@@ -96,6 +68,13 @@ class MclConfig(ServiceConfig):
     orientation_var: list[float] = Field(
         default=[0.0225, 0.0225, 0.25], min_length=3, max_length=3,
         description="σ² roll, pitch, yaw (rad²) for gp and fixed seeds (the paper's values; yaw = 0.25)")
+    seed_candidates: int = Field(
+        default=8, ge=1,
+        description="while not localised, draw this many times N_sys1 seed candidates and keep the N_sys1 that "
+                    "score best on seed_screen_cells scan cells (1: no screening, the paper's plain draw); "
+                    "hyloc's choice, measured by bench/localise.py")
+    seed_screen_cells: int = Field(default=32, ge=8,
+                                   description="random scan cells the seed candidates are screened on (cheap)")
     pose_position_std: float = Field(default=0.1, ge=0, description="pose mode: initial spread (m)")
     pose_yaw_std: float = Field(default=0.02, ge=0, description="pose mode: initial yaw spread (rad)")
     pose_tilt_std: float = Field(default=0.005, ge=0, description="pose mode: initial roll/pitch spread")
@@ -115,6 +94,12 @@ class MclConfig(ServiceConfig):
     localised_spread_m: float = Field(default=0.75, gt=0,
                                       description="localised when the position spread (1σ, largest axis) < this")
     localised_yaw_deg: float = Field(default=8.0, gt=0, description="... and the yaw spread (1σ) < this")
+    localised_min_score: float = Field(
+        default=0.6, ge=0, lt=1,
+        description="declare and keep `localised` only while the best particle explains at least this fraction "
+                    "of the scan (Estimate.score; below it for lost_patience updates: lost; 0: off); hyloc's "
+                    "choice: 0.8 x the median exact score at ground truth on the simulated worlds (0.75); "
+                    "bench/localise.py prints that map-consistent score to calibrate it on other data")
     lost_score_ratio: float = Field(
         default=0.8, gt=0, lt=1,
         description="lost when the best score falls below this fraction of its running value while localised")

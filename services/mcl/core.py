@@ -15,7 +15,15 @@ One update, in the order DESIGN §7 gives:
  3. draw N_sys1 fresh particles from this scan's seed, without motion: `gp` with the seed's own
     position_cov and orientation_cov, `fixed` around the seed's mean with the paper's fixed covariance
     (σ²x = σ²y = 70, σ²z = 3; orientation σ² 0.0225 roll/pitch, 0.25 yaw); `pose`/`uniform` draw none.
-    The very first seeded update (or the first after `lost`) draws N_sys1 + N_sys2;
+    The very first seeded update (or the first after `lost`) draws N_sys1 + N_sys2. While not localised
+    the draw is screened (hyloc's addition): seed_candidates times as many candidates from the same
+    distribution, of which the N_sys1 that score best on a random seed_screen_cells of this scan's cells
+    (the same smoothed score) are kept: a proposal informed by the scan (cf. Thrun et al. 2001,
+    Mixture-MCL). Their prior is corrected so that together they weigh what N_sys1 plain seeds weigh on
+    average (see _seed_particles). Why: with these covariances (σz 1.7 m, roll/pitch 8.6°) hardly a raw
+    seed is near the truth in all six dimensions at once; the filter found the truth by climbing from
+    partial matches, and locked onto wrong ones meanwhile (bench/localise.py: screening about halves the
+    updates to localise; it costs ~3 ms per converging update at the defaults, nothing once localised);
  4. weight all by the D2D score (services.mcl.ndt_score): s = the score per scan cell (0..1) and
     log w = log prior + s / τ, τ = ScoreConfig.temperature while not localised, temperature_localised once
     localised (every prior is 1/N after a resampling, so this is Algorithm 1's w = p(o|s));
@@ -39,9 +47,14 @@ the set contracts.
 
 Status: `initialising` (no particles yet: waiting for a seed or a pose), `converging`, `localised` (the
 dominant mode's position spread, 1σ along its largest axis, < localised_spread_m, its yaw spread <
-localised_yaw_deg, and it holds >= localised_mode_weight of the weight, for localised_after updates in a
-row; `initialise_pose` starts localised), `lost` (while localised, the best particle's score fell below
-lost_score_ratio × its running value for lost_patience updates, or the mode spread beyond lost_spread_m).
+localised_yaw_deg, it holds >= localised_mode_weight of the weight and the best particle explains at least
+localised_min_score of the scan, for localised_after updates in a row; `initialise_pose` starts localised),
+`lost` (while localised, for lost_patience updates in a row: the best particle's score fell below
+lost_score_ratio × its running value (a sudden fall: kidnap) or below localised_min_score (a wrong but tight
+cluster: its own score sets its running value, so the relative test cannot see it, an absolute floor can);
+or the mode spread beyond lost_spread_m). The running value starts at the first sharp score after localising
+(smoothing <= SHARP_SMOOTHING_M; a smoothed one starts it too high and the sharp ones then look like a fall)
+and follows the score (×0.9 + 0.1 per update) unless it fell.
 Lost triggers re-seeding: in `gp`/`fixed` the next update starts from its seed alone; `uniform`
 re-initialises over the explored positions; `pose` goes on converging from its set (nothing to re-seed
 from) until `reset`.
@@ -56,10 +69,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.geometry import make_transform, matrix_to_euler, matrix_to_quat
-from services.mcl.cells import ScanVoxeliser
+from common.ndt_cells import ScanVoxeliser
+from common.ndt_map import NdtMap
 from services.mcl.config import MclConfig
 from services.mcl.motion import motion_noise_std, propagate, relative_motion
-from services.mcl.ndt_map import NdtMap
 from services.mcl.ndt_score import ScoreMap, d2d_constants, scan_soa, score_particles
 from services.mcl.resampling import effective_sample_size, low_variance_resample, normalise_log_weights
 from services.mcl.seeding import Seed, sample_gaussian, sample_seed, uniform_particles
@@ -69,6 +82,9 @@ F64 = NDArray[np.float64]
 STATUSES = ("initialising", "converging", "localised", "lost")
 #: Phases of `update`, in `Estimate.timings_ms` (compute time, for diagnostics and bench/mcl.py).
 PHASES = ("scan_cells", "motion", "seeds", "likelihood", "estimate", "resampling")
+#: Once localised, the score counts as sharp (fit to set the lost reference) when its translation smoothing
+#: is at most this (m): the set has contracted to a 1σ spread of twice this.
+SHARP_SMOOTHING_M = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,6 +118,12 @@ class Estimate:
     @property
     def update_ms(self) -> float:
         return float(sum(self.timings_ms.values()))
+
+
+def _logsumexp(a: F64) -> float:
+    """log Σ exp(a) (stable; np.logaddexp.reduce is ~20x slower on thousands of values)."""
+    m = float(np.max(a))
+    return m + float(np.log(np.sum(np.exp(a - m))))
 
 
 def dominant_mode(t: F64, w: F64, radius: float, iters: int = 3) -> NDArray[np.bool_]:
@@ -173,6 +195,7 @@ class NdtMcl:
         self._last_spread = (float("inf"), float("inf"))  # (position m, yaw rad) of the last update's mode
         self._reseed = False
         self._n_target = self.cfg.n_sys2
+        self._seed_log_corr = np.zeros(0)  # log importance corrections of this update's screened seeds
 
     @property
     def n_particles(self) -> int:
@@ -214,10 +237,28 @@ class NdtMcl:
 
     # ------------------------------------------------------------------ update
 
-    def _seed_particles(self, seed: Seed, n: int) -> tuple[F64, F64]:
-        if self.cfg.init == "fixed":
-            return sample_seed(seed, n, self.rng, self.fixed_position_cov, self.orientation_cov)
-        return sample_seed(seed, n, self.rng)
+    def _seed_particles(self, seed: Seed, n: int, sc: NDArray[np.float32] | None = None) -> tuple[F64, F64]:
+        """n particles from the seed (`gp`: its covariances, `fixed`: the fixed ones). Given this scan's
+        cells sc (10, C) (while not localised), screened (module docstring, step 3): k = seed_candidates
+        times n candidates, the n best on a random seed_screen_cells of the cells kept. Sets
+        self._seed_log_corr (n,): the log prior correction of the kept seeds (zeros when not screened)."""
+        k = self.cfg.seed_candidates
+        pc = self.fixed_position_cov if self.cfg.init == "fixed" else None
+        oc = self.orientation_cov if self.cfg.init == "fixed" else None
+        self._seed_log_corr = np.zeros(n)
+        if sc is None or k <= 1 or n == 0 or sc.shape[1] == 0:
+            return sample_seed(seed, n, self.rng, pc, oc)
+        R, t = sample_seed(seed, k * n, self.rng, pc, oc)
+        m = min(self.cfg.seed_screen_cells, sc.shape[1])
+        sub = np.ascontiguousarray(sc[:, np.sort(self.rng.choice(sc.shape[1], m, replace=False))])
+        a = self._score(R, t, sub, m) / self.cfg.score.temperature  # screen log-likelihoods
+        keep = np.sort(np.argpartition(-a, n - 1)[:n])
+        # Group correction: the kept seeds together carry the likelihood mass that n plain seeds carry on
+        # average (n · mean of the candidates' screen likelihoods), not the mass of the best 1/k of them;
+        # among themselves they keep their full-score weights. Without it, screened seeds outweigh a
+        # converged set every update (a `gp` set with tight seeds never settled into `localised`).
+        self._seed_log_corr = np.full(n, np.log(n) + _logsumexp(a) - np.log(len(a)) - _logsumexp(a[keep]))
+        return R[keep], t[keep]
 
     def _score(self, R: F64, t: F64, sc: NDArray[np.float32], n_cells: int) -> F64:
         s = score_particles(R, t, sc, self.score_map, self.d1, self.d2, threads=self.cfg.score.threads)
@@ -264,7 +305,7 @@ class NdtMcl:
         if cfg.init in ("gp", "fixed"):
             if seed is not None:
                 n_new = cfg.n_sys1 if self.n_particles else cfg.n_sys1 + cfg.n_sys2
-                R_seed, t_seed = self._seed_particles(seed, n_new)
+                R_seed, t_seed = self._seed_particles(seed, n_new, None if localised else sc)
             else:
                 self.seedless_updates += 1
         tm["seeds"] = clock() - t0
@@ -299,9 +340,10 @@ class NdtMcl:
         lik = np.concatenate([lik_prop, lik_seed])
         if len(prior) and len(t_seed):
             # seeds enter with the average prior weight of a propagated particle (1/N after resampling)
-            prior_all = np.concatenate([prior, np.full(len(t_seed), -np.log(len(prior)))])
+            # (screened seeds: plus their group correction, see _seed_particles)
+            prior_all = np.concatenate([prior, np.full(len(t_seed), -np.log(len(prior))) + self._seed_log_corr])
         elif len(t_seed):
-            prior_all = np.zeros(len(t_seed))
+            prior_all = self._seed_log_corr.copy()
         else:
             prior_all = prior
         # Algorithm 1: after a resampling every prior is 1/N and the weights are this scan's likelihoods;
@@ -335,33 +377,38 @@ class NdtMcl:
         tm["resampling"] = clock() - t0
 
         self._last_spread = (spread, float(np.sqrt(max(cov[5, 5], 0.0))))
-        self._update_status(spread, yaw_spread, best, mode_weight)
+        self._update_status(spread, yaw_spread, best, mode_weight, sharp=st <= SHARP_SMOOTHING_M)
         tm = {k: 1e3 * v for k, v in tm.items()}
         return Estimate(int(stamp_ns), self.status, T_est, cov, n_all, n_eff, best, spread, yaw_spread,
                         mode_weight, n_cells, resampled, len(t_seed), tm)
 
-    def _update_status(self, spread: float, yaw_spread: float, best: float, mode_weight: float) -> None:
+    def _update_status(self, spread: float, yaw_spread: float, best: float, mode_weight: float,
+                       sharp: bool) -> None:
         cfg = self.cfg
+        # The absolute floor (localised_min_score): a wrong but tight cluster sets its own running reference
+        # (lost_score_ratio is relative), so only a floor that does not move with the cluster finds it out.
+        # While converging `best` is the annealed score (higher than the exact one: a lenient check).
         if self.status == "localised":
-            if self._ref_score is None:  # the first exact (not annealed) score since localising
-                self._ref_score = best
-            collapsed = best < cfg.lost_score_ratio * self._ref_score
+            if self._ref_score is None and sharp:  # the first sharp score since localising: the reference
+                self._ref_score = best  # (a smoothed one would set it too high, and the sharp ones "collapse")
+            ref = self._ref_score
+            dropped = ref is not None and best < cfg.lost_score_ratio * ref  # a sudden fall (kidnap)
+            collapsed = dropped or best < cfg.localised_min_score
+            if ref is not None and not dropped:
+                self._ref_score = 0.9 * ref + 0.1 * best
             self._collapsed = self._collapsed + 1 if collapsed else 0
             if self._collapsed >= cfg.lost_patience or spread > cfg.lost_spread_m:
                 self.status = "lost"
                 self._reseed = cfg.init != "pose"
                 self._ref_score = None
                 self._collapsed = 0
-                return
-            if not collapsed:
-                self._ref_score = 0.9 * self._ref_score + 0.1 * best
             return
         tight = (spread < cfg.localised_spread_m and yaw_spread < cfg.localised_yaw_deg
-                 and mode_weight >= cfg.localised_mode_weight)
+                 and mode_weight >= cfg.localised_mode_weight and best >= cfg.localised_min_score)
         self._tight = self._tight + 1 if tight else 0
         if self._tight >= cfg.localised_after:
             self.status = "localised"
-            self._ref_score = None  # this update's score was annealed; the next one sets the reference
+            self._ref_score = None  # this update's score was annealed; the first sharp one sets the reference
             self._collapsed = 0
             self._tight = 0
         else:
