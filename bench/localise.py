@@ -52,7 +52,7 @@ from services.demo.gt_seeder import NoisyGroundTruth
 from services.mcl.config import MclConfig
 from services.mcl.core import NdtMcl
 from services.mcl.ndt_score import scan_soa
-from services.mcl.seeding import Seed
+from services.mcl.seeding import PosePrior
 
 SUCCESS_M = 0.75
 HELD_UPDATES = 10
@@ -101,9 +101,9 @@ class SessionFrames:
         return self._scans[k]
 
 
-def seed_for(seeder: NoisyGroundTruth, stamp_ns: int, T_map_base: np.ndarray) -> Seed:
+def seed_for(seeder: NoisyGroundTruth, stamp_ns: int, T_map_base: np.ndarray) -> PosePrior:
     m = seeder.seed_for(int(stamp_ns), T_map_base)
-    return Seed(np.array(m.position), np.array(m.position_cov), np.array(m.quaternion),
+    return PosePrior(np.array(m.position), np.array(m.position_cov), np.array(m.quaternion),
                 np.array(m.orientation_cov), m.source_stamp_ns)
 
 

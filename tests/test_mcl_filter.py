@@ -15,7 +15,7 @@ from common.nclt import NcltSession
 from common.ndt_map import NdtMap
 from services.mcl.config import MclConfig
 from services.mcl.core import NdtMcl
-from services.mcl.seeding import Seed, uniform_particles
+from services.mcl.seeding import PosePrior, uniform_particles
 from tests.mcl_fixtures import TinySim, make_tiny_sim, sim_available
 
 FIXED_POS = np.diag([70.0, 70.0, 3.0])
@@ -63,12 +63,12 @@ def spring(tiny: TinySim) -> Drive:
 
 
 def noisy_seed(d: Drive, k: int, rng: np.random.Generator, offset_m: float, pos_cov: np.ndarray,
-               ori_cov: np.ndarray) -> Seed:
+               ori_cov: np.ndarray) -> PosePrior:
     """Ground truth moved `offset_m` horizontally in a random direction (new each call)."""
     G = d.T_map_base[k]
     a = rng.uniform(0.0, 2.0 * np.pi)
     T = make_transform(G[:3, :3], G[:3, 3] + offset_m * np.array([np.cos(a), np.sin(a), 0.0]))
-    return Seed.from_pose(T, pos_cov, ori_cov, int(d.stamps_ns[k]))
+    return PosePrior.from_pose(T, pos_cov, ori_cov, int(d.stamps_ns[k]))
 
 
 def test_tracking_from_a_known_pose_stays_within_20cm_and_1deg(ndt_map: NdtMap, spring: Drive) -> None:
@@ -131,7 +131,7 @@ def test_gp_seeds_localise_and_keep_the_set_at_500_plus_500(ndt_map: NdtMap, win
         G = winter.T_map_base[k]
         noisy = make_transform(G[:3, :3] @ euler_to_matrix(0.0, 0.0, rng.normal(0, 0.05)),
                                G[:3, 3] + rng.normal(0, 2.0, 3) * [1, 1, 0.2])
-        s = Seed.from_pose(noisy, np.diag([4.0, 4.0, 0.2]), np.diag([0.0025, 0.0025, 0.01]), int(winter.stamps_ns[k]))
+        s = PosePrior.from_pose(noisy, np.diag([4.0, 4.0, 0.2]), np.diag([0.0025, 0.0025, 0.01]), int(winter.stamps_ns[k]))
         est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
         assert est.n_particles == (1000 if n == 0 else 500 + est.n_seeds)
         assert mcl.n_particles == 500

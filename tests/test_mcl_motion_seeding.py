@@ -8,7 +8,7 @@ import pytest
 from common.geometry import euler_to_matrix, invert_transform, make_transform, matrix_to_euler, wrap_angle
 from services.mcl.config import MotionConfig
 from services.mcl.motion import motion_noise_std, propagate, relative_motion
-from services.mcl.seeding import Seed, sample_seed, uniform_particles, uniform_positions
+from services.mcl.seeding import PosePrior, sample_seed, uniform_particles, uniform_positions
 
 
 def _poses(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -56,7 +56,7 @@ def test_seed_sampling_matches_the_covariances() -> None:
     T = make_transform(euler_to_matrix(0.0, 0.0, 2.5), np.array([100.0, -50.0, 3.0]))
     pc = np.array([[4.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, 0.5]])
     oc = np.diag([0.0225, 0.0225, 0.25])
-    seed = Seed.from_pose(T, pc, oc, 123)
+    seed = PosePrior.from_pose(T, pc, oc, 123)
     R, t = sample_seed(seed, 60000, rng)
     np.testing.assert_allclose(np.cov(t.T), pc, atol=0.06)
     np.testing.assert_allclose(t.mean(axis=0), T[:3, 3], atol=0.03)
@@ -66,9 +66,9 @@ def test_seed_sampling_matches_the_covariances() -> None:
     _, t2 = sample_seed(seed, 60000, rng, position_cov=np.diag([70.0, 70.0, 3.0]))
     np.testing.assert_allclose(np.var(t2, axis=0), [70.0, 70.0, 3.0], rtol=0.03)
     with pytest.raises(ValueError, match="position"):
-        Seed(np.zeros(2), np.eye(3), np.array([0, 0, 0, 1.0]), np.eye(3), 0)
+        PosePrior(np.zeros(2), np.eye(3), np.array([0, 0, 0, 1.0]), np.eye(3), 0)
     with pytest.raises(ValueError, match="position_cov"):
-        Seed(np.zeros(3), np.full((3, 3), np.nan), np.array([0, 0, 0, 1.0]), np.eye(3), 0)
+        PosePrior(np.zeros(3), np.full((3, 3), np.nan), np.array([0, 0, 0, 1.0]), np.eye(3), 0)
 
 
 def test_uniform_baseline_grid_voxel_filter_and_yaws() -> None:

@@ -4,7 +4,7 @@ No bus, no files, no wall clock in the logic (compute times are measured for dia
 The caller (the node, the evaluation, tests) feeds one scan at a time:
 
     mcl = NdtMcl(ndt_map, MclConfig(init="gp"), rng=np.random.default_rng(0))
-    est = mcl.update(points_base, stamp_ns, T_odom_base, seed)      # -> Estimate
+    est = mcl.update(points_base, stamp_ns, T_odom_base, prior)     # prior: System 1's PosePrior -> Estimate
 
 One update, in the order DESIGN §7 gives:
  1. scan -> NDT cells (ScanVoxeliser at the map's resolution, >= scan_min_points points per cell; a random
@@ -12,8 +12,8 @@ One update, in the order DESIGN §7 gives:
  2. propagate the previous set by the odometry motion u = T_odom(prev)⁻¹ T_odom(cur) with noise
     (services.mcl.motion; MotionConfig.unlocalised_gain times more noise while not localised, so the set
     explores around partial matches);
- 3. draw N_sys1 fresh particles from this scan's seed, without motion: `gp` with the seed's own
-    position_cov and orientation_cov, `fixed` around the seed's mean with the paper's fixed covariance
+ 3. draw N_sys1 fresh (seed) particles from this scan's pose prior, without motion: `gp` with the prior's own
+    position_cov and orientation_cov, `fixed` around the prior's mean with the paper's fixed covariance
     (σ²x = σ²y = 70, σ²z = 3; orientation σ² 0.0225 roll/pitch, 0.25 yaw); `pose`/`uniform` draw none.
     The very first seeded update (or the first after `lost`) draws N_sys1 + N_sys2. While not localised
     the draw is screened (hyloc's addition): seed_candidates times as many candidates from the same
@@ -63,6 +63,8 @@ from) until `reset`.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,7 +77,7 @@ from services.mcl.config import MclConfig
 from services.mcl.motion import motion_noise_std, propagate, relative_motion
 from services.mcl.ndt_score import ScoreMap, d2d_constants, scan_soa, score_particles
 from services.mcl.resampling import effective_sample_size, low_variance_resample, normalise_log_weights
-from services.mcl.seeding import Seed, sample_gaussian, sample_seed, uniform_particles
+from services.mcl.seeding import PosePrior, sample_gaussian, sample_seed, uniform_particles
 
 F64 = NDArray[np.float64]
 
@@ -158,6 +160,75 @@ def weighted_pose_stats(R: F64, t: F64, w: F64) -> tuple[F64, F64]:
     return make_transform(mean_R, mean_t), 0.5 * (cov + cov.T)
 
 
+class PhaseClock:
+    """Compute time per phase of an update: `with clock("motion"): ...`; `ms` maps phase -> milliseconds."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, phase: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[phase] = 1e3 * (time.perf_counter() - t0)
+
+
+@dataclass(frozen=True, eq=False)
+class ScanCells:
+    """This scan's NDT cells in the score kernel's layout: soa (10, C) f4 (ndt_score.scan_soa), n_cells C,
+    smoothing_m the translation smoothing folded into their covariances."""
+
+    soa: NDArray[np.float32]
+    n_cells: int
+    smoothing_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class SeedParticles:
+    """Fresh particles drawn from System 1's prior: R (S, 3, 3), t (S, 3), log_correction (S,) added to their
+    log prior (the screening's group correction; zeros for a plain draw)."""
+
+    R: F64
+    t: F64
+    log_correction: F64
+
+    @staticmethod
+    def none() -> SeedParticles:
+        return SeedParticles(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass(frozen=True, eq=False)
+class WeighedSet:
+    """The weighed particle set of one update: R (N, 3, 3), t (N, 3), normalised weights w (N,), n_eff, the
+    best normalised score, how many of the N are this update's seeds, and whether the n_eff gate keeps the
+    weights (no resampling)."""
+
+    R: F64
+    t: F64
+    w: F64
+    n_eff: float
+    best: float
+    n_seeds: int
+    keep_weights: bool
+
+
+@dataclass(frozen=True, eq=False)
+class ModeEstimate:
+    """The dominant mode: mean pose T_map_base (4, 4), covariance (6, 6) over x, y, z, roll, pitch, yaw, its
+    share of the weight, position spread (1σ, largest axis, m) and yaw spread (1σ, degrees)."""
+
+    T_map_base: F64
+    covariance: F64
+    weight: float
+    spread_m: float
+    yaw_spread_deg: float
+
+
 class NdtMcl:
     """The NDT-MCL filter core. Particles are arrays: R (N, 3, 3), t (N, 3) (T_map_base) and log
     weights (N,). `rng` is the only source of randomness (same seed, same inputs -> same outputs)."""
@@ -169,12 +240,11 @@ class NdtMcl:
         level = ndt_map.fine
         self.score_map = ScoreMap.from_level(level)
         self.d1, self.d2 = d2d_constants(level.resolution, cfg.score.outlier_ratio)
-        sc = cfg.score
-        eig_ratio = float(ndt_map.build_config.get("map", {}).get("eig_ratio", 0.01))
-        eig_floor = float(ndt_map.build_config.get("map", {}).get("eig_floor", 1e-4))
-        self.voxeliser = ScanVoxeliser(level.resolution, min_points=sc.scan_min_points, eig_ratio=eig_ratio,
-                                       eig_floor=eig_floor, min_range=sc.scan_min_range,
-                                       max_range=sc.scan_max_range)
+        score_cfg, map_cfg = cfg.score, ndt_map.map_config  # map_config: MapError when the map's is incomplete
+        # the scan's cells are regularised as the map's were (same NDT on both sides of the D2D score)
+        self.voxeliser = ScanVoxeliser(level.resolution, min_points=score_cfg.scan_min_points,
+                                       eig_ratio=map_cfg.eig_ratio, eig_floor=map_cfg.eig_floor,
+                                       min_range=score_cfg.scan_min_range, max_range=score_cfg.scan_max_range)
         self.fixed_position_cov = np.diag(cfg.fixed_position_var)
         self.orientation_cov = np.diag(cfg.orientation_var)
         self.updates = 0  # counters survive resets
@@ -195,7 +265,6 @@ class NdtMcl:
         self._last_spread = (float("inf"), float("inf"))  # (position m, yaw rad) of the last update's mode
         self._reseed = False
         self._n_target = self.cfg.n_sys2
-        self._seed_log_corr = np.zeros(0)  # log importance corrections of this update's screened seeds
 
     @property
     def n_particles(self) -> int:
@@ -225,65 +294,66 @@ class NdtMcl:
         self._n_target = len(t)
         self.status = "converging"
 
-    def reset(self, seed: Seed | None = None) -> None:
-        """Global re-initialisation. Without a seed: drop the set (`gp`/`fixed` re-seed from the next
-        seed, `uniform` re-initialises over the explored positions, `pose` waits for a pose). With a seed:
+    def reset(self, prior: PosePrior | None = None) -> None:
+        """Global re-initialisation. Without a prior: drop the set (`gp`/`fixed` re-seed from the next
+        prior, `uniform` re-initialises over the explored positions, `pose` waits for a pose). With one:
         restart from N_sys1 + N_sys2 particles drawn from it (its own covariances)."""
         self._clear()
-        if seed is not None:
-            R, t = sample_seed(seed, self.cfg.n_sys1 + self.cfg.n_sys2, self.rng)
+        if prior is not None:
+            R, t = sample_seed(prior, self.cfg.n_sys1 + self.cfg.n_sys2, self.rng)
             self._set(R, t)
             self.status = "converging"
 
-    # ------------------------------------------------------------------ update
-
-    def _seed_particles(self, seed: Seed, n: int, sc: NDArray[np.float32] | None = None) -> tuple[F64, F64]:
-        """n particles from the seed (`gp`: its covariances, `fixed`: the fixed ones). Given this scan's
-        cells sc (10, C) (while not localised), screened (module docstring, step 3): k = seed_candidates
-        times n candidates, the n best on a random seed_screen_cells of the cells kept. Sets
-        self._seed_log_corr (n,): the log prior correction of the kept seeds (zeros when not screened)."""
-        k = self.cfg.seed_candidates
-        pc = self.fixed_position_cov if self.cfg.init == "fixed" else None
-        oc = self.orientation_cov if self.cfg.init == "fixed" else None
-        self._seed_log_corr = np.zeros(n)
-        if sc is None or k <= 1 or n == 0 or sc.shape[1] == 0:
-            return sample_seed(seed, n, self.rng, pc, oc)
-        R, t = sample_seed(seed, k * n, self.rng, pc, oc)
-        m = min(self.cfg.seed_screen_cells, sc.shape[1])
-        sub = np.ascontiguousarray(sc[:, np.sort(self.rng.choice(sc.shape[1], m, replace=False))])
-        a = self._score(R, t, sub, m) / self.cfg.score.temperature  # screen log-likelihoods
-        keep = np.sort(np.argpartition(-a, n - 1)[:n])
-        # Group correction: the kept seeds together carry the likelihood mass that n plain seeds carry on
-        # average (n · mean of the candidates' screen likelihoods), not the mass of the best 1/k of them;
-        # among themselves they keep their full-score weights. Without it, screened seeds outweigh a
-        # converged set every update (a `gp` set with tight seeds never settled into `localised`).
-        self._seed_log_corr = np.full(n, np.log(n) + _logsumexp(a) - np.log(len(a)) - _logsumexp(a[keep]))
-        return R[keep], t[keep]
-
-    def _score(self, R: F64, t: F64, sc: NDArray[np.float32], n_cells: int) -> F64:
-        s = score_particles(R, t, sc, self.score_map, self.d1, self.d2, threads=self.cfg.score.threads)
-        return s / (-self.d1 * max(n_cells, 1))
+    # ------------------------------------------------------------------ update (Algorithm 1)
 
     def update(self, points_base: NDArray[np.floating], stamp_ns: int, T_odom_base: F64,
-               seed: Seed | None = None) -> Estimate:
+               prior: PosePrior | None = None) -> Estimate:
         """One filter update for a scan (N, 3) in base_link at stamp_ns, with the odometry pose
-        T_odom_base (4, 4) at that stamp and (gp/fixed) this scan's seed or None."""
-        cfg = self.cfg
-        tm: dict[str, float] = {}
-        clock = time.perf_counter
-        t0 = clock()
-        cells = self.voxeliser.cells(points_base, self.rng, cfg.score.max_scan_cells)
-        n_cells = len(cells)
+        T_odom_base (4, 4) at that stamp and (gp/fixed) System 1's pose prior for this scan or None.
+        The phases are Algorithm 1's, in its order (module docstring); each is timed."""
+        clock = PhaseClock()
         localised = self.status == "localised"
-        st, sr = cfg.score.anneal_trans_std, cfg.score.anneal_rot_std
-        if localised:  # smoothing shrinks with the set's own spread (last update) down to the exact score
-            st, sr = min(st, 0.5 * self._last_spread[0]), min(sr, 0.5 * self._last_spread[1])
-        sc = scan_soa(cells.means, cells.covs, st, sr)
-        tm["scan_cells"] = clock() - t0
+        with clock("scan_cells"):
+            scan = self._scan_cells(points_base, localised)
+        with clock("motion"):
+            self._propagate(np.asarray(T_odom_base, float), localised)
+        with clock("seeds"):
+            seeds = self._draw_seeds(prior, scan, localised)
+        with clock("likelihood"):
+            weighed = self._weigh(scan, seeds, localised)
+        self.updates += 1
+        if weighed is None:
+            return Estimate(stamp_ns=int(stamp_ns), status="initialising", T_map_base=None, covariance=None,
+                            n_particles=0, n_eff=0.0, score=0.0, spread_m=float("inf"),
+                            yaw_spread_deg=float("inf"), mode_weight=0.0, n_scan_cells=scan.n_cells,
+                            resampled=False, n_seeds=0, timings_ms=clock.ms)
+        with clock("estimate"):
+            mode = self._estimate(weighed)
+        with clock("resampling"):
+            resampled = self._resample(weighed)
+        self._last_spread = (mode.spread_m, float(np.sqrt(max(mode.covariance[5, 5], 0.0))))
+        self._update_status(mode, weighed.best, sharp=scan.smoothing_m <= SHARP_SMOOTHING_M)
+        return Estimate(stamp_ns=int(stamp_ns), status=self.status, T_map_base=mode.T_map_base,
+                        covariance=mode.covariance, n_particles=len(weighed.t), n_eff=weighed.n_eff,
+                        score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
+                        mode_weight=mode.weight, n_scan_cells=scan.n_cells, resampled=resampled,
+                        n_seeds=weighed.n_seeds, timings_ms=clock.ms)
 
-        # 2. propagate the previous set
-        t0 = clock()
-        T_odom = np.asarray(T_odom_base, float)
+    def _scan_cells(self, points_base: NDArray[np.floating], localised: bool) -> ScanCells:
+        """1. The scan's NDT cells in the kernel's layout, smoothed by the particles' pose uncertainty: the
+        annealing stds while not localised, once localised half the set's own spreads (last update) down to
+        the exact score."""
+        cells = self.voxeliser.cells(points_base, self.rng, self.cfg.score.max_scan_cells)
+        st, sr = self.cfg.score.anneal_trans_std, self.cfg.score.anneal_rot_std
+        if localised:
+            st, sr = min(st, 0.5 * self._last_spread[0]), min(sr, 0.5 * self._last_spread[1])
+        return ScanCells(scan_soa(cells.means, cells.covs, st, sr), len(cells), st)
+
+    def _propagate(self, T_odom: F64, localised: bool) -> None:
+        """2. Move the previous set by the odometry since the last scan (after a `lost`: drop it first, or
+        re-initialise `uniform`). More noise while not localised, so the set explores around partial
+        matches."""
+        cfg = self.cfg
         if self._reseed:
             if cfg.init in ("gp", "fixed"):
                 self.R, self.t, self.log_w = np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
@@ -297,94 +367,107 @@ class NdtMcl:
             gain = 1.0 if localised else cfg.motion.unlocalised_gain
             self.R, self.t = propagate(self.R, self.t, u, motion_noise_std(u, cfg.motion, gain), self.rng)
         self._last_odom = T_odom
-        tm["motion"] = clock() - t0
 
-        # 3. seeds (no motion)
-        t0 = clock()
-        R_seed, t_seed = np.zeros((0, 3, 3)), np.zeros((0, 3))
-        if cfg.init in ("gp", "fixed"):
-            if seed is not None:
-                n_new = cfg.n_sys1 if self.n_particles else cfg.n_sys1 + cfg.n_sys2
-                R_seed, t_seed = self._seed_particles(seed, n_new, None if localised else sc)
-            else:
-                self.seedless_updates += 1
-        tm["seeds"] = clock() - t0
+    def _draw_seeds(self, prior: PosePrior | None, scan: ScanCells, localised: bool) -> SeedParticles:
+        """3. N_sys1 fresh particles from this scan's prior, without motion (`gp`: its covariances, `fixed`:
+        the fixed ones; N_sys1 + N_sys2 when the set is empty). While not localised the draw is screened
+        (module docstring, step 3): seed_candidates times as many candidates, the best on a random
+        seed_screen_cells of the scan cells kept, with the group correction of their log prior."""
+        cfg = self.cfg
+        if cfg.init not in ("gp", "fixed"):
+            return SeedParticles.none()
+        if prior is None:
+            self.seedless_updates += 1
+            return SeedParticles.none()
+        n = cfg.n_sys1 if self.n_particles else cfg.n_sys1 + cfg.n_sys2
+        pc = self.fixed_position_cov if cfg.init == "fixed" else None
+        oc = self.orientation_cov if cfg.init == "fixed" else None
+        k = cfg.seed_candidates
+        if localised or k <= 1 or n == 0 or scan.n_cells == 0:
+            R, t = sample_seed(prior, n, self.rng, pc, oc)
+            return SeedParticles(R, t, np.zeros(n))
+        R, t = sample_seed(prior, k * n, self.rng, pc, oc)
+        m = min(cfg.seed_screen_cells, scan.n_cells)
+        subset = np.ascontiguousarray(scan.soa[:, np.sort(self.rng.choice(scan.n_cells, m, replace=False))])
+        a = self._score(R, t, subset, m) / cfg.score.temperature  # screen log-likelihoods
+        keep = np.sort(np.argpartition(-a, n - 1)[:n])
+        # Group correction: the kept seeds together carry the likelihood mass that n plain seeds carry on
+        # average (n · mean of the candidates' screen likelihoods), not the mass of the best 1/k of them;
+        # among themselves they keep their full-score weights. Without it, screened seeds outweigh a
+        # converged set every update (a `gp` set with tight seeds never settled into `localised`).
+        corr = np.log(n) + _logsumexp(a) - np.log(len(a)) - _logsumexp(a[keep])
+        return SeedParticles(R[keep], t[keep], np.full(n, corr))
 
-        # 4. weight all
-        t0 = clock()
-        prior = self.log_w - np.logaddexp.reduce(self.log_w) if self.n_particles else self.log_w
-        lik_prop = self._score(self.R, self.t, sc, n_cells) if self.n_particles else np.zeros(0)
-        lik_seed = self._score(R_seed, t_seed, sc, n_cells) if len(t_seed) else np.zeros(0)
-        tm["likelihood"] = clock() - t0
+    def _score(self, R: F64, t: F64, soa: NDArray[np.float32], n_cells: int) -> F64:
+        """Normalised D2D score (0..1, the fraction of the scan explained) of each particle (R, t)."""
+        s = score_particles(R, t, soa, self.score_map, self.d1, self.d2, threads=self.cfg.score.threads)
+        return s / (-self.d1 * max(n_cells, 1))
+
+    def _weigh(self, scan: ScanCells, seeds: SeedParticles, localised: bool) -> WeighedSet | None:
+        """4.-5. Weigh the propagated set and the seeds by the scan and normalise: log w = log prior + s / τ.
+        Once localised the n_eff gate may keep the propagated set's weights (and drop this update's seeds).
+        None when there is no particle at all (`initialising`)."""
+        cfg = self.cfg
+        n_prop = self.n_particles
+        log_prior = self.log_w - np.logaddexp.reduce(self.log_w) if n_prop else self.log_w
+        lik_prop = self._score(self.R, self.t, scan.soa, scan.n_cells) if n_prop else np.zeros(0)
+        lik_seed = self._score(seeds.R, seeds.t, scan.soa, scan.n_cells) if len(seeds) else np.zeros(0)
         tau = cfg.score.temperature_localised if localised else cfg.score.temperature
         keep_weights = False
-        if localised and cfg.neff_gate > 0 and self.n_particles > 0:
-            # n_eff gating (localised only): keep the propagated set and its weights unless they degenerate
-            # or a seed explains the scan better than every particle of the set (then Algorithm 1 resumes)
-            w_prop = normalise_log_weights(prior + lik_prop / tau)
+        if localised and cfg.neff_gate > 0 and n_prop > 0:
+            # keep the propagated set and its weights unless they degenerate or a seed explains the scan
+            # better than every particle of the set (then Algorithm 1 resumes)
+            w_prop = normalise_log_weights(log_prior + lik_prop / tau)
             seed_better = len(lik_seed) > 0 and lik_seed.max() > lik_prop.max()
-            keep_weights = effective_sample_size(w_prop) >= cfg.neff_gate * self.n_particles and not seed_better
+            keep_weights = effective_sample_size(w_prop) >= cfg.neff_gate * n_prop and not seed_better
             if keep_weights:
-                R_seed, t_seed, lik_seed = R_seed[:0], t_seed[:0], lik_seed[:0]
-
-        self.updates += 1
-        if self.n_particles + len(t_seed) == 0:
-            tm = {k: 1e3 * v for k, v in tm.items()}
-            return Estimate(int(stamp_ns), "initialising", None, None, 0, 0.0, 0.0, float("inf"),
-                            float("inf"), 0.0, n_cells, False, 0, tm)
-
-        # 4.-5. weight all, normalise, estimate
-        t0 = clock()
-        R_all = np.concatenate([self.R, R_seed]) if len(t_seed) else self.R
-        t_all = np.concatenate([self.t, t_seed]) if len(t_seed) else self.t
+                seeds, lik_seed = SeedParticles.none(), lik_seed[:0]
+        if n_prop + len(seeds) == 0:
+            return None
+        if len(seeds):
+            # seeds enter with the average prior weight of a propagated particle (1/N after resampling),
+            # plus the group correction of screened seeds
+            seed_prior = seeds.log_correction + (-np.log(n_prop) if n_prop else 0.0)
+            R = np.concatenate([self.R, seeds.R])
+            t = np.concatenate([self.t, seeds.t])
+            log_prior = np.concatenate([log_prior, seed_prior])
+        else:
+            R, t = self.R, self.t
         lik = np.concatenate([lik_prop, lik_seed])
-        if len(prior) and len(t_seed):
-            # seeds enter with the average prior weight of a propagated particle (1/N after resampling)
-            # (screened seeds: plus their group correction, see _seed_particles)
-            prior_all = np.concatenate([prior, np.full(len(t_seed), -np.log(len(prior))) + self._seed_log_corr])
-        elif len(t_seed):
-            prior_all = self._seed_log_corr.copy()
-        else:
-            prior_all = prior
-        # Algorithm 1: after a resampling every prior is 1/N and the weights are this scan's likelihoods;
-        # a gated (not resampled) set carries its weights on
-        log_w = prior_all + lik / tau
-        w = normalise_log_weights(log_w)
-        n_eff = effective_sample_size(w)
-        mode = dominant_mode(t_all, w, cfg.mode_radius_m)
-        mode_weight = float(w[mode].sum())
-        T_est, cov = weighted_pose_stats(R_all[mode], t_all[mode], w[mode] / mode_weight)
+        # after a resampling every prior is 1/N and the weights are this scan's likelihoods (Algorithm 1's
+        # w = p(o|s)); a gated set carries its weights on
+        w = normalise_log_weights(log_prior + lik / tau)
+        return WeighedSet(R, t, w, effective_sample_size(w), float(lik.max()), len(seeds), keep_weights)
+
+    def _estimate(self, s: WeighedSet) -> ModeEstimate:
+        """5. The estimate: weighted mean and 6x6 covariance of the dominant mode."""
+        mode = dominant_mode(s.t, s.w, self.cfg.mode_radius_m)
+        weight = float(s.w[mode].sum())
+        T, cov = weighted_pose_stats(s.R[mode], s.t[mode], s.w[mode] / weight)
         spread = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
-        yaw_spread = float(np.degrees(np.sqrt(max(cov[5, 5], 0.0))))
-        best = float(lik.max())
-        n_all = len(t_all)
-        tm["estimate"] = clock() - t0
+        return ModeEstimate(T, cov, weight, spread, float(np.degrees(np.sqrt(max(cov[5, 5], 0.0)))))
 
-        # 6. resample
-        t0 = clock()
-        if keep_weights:
-            self.R, self.t, self.log_w = R_all, t_all, np.log(np.maximum(w, 1e-300))
-            resampled = False
-        else:
-            if cfg.init == "uniform":  # the paper's schedule: ×0.6 per resampling until 1000 remain
-                self._n_target = max(cfg.uniform_min_particles, int(cfg.uniform_decay * self._n_target))
-                m = self._n_target
-            else:
-                m = cfg.n_sys2
-            idx = low_variance_resample(w, m, self.rng)
-            self._set(R_all[idx], t_all[idx])
-            resampled = True
-        tm["resampling"] = clock() - t0
-
-        self._last_spread = (spread, float(np.sqrt(max(cov[5, 5], 0.0))))
-        self._update_status(spread, yaw_spread, best, mode_weight, sharp=st <= SHARP_SMOOTHING_M)
-        tm = {k: 1e3 * v for k, v in tm.items()}
-        return Estimate(int(stamp_ns), self.status, T_est, cov, n_all, n_eff, best, spread, yaw_spread,
-                        mode_weight, n_cells, resampled, len(t_seed), tm)
-
-    def _update_status(self, spread: float, yaw_spread: float, best: float, mode_weight: float,
-                       sharp: bool) -> None:
+    def _resample(self, s: WeighedSet) -> bool:
+        """6. Low-variance resampling to N_sys2 (`uniform`: the paper's ×0.6 schedule down to
+        uniform_min_particles), unless the n_eff gate kept the weights. Returns whether it resampled."""
         cfg = self.cfg
+        if s.keep_weights:
+            self.R, self.t, self.log_w = s.R, s.t, np.log(np.maximum(s.w, 1e-300))
+            return False
+        if cfg.init == "uniform":
+            self._n_target = max(cfg.uniform_min_particles, int(cfg.uniform_decay * self._n_target))
+            m = self._n_target
+        else:
+            m = cfg.n_sys2
+        idx = low_variance_resample(s.w, m, self.rng)
+        self._set(s.R[idx], s.t[idx])
+        return True
+
+    def _update_status(self, mode: ModeEstimate, best: float, sharp: bool) -> None:
+        """`localised` / `lost` / `converging` from this update's dominant mode and best score (module
+        docstring, Status)."""
+        cfg = self.cfg
+        spread, yaw_spread, mode_weight = mode.spread_m, mode.yaw_spread_deg, mode.weight
         # The absolute floor (localised_min_score): a wrong but tight cluster sets its own running reference
         # (lost_score_ratio is relative), so only a floor that does not move with the cluster finds it out.
         # While converging `best` is the annealed score (higher than the exact one: a lenient check).

@@ -14,16 +14,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.geometry import euler_to_matrix, make_transform, quat_to_matrix
-from services.mcl.cells import voxel_stats
+from common.ndt_cells import voxel_stats
 
 F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True, eq=False)
-class Seed:
-    """A pose distribution in `map` for the scan with stamp `source_stamp_ns` (the fields of the bus's
-    PoseSeed): position (3,) m, position_cov (3, 3) m², quaternion (4,) x, y, z, w, orientation_cov
-    (3, 3) rad² over roll, pitch, yaw."""
+class PosePrior:
+    """System 1's pose prior (what seed particles are drawn from; not a random seed): a pose distribution in
+    `map` for the scan with stamp `source_stamp_ns` (the fields of the bus's PoseSeed): position (3,) m,
+    position_cov (3, 3) m², quaternion (4,) x, y, z, w, orientation_cov (3, 3) rad² over roll, pitch, yaw."""
 
     position: F64
     position_cov: F64
@@ -36,21 +36,21 @@ class Seed:
                             ("orientation_cov", (3, 3))):
             a = np.asarray(getattr(self, name), np.float64)
             if a.shape != shape or not np.all(np.isfinite(a)):
-                raise ValueError(f"Seed.{name}: expected finite {shape}, found {a.shape}")
+                raise ValueError(f"PosePrior.{name}: expected finite {shape}, found {a.shape}")
             object.__setattr__(self, name, a)
         if np.linalg.norm(self.quaternion) < 1e-9:
-            raise ValueError("Seed.quaternion: zero quaternion")
+            raise ValueError("PosePrior.quaternion: zero quaternion")
 
     @property
     def T_map_base(self) -> F64:
         return make_transform(quat_to_matrix(self.quaternion), self.position)
 
     @staticmethod
-    def from_pose(T_map_base: F64, position_cov: F64, orientation_cov: F64, source_stamp_ns: int) -> Seed:
+    def from_pose(T_map_base: F64, position_cov: F64, orientation_cov: F64, source_stamp_ns: int) -> PosePrior:
         from common.geometry import matrix_to_quat
 
         T = np.asarray(T_map_base, float)
-        return Seed(T[:3, 3].copy(), np.asarray(position_cov, float), matrix_to_quat(T[:3, :3]),
+        return PosePrior(T[:3, 3].copy(), np.asarray(position_cov, float), matrix_to_quat(T[:3, :3]),
                     np.asarray(orientation_cov, float), int(source_stamp_ns))
 
 
@@ -74,12 +74,12 @@ def sample_gaussian(mean_T: F64, position_cov: F64, orientation_cov: F64, n: int
     return R, t
 
 
-def sample_seed(seed: Seed, n: int, rng: np.random.Generator, position_cov: F64 | None = None,
+def sample_seed(prior: PosePrior, n: int, rng: np.random.Generator, position_cov: F64 | None = None,
                 orientation_cov: F64 | None = None) -> tuple[F64, F64]:
-    """n particles from a seed, with its own covariances (`gp` mode) or the given ones (`fixed` mode)."""
-    pc = seed.position_cov if position_cov is None else position_cov
-    oc = seed.orientation_cov if orientation_cov is None else orientation_cov
-    return sample_gaussian(seed.T_map_base, pc, oc, n, rng)
+    """n seed particles from a pose prior, with its own covariances (`gp` mode) or the given ones (`fixed`)."""
+    pc = prior.position_cov if position_cov is None else position_cov
+    oc = prior.orientation_cov if orientation_cov is None else orientation_cov
+    return sample_gaussian(prior.T_map_base, pc, oc, n, rng)
 
 
 def uniform_positions(explored: F64, step: float = 0.2, half: int = 1) -> F64:
