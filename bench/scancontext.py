@@ -8,8 +8,8 @@ The method, as the paper gives it (the choices its authors' code makes where the
    points above the ground (z in `base_link` + the base's height above the ground: the paper's heights; its
    code adds the KITTI sensor's 2 m to sensor-frame z), 0 where the bin is empty.
 2. Ring key: one number per ring, rotation invariant: the share of occupied bins (the paper, ψ = ‖r‖₀ / N_s)
-   or the mean of the ring (the authors' code). A KD-tree on the ring keys of the database gives the
-   `candidates` (10) nearest.
+   or the mean of the ring (the authors' code, the default: it measured better). A KD-tree on the ring keys
+   of the database gives the `candidates` (10) nearest.
 3. Distance: d(I_q, I_c) = 1 − (1/N) Σ_j cos(c_j^q, c_j^c) over the sector columns, minimised over all N_s
    circular column shifts of the candidate (N counts the columns non-empty in both, as the authors' code
    does, so empty sectors neither help nor hurt). All shifts at once: the sum of column cosines is a circular
@@ -67,7 +67,8 @@ class ScanContextConfig(ServiceConfig):
     ground_offset_m: float = Field(default=0.35, description="height of base_link above the ground (the simulated "
                                    "Segway's body origin); bin values are z_base + this")
     ring_key: Literal["occupancy", "mean"] = Field(
-        default="occupancy", description="occupancy: the paper's share of occupied bins; mean: the authors' code")
+        default="mean", description="mean: the authors' code (the default: on the small world 85.6 % within 5 m "
+        "against 81.8 % for occupancy, bench/RESULTS.md); occupancy: the paper's share of occupied bins")
     candidates: int = Field(default=10, ge=1, description="nearest ring keys compared by the full distance")
     db_min_travel_m: float = Field(default=1.0, ge=0, description="database: a training scan every this much travel")
 
@@ -106,7 +107,7 @@ def scan_context(points_base: NDArray[np.floating[Any]], cfg: ScanContextConfig)
     return flat.reshape(cfg.n_rings, cfg.n_sectors).astype(np.float32)
 
 
-def ring_key(desc: NDArray[np.floating[Any]], mode: str = "occupancy") -> F32Array:
+def ring_key(desc: NDArray[np.floating[Any]], mode: str = "mean") -> F32Array:
     """Rotation-invariant ring key of descriptor(s) (..., N_r, N_s) -> (..., N_r) float32: the share of non-empty
     bins per ring (`occupancy`, the paper's ‖r‖₀ / N_s) or the ring's mean height in m (`mean`)."""
     d = np.asarray(desc)
@@ -187,13 +188,16 @@ class ScanContextDb:
         self.T_map_base = np.stack(self._poses)
         self._tree = cKDTree(ring_key(self.descriptors, self.cfg.ring_key).astype(np.float64))
 
-    def query_descriptor(self, desc: NDArray[np.floating[Any]]) -> tuple[ScMatch, int]:
-        """Match a descriptor (N_r, N_s): the ScMatch and the best column shift (yaw = shift · 2π / N_s)."""
+    def query_descriptor(self, desc: NDArray[np.floating[Any]], exhaustive: bool = False) -> tuple[ScMatch, int]:
+        """Match a descriptor (N_r, N_s): the ScMatch and the best column shift (yaw = shift · 2π / N_s).
+        exhaustive: compare with every database entry instead of the ring-key candidates (the baseline)."""
         if self._tree is None:
             raise ScanContextError("ScanContextDb.query: call build() after add() and before query()")
-        k = min(self.cfg.candidates, len(self.descriptors))
-        _, idx = self._tree.query(ring_key(desc, self.cfg.ring_key).astype(np.float64), k=k)
-        idx = np.atleast_1d(idx)
+        if exhaustive:
+            idx = np.arange(len(self.descriptors))
+        else:
+            k = min(self.cfg.candidates, len(self.descriptors))
+            idx = np.atleast_1d(self._tree.query(ring_key(desc, self.cfg.ring_key).astype(np.float64), k=k)[1])
         dist = shift_distances(desc, self.descriptors[idx])
         best_shift = np.argmin(dist, axis=1)
         best = int(np.argmin(dist[np.arange(len(idx)), best_shift]))
@@ -204,10 +208,11 @@ class ScanContextDb:
         T = self.T_map_base[i] @ yaw_transform(yaw)
         return ScMatch(T_map_base=T, distance=float(dist[best, shift]), db_index=i), shift
 
-    def query(self, points_base: NDArray[np.floating[Any]]) -> ScMatch:
-        """Place a scan (points (N, 3) m in base_link): the retrieved training pose turned by the best shift."""
+    def query(self, points_base: NDArray[np.floating[Any]], exhaustive: bool = False) -> ScMatch:
+        """Place a scan (points (N, 3) m in base_link): the retrieved training pose turned by the best shift.
+        exhaustive: every database entry is compared (the baseline of the ring-key search; slow)."""
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        match, _ = self.query_descriptor(scan_context(points_base, self.cfg))
+        match, _ = self.query_descriptor(scan_context(points_base, self.cfg), exhaustive)
         self.query_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
         self.query_ms.append((time.perf_counter_ns() - t0) / 1e6)
         return match
@@ -232,13 +237,16 @@ def travel_subsample(positions: NDArray[np.floating[Any]], min_travel_m: float) 
 # ---------------------------------------------------------------------------------------------- evaluation
 
 
-def _stats(t_err: F64Array, r_err_deg: F64Array, ms: F64Array, cpu_ms: F64Array) -> dict[str, Any]:
+def _stats(t_err: F64Array, r_err_deg: F64Array, ms: F64Array, cpu_ms: F64Array, nearest_db_m: F64Array
+           ) -> dict[str, Any]:
+    """Error figures of one set of queries; `db_within_5m` (a database pose within 5 m of the truth) bounds what
+    any retrieval of a database pose can reach: the rest are places the training sessions never went."""
     if len(t_err) == 0:
         return {"frames": 0}
     return {"frames": len(t_err),
             "median_trans_m": float(np.median(t_err)), "mean_trans_m": float(np.mean(t_err)),
             "median_rot_deg": float(np.median(r_err_deg)), "mean_rot_deg": float(np.mean(r_err_deg)),
-            "within_5m": float(np.mean(t_err < 5.0)),
+            "within_5m": float(np.mean(t_err < 5.0)), "db_within_5m": float(np.mean(nearest_db_m < 5.0)),
             "median_query_ms": float(np.median(ms)), "mean_query_ms": float(np.mean(ms)),
             "median_query_cpu_ms": float(np.median(cpu_ms))}
 
@@ -260,8 +268,11 @@ def build_database(data: Path, train: Sequence[str], cfg: ScanContextConfig, pro
 
 
 def evaluate(data: Path, split_path: str | None, cfg: ScanContextConfig, query_stride: int,
-             progress: bool = True) -> dict[str, Any]:
-    """Build the database from the split's training sessions and query every query_stride-th test scan."""
+             progress: bool = True, baseline_stride: int = 0) -> dict[str, Any]:
+    """Build the database from the split's training sessions and query every query_stride-th test scan.
+    baseline_stride > 0: every baseline_stride-th of those is also matched exhaustively against the whole
+    database (no ring-key search), the baseline in the same run: what the candidate search costs in accuracy
+    and saves in time."""
     from tqdm import tqdm
 
     from common.nclt import NcltSession
@@ -274,40 +285,67 @@ def evaluate(data: Path, split_path: str | None, cfg: ScanContextConfig, query_s
     db = build_database(data, split.train, cfg, progress)
     build_s = time.perf_counter() - t0
     sessions: dict[str, Any] = {}
-    all_t, all_r, all_ms, all_cpu = [], [], [], []
+    db_xyz = cKDTree(db.T_map_base[:, :3, 3])
+    all_t, all_r, all_ms, all_cpu, all_near = [], [], [], [], []
+    base_db = ScanContextDb(cfg)  # the same entries; its own timing lists
+    base_db.descriptors, base_db.T_map_base, base_db._tree = db.descriptors, db.T_map_base, db._tree
+    base_t: list[float] = []
+    base_pairs: list[tuple[float, float]] = []  # (ring-key search, exhaustive) error on the same frames
     for date in split.test:
         s = NcltSession.open(data, date)
         t_err, r_err = [], []
+        near = db_xyz.query(s.T_map_base[::query_stride, :3, 3])[0]
         n0 = len(db.query_ms)
-        for i in tqdm(range(0, len(s), query_stride), desc=f"query {date}", unit="scan", disable=not progress,
-                      leave=False):
-            m = db.query(s.scan(i).points_base)
+        for q, i in enumerate(tqdm(range(0, len(s), query_stride), desc=f"query {date}", unit="scan",
+                                   disable=not progress, leave=False)):
+            points = s.scan(i).points_base
+            m = db.query(points)
             T_gt = s.T_map_base[i]
             t_err.append(float(np.linalg.norm(m.T_map_base[:3, 3] - T_gt[:3, 3])))
             r_err.append(float(np.degrees(rotation_angle(m.T_map_base[:3, :3], T_gt[:3, :3]))))
+            if baseline_stride and q % baseline_stride == 0:
+                b = base_db.query(points, exhaustive=True)
+                base_t.append(float(np.linalg.norm(b.T_map_base[:3, 3] - T_gt[:3, 3])))
+                base_pairs.append((t_err[-1], base_t[-1]))
         ms, cpu = np.asarray(db.query_ms[n0:]), np.asarray(db.query_cpu_ms[n0:])
-        sessions[date] = _stats(np.asarray(t_err), np.asarray(r_err), ms, cpu)
+        sessions[date] = _stats(np.asarray(t_err), np.asarray(r_err), ms, cpu, near)
         all_t += t_err
         all_r += r_err
         all_ms.append(ms)
         all_cpu.append(cpu)
-    overall = _stats(np.asarray(all_t), np.asarray(all_r), np.concatenate(all_ms), np.concatenate(all_cpu))
+        all_near.append(near)
+    overall = _stats(np.asarray(all_t), np.asarray(all_r), np.concatenate(all_ms), np.concatenate(all_cpu),
+                     np.concatenate(all_near))
+    baseline: dict[str, Any] = {"frames": len(base_t)}
+    if base_t:
+        pair = np.asarray(base_pairs)
+        baseline.update({
+            "within_5m": float(np.mean(pair[:, 1] < 5.0)), "median_trans_m": float(np.median(pair[:, 1])),
+            "search_within_5m_same_frames": float(np.mean(pair[:, 0] < 5.0)),
+            "median_query_ms": float(np.median(base_db.query_ms)),
+            "median_query_cpu_ms": float(np.median(base_db.query_cpu_ms)),
+            "speedup_of_search": float(np.median(base_db.query_ms) / overall["median_query_ms"])})
     return {"method": "scancontext", "world_id": world_id(data, split), "data": str(Path(data).resolve()),
             "split": split.to_json(), "config": cfg.model_dump(mode="json"), "query_stride": query_stride,
             "db_size": len(db), "db_build_s": build_s, "total_s": time.perf_counter() - t0,
-            "sessions": sessions, "overall": overall}
+            "sessions": sessions, "overall": overall, "exhaustive_baseline": baseline}
 
 
 def _table(result: dict[str, Any]) -> str:
     rows = [f"{'session':<12} {'frames':>6} {'med m':>7} {'mean m':>7} {'med °':>6} {'mean °':>7} {'<5 m':>6} "
-            f"{'ms/q':>6}"]
+            f"{'ms/q':>6} {'db<5 m':>7}"]
     for name, st in [*result["sessions"].items(), ("overall", result["overall"])]:
         if not st["frames"]:
             rows.append(f"{name:<12} {0:>6}")
             continue
         rows.append(f"{name:<12} {st['frames']:>6} {st['median_trans_m']:>7.2f} {st['mean_trans_m']:>7.2f} "
                     f"{st['median_rot_deg']:>6.2f} {st['mean_rot_deg']:>7.2f} {100 * st['within_5m']:>5.1f}% "
-                    f"{st['median_query_ms']:>6.2f}")
+                    f"{st['median_query_ms']:>6.2f} {100 * st['db_within_5m']:>6.1f}%")
+    b = result["exhaustive_baseline"]
+    if b["frames"]:
+        rows.append(f"exhaustive baseline on {b['frames']} of those frames: {100 * b['within_5m']:.1f}% within 5 m "
+                    f"(ring-key search {100 * b['search_within_5m_same_frames']:.1f}%), {b['median_query_ms']:.1f} "
+                    f"ms per query: the search is {b['speedup_of_search']:.1f}x faster")
     rows.append(f"database: {result['db_size']} scans (one per {result['config']['db_min_travel_m']:g} m), "
                 f"built in {result['db_build_s']:.1f} s; total {result['total_s']:.1f} s")
     return "\n".join(rows)
@@ -318,10 +356,14 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", metavar="DIR", help="NCLT root (real or simulated)")
     p.add_argument("--split", metavar="SPLIT", help="split file (default: the shipped paper split)")
-    p.add_argument("--query-stride", type=int, default=5, metavar="N", help="query every N-th test scan (5)")
+    p.add_argument("--query-stride", type=int, default=1, metavar="N",
+                   help="query every N-th test scan (1: every scan, the frames of Table I)")
     p.add_argument("--min-travel", type=float, metavar="M", help="database: a training scan every M m of travel")
     p.add_argument("--candidates", type=int, metavar="K", help="ring-key candidates compared in full")
-    p.add_argument("--ring-key", choices=["occupancy", "mean"], help="ring key (occupancy: the paper's)")
+    p.add_argument("--ring-key", choices=["occupancy", "mean"],
+                   help="ring key (mean: the authors' code; occupancy: the paper's)")
+    p.add_argument("--baseline-stride", type=int, default=10, metavar="B",
+                   help="also match every B-th query against the whole database (the baseline; 0: none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print one JSON object of the figures last")
     add_common_arguments(p)
@@ -341,7 +383,8 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.query_stride < 1:
         raise ConfigError(f"bench/scancontext.py: --query-stride must be >= 1, found {args.query_stride}")
     info = machine("numpy", "scipy")
-    result = evaluate(Path(args.data), args.split, cfg, args.query_stride, progress=not args.no_progress)
+    result = evaluate(Path(args.data), args.split, cfg, args.query_stride, progress=not args.no_progress,
+                      baseline_stride=max(args.baseline_stride, 0))
     result["machine"] = info
     print(_table(result))
     if args.json:

@@ -50,7 +50,7 @@ def reference_distances(q: np.ndarray, cands: np.ndarray) -> np.ndarray:
             total, used = 0.0, 0
             for j in range(n):
                 a, b = q[:, j].astype(float), c[:, (j + s) % n].astype(float)
-                na, nb = np.linalg.norm(a), np.linalg.norm(b)
+                na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
                 if na > 0 and nb > 0:
                     total += float(a @ b) / (na * nb)
                     used += 1
