@@ -376,7 +376,9 @@ class BevImage(Message):
 
     image (H, W) u8: 0 empty, 1-255 the highest point's z scaled over [z_min_m, z_max_m];
     resolution_m metres per pixel; size_m the window side; n_scans superimposed;
-    source_stamp_ns the newest scan in it.
+    source_stamp_ns the newest scan in it; window_reset when older scans were dropped for an odometry
+    gap or jump, reset_reason saying which (both added later with defaults: older payloads decode as
+    no reset).
     """
 
     SCHEMA = "BevImage"
@@ -388,6 +390,8 @@ class BevImage(Message):
     z_max_m: float = _scalar(float)
     n_scans: int = _scalar(int)
     source_stamp_ns: int = _scalar(int)
+    window_reset: bool = _scalar(bool, False)
+    reset_reason: str = _scalar(str, "")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
