@@ -1,4 +1,4 @@
-"""Pairing of scans with odometry and seeds in the MCL node (services.mcl.sync)."""
+"""Pairing of scans with odometry and seeds in the MCL node (common.stamp_sync)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from common.geometry import euler_to_matrix, make_transform
-from services.mcl.sync import OdometryBuffer, SeedBuffer
+from common.stamp_sync import OdometryBuffer, SeedBuffer
 
 
 def T(x: float, yaw: float) -> np.ndarray:

@@ -22,11 +22,11 @@ from common.errors import DecodeError, HylocError
 from common.geometry import Pose, euler_to_matrix, invert_transform, make_transform
 from common.log import get_logger
 from common.messages import Odometry, ParticleSet, PointCloud, PoseEstimate, PoseSeed, Transform
+from common.stamp_sync import OdometryBuffer, SeedBuffer
 from services.mcl.core import Estimate, NdtMcl
 from services.mcl.ndt_map import NdtMap
 from services.mcl.node_config import MclServiceConfig
 from services.mcl.seeding import Seed
-from services.mcl.sync import OdometryBuffer, SeedBuffer
 
 log = get_logger("mcl")
 

@@ -1,4 +1,4 @@
-"""Pairing of scans with odometry and seeds for the MCL node (DESIGN §6). Pure, thread-safe.
+"""Pairing of scans with odometry and seeds by stamp (DESIGN §6), for the bev and mcl nodes. Pure, thread-safe.
 
 - Odometry: the replayer sends a sample at every scan's exact stamp (before the scan); live, the
   pose at the scan stamp is interpolated between the bracketing 100 Hz samples.
