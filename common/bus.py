@@ -23,14 +23,14 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import msgpack
 import zenoh
 from pydantic import BaseModel, Field
 
 from common import topics
-from common.errors import BusError, ConfigError
+from common.errors import BusError, ConfigError, DecodeError
 from common.log import get_logger
 from common.messages import Message
 
@@ -39,6 +39,9 @@ log = get_logger("bus")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
+BAD_LOG_PERIOD_S = 10.0  # a flood of bad messages on one key logs once per this, with the count
+
+T = TypeVar("T")
 
 
 class BusConfig(BaseModel):
@@ -72,8 +75,10 @@ def _split_env(name: str) -> list[str] | None:
 
 
 def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
-                         listen: list[str] | None = None, connect: list[str] | None = None) -> BusConfig:
-    """Flags > env > the caller's defaults (e.g. the router listens on 7447) > BusConfig defaults."""
+                         listen: list[str] | None = None, connect: list[str] | None = None,
+                         file_data: dict[str, Any] | None = None, where: str = "bus flags") -> BusConfig:
+    """Flags > env > `file_data` (the `bus` section of --config FILE) > the caller's defaults (e.g. the
+    router listens on 7447) > BusConfig defaults."""
     data: dict[str, Any] = {}
     if mode:
         data["mode"] = mode
@@ -81,6 +86,7 @@ def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
         data["listen"] = listen
     if connect is not None:
         data["connect"] = connect
+    data.update(file_data or {})
     if os.environ.get("ZENOH_CONFIG"):
         data["bus_config"] = os.environ["ZENOH_CONFIG"]
     for env, k in (("HYLOC_CONNECT", "connect"), ("HYLOC_LISTEN", "listen")):
@@ -96,7 +102,7 @@ def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
     try:
         bc = BusConfig.model_validate(data)
     except Exception as e:
-        raise ConfigError(f"bus flags: {e}") from e
+        raise ConfigError(f"{where}: {e}") from e
     if bc.mode not in MODES:
         raise ConfigError(f"--mode: expected one of {list(MODES)}, found {bc.mode!r}")
     for flag, eps in (("--connect", bc.connect), ("--listen", bc.listen)):
@@ -273,8 +279,11 @@ class Subscription:
         self._sub: Any = session.declare_subscriber(key_expr, self._callback)
 
     def _callback(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        rec = Received(str(sample.key_expr), payload, str(sample.encoding), time.time_ns())
+        self.offer(Received(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding), time.time_ns()))
+
+    def offer(self, rec: Received) -> None:
+        """What the Zenoh callback does with a sample (tests hand samples in here without a network)."""
+        payload = rec.payload
         self._stats.count_in(rec.key, len(payload))
         if self._on_sample is not None:
             try:
@@ -317,6 +326,87 @@ class Subscription:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+
+
+class TypedDecoder(Generic[T]):
+    """Decodes payloads with `decode` (e.g. `Odometry.decode`); a DecodeError is counted in the service's
+    `bad` counter and logged, once per key and at most every `period_s` (with how many were not logged),
+    and gives None: a node logs a bad message, counts it, and goes on (DESIGN §4)."""
+
+    def __init__(self, decode: Callable[[bytes], T], stats: ServiceStats, *, period_s: float = BAD_LOG_PERIOD_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._decode = decode
+        self._stats = stats
+        self._period_s = period_s
+        self._clock = clock
+        self._last_log: dict[str, float] = {}
+        self._unlogged: dict[str, int] = collections.defaultdict(int)
+        self._lock = threading.Lock()
+
+    def __call__(self, rec: Received) -> T | None:
+        try:
+            return self._decode(rec.payload)
+        except DecodeError as e:
+            self._stats.count_bad()
+            self._log(rec.key, e)
+            return None
+
+    def _log(self, key: str, e: DecodeError) -> None:
+        now = self._clock()
+        with self._lock:  # callbacks of several keys may run on several Zenoh threads
+            last = self._last_log.get(key)
+            if last is not None and now - last < self._period_s:
+                self._unlogged[key] += 1
+                return
+            self._last_log[key] = now
+            more = self._unlogged.pop(key, 0)
+        log.warning("%s: dropped a bad message: %s%s", key, e,
+                    f" ({more} more bad on this key not logged since)" if more else "")
+
+
+class TypedSubscription(Generic[T]):
+    """A subscription that hands on decoded messages (see `Bus.subscribe_typed`).
+
+    With a handler (capacity 0) every good message goes to `handler(msg, rec)` on the Zenoh thread (keep
+    it quick). Queued (capacity > 0, no handler), `get()` decodes off the Zenoh thread — a 1 MB scan is
+    not decoded where it would hold up the session.
+    """
+
+    def __init__(self, sub: Subscription, decode: TypedDecoder[T]) -> None:
+        self.sub = sub
+        self.decode = decode
+
+    @property
+    def dropped(self) -> int:
+        return self.sub.dropped
+
+    def offer(self, rec: Received) -> None:
+        self.sub.offer(rec)
+
+    def get(self, timeout: float | None = None) -> tuple[T, Received] | None:
+        """The oldest good queued message and its sample, waiting up to `timeout` s (None: forever) in
+        all; bad ones on the way are counted and skipped. None if no good one came in time."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            rec = self.sub.get(left)
+            if rec is None:
+                return None
+            msg = self.decode(rec)
+            if msg is not None:
+                return msg, rec
+
+    def __len__(self) -> int:
+        return len(self.sub)
+
+    def undeclare(self) -> None:
+        self.sub.undeclare()
+
+
+def _decoder_of(schema: Any) -> Callable[[bytes], Any]:
+    """A Message class decodes with its `decode`; any other callable is a decoder itself."""
+    decode = getattr(schema, "decode", None)
+    return decode if callable(decode) else schema
 
 
 # ---------------------------------------------------------------- the session
@@ -387,6 +477,29 @@ class Bus:
         self._closables.append(sub)
         self._subscribes.append(key_expr)
         return sub
+
+    def subscribe_typed(self, key_expr: str, schema: type[T] | Callable[[bytes], T],
+                        handler: Callable[[T, Received], None] | None = None, *, capacity: int | None = None,
+                        **kwargs: Any) -> TypedSubscription[T]:
+        """Subscribe and decode every payload as `schema` (a Message class, or a `bytes -> T` decoder).
+
+        With `handler`: called as handler(msg, rec) for every good message on the Zenoh thread (capacity
+        defaults to 0: no queue). Without: messages queue (capacity default 1024) for `get()`. Either way
+        a payload that does not decode is counted in `stats.bad`, logged rate-limited per key, and skipped.
+        """
+        decoder: TypedDecoder[T] = TypedDecoder(_decoder_of(schema), self.stats)
+        if handler is None:
+            sub = self.subscribe(key_expr, capacity=1024 if capacity is None else capacity, **kwargs)
+            return TypedSubscription(sub, decoder)
+        if capacity:
+            raise ValueError(f"{key_expr}: subscribe_typed takes a handler or a queue (capacity), not both")
+
+        def on_sample(rec: Received) -> None:
+            msg = decoder(rec)
+            if msg is not None:
+                handler(msg, rec)
+
+        return TypedSubscription(self.subscribe(key_expr, capacity=0, on_sample=on_sample, **kwargs), decoder)
 
     def queryable(self, key_expr: str, handler: Callable[[zenoh.Query], None]) -> Any:
         q = self.session.declare_queryable(key_expr, handler)

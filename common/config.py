@@ -44,12 +44,33 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def build_config(model: type[C], file: str | Path | None = None, overrides: dict[str, Any] | None = None) -> C:
-    """Defaults <- file <- overrides (None values in overrides are ignored: flag not given)."""
+def merge_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """`data` with `overrides` laid over it, nested dicts merged key by key (a nested model's flag, e.g.
+    {"filter": {"init": "pose"}}, keeps the file's other filter keys); None means "flag not given"."""
+    out = dict(data)
+    for k, v in overrides.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            base = out.get(k)
+            merged = merge_overrides(base if isinstance(base, dict) else {}, v)
+            if merged or isinstance(base, dict):
+                out[k] = merged
+            continue
+        out[k] = v
+    return out
+
+
+def build_config(model: type[C], file: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                 *, elsewhere: tuple[str, ...] = ()) -> C:
+    """Defaults <- file <- overrides (None values in overrides are ignored: flag not given).
+
+    `elsewhere`: top-level keys of the file that another model reads (the `bus` section of a bus command).
+    """
     data: dict[str, Any] = read_config_file(file) if file else {}
-    for k, v in (overrides or {}).items():
-        if v is not None:
-            data[k] = v
+    for k in elsewhere:
+        data.pop(k, None)
+    data = merge_overrides(data, overrides or {})
     try:
         return model.model_validate(data)
     except ValidationError as e:

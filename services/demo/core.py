@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pydantic import Field
 
 from common.config import ServiceConfig
+from common.errors import HylocError
 
 #: the parts of the full pipeline, in data-flow order, with the command that provides each
 PIPELINE = (
@@ -31,6 +32,16 @@ class DemoConfig(ServiceConfig):
     session: str = Field("2012-02-12", description="test session to replay")
     duration_s: float = Field(60.0, gt=0, description="seconds of the session to replay")
     rate: float | None = Field(None, description="replay rate; null = as fast as possible")
+
+
+class DemoError(HylocError):
+    """A step of the demo failed: a service that did not start or exited non-zero (one line, naming it)."""
+
+
+def last_line(text: str) -> str:
+    """The last non-blank line of a log (what a one-line error quotes), or "(no output)"."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return lines[-1] if lines else "(no output)"
 
 
 @dataclass(frozen=True)

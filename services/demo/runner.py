@@ -4,16 +4,18 @@ session through them, record everything, and report."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 from common.messages import PoseEstimate, PoseStamped
 from common.recording import read_recording, recording_summary
-from services.demo.core import DemoConfig, LocalisationReport, localisation_report, plan
+from services.demo.core import DemoConfig, DemoError, LocalisationReport, last_line, localisation_report, plan
 
 
 def _free_port() -> int:
@@ -34,7 +36,6 @@ class Services:
         return [sys.executable, "-m", module, *args]
 
     def env(self) -> dict[str, str]:
-        import os
         e = dict(os.environ)
         e["HYLOC_CONNECT"] = f"tcp/127.0.0.1:{self.port}"
         e["PYTHONUNBUFFERED"] = "1"
@@ -50,20 +51,54 @@ class Services:
             deadline = time.monotonic() + timeout
             while wait_for not in log.read_text(errors="replace"):
                 if p.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"{name} did not start; see {log}:\n{log.read_text(errors='replace')[-2000:]}")
+                    why = f"exited with code {p.returncode}" if p.poll() is not None else \
+                        f"not up after {timeout:.0f} s"
+                    raise DemoError(f"{name} did not start ({why}): {last_line(log.read_text(errors='replace'))} "
+                                    f"(log: {log})")
                 time.sleep(0.1)
         print(f"  started {name:<9} -> {log}", flush=True)
 
     def run(self, name: str, *args: str, timeout: float = 3600.0) -> str:
         """Run a command to completion in the foreground (its output streams to the terminal)."""
-        r = subprocess.run(self.cmd(*args), env=self.env(), timeout=timeout, stdout=subprocess.PIPE,
-                           stderr=None, text=True)
-        if r.returncode != 0:
-            raise RuntimeError(f"{name} failed with exit code {r.returncode}:\n{r.stdout[-2000:]}")
-        return r.stdout
+        p = subprocess.Popen(self.cmd(*args), env=self.env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        out, err = bytearray(), bytearray()
+
+        def tee() -> None:  # stderr (progress bars, the error line) still reaches the terminal; keep its end
+            assert p.stderr is not None
+            fd = p.stderr.fileno()
+            for chunk in iter(lambda: os.read(fd, 4096), b""):
+                sys.stderr.buffer.write(chunk)
+                sys.stderr.buffer.flush()
+                err[:] = err[-4096:] + chunk
+
+        def collect() -> None:
+            assert p.stdout is not None
+            out.extend(p.stdout.read())
+
+        readers = [threading.Thread(target=f, daemon=True) for f in (tee, collect)]
+        for t in readers:
+            t.start()
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired as e:
+            p.kill()
+            raise DemoError(f"{name} did not finish within {timeout:.0f} s") from e
+        for t in readers:
+            t.join(5)
+        text = out.decode(errors="replace")
+        if p.returncode != 0:
+            raise DemoError(f"{name} failed with exit code {p.returncode}: "
+                            f"{last_line(err.decode(errors='replace') or text)}")
+        return text
 
     def stop_all(self) -> None:
-        for _name, p, log in reversed(self.procs):
+        """Stop every child; one that had already exited non-zero on its own is a DemoError (after all
+        the others are stopped)."""
+        failed: list[str] = []
+        for name, p, log in reversed(self.procs):
+            if p.poll() is not None and p.returncode != 0:
+                failed.append(f"{name} exited with code {p.returncode}: {last_line(log.read_text(errors='replace'))} "
+                              f"(log: {log})")
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
                 try:
@@ -74,6 +109,8 @@ class Services:
             if last:
                 print(f"  {last[-1]}", flush=True)
         self.procs.clear()
+        if failed:
+            raise DemoError("; ".join(failed))
 
 
 def report_localisation(recording: Path, png: Path) -> LocalisationReport:
@@ -161,7 +198,7 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
         svc.start("recorder", "record", "-o", str(recording), wait_for="recorder: recording")
         replay_args = ["replay", "nclt", "--data", str(data), "--session", cfg.session, "--end", str(cfg.duration_s)]
         if has_mcl:
-            from services.mcl.ndt_map import NdtMap
+            from common.ndt_map import NdtMap
             wid = NdtMap.load(map_path).world_id
             svc.start("mcl", "mcl", "--map", str(map_path), "--init", "fixed", wait_for="mcl: init", timeout=120)
             # System 1 (bev + gp) is a later issue: until then seeds are ground truth + 10 m noise
@@ -172,11 +209,16 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
             replay_args += ["--rate", "max" if cfg.rate is None else str(cfg.rate)]
             how = f"at rate {cfg.rate or 'max'}"
         print(f"[4] replaying {cfg.duration_s:.0f} s of test session {cfg.session} {how}", flush=True)
-        replay = subprocess.Popen(svc.cmd(*replay_args), env=svc.env())
-        time.sleep(3.0)
-        print("[5] hyloc status while replaying:", flush=True)
-        print(svc.run("status", "status", "--window", "1.5"), flush=True)
-        replay.wait()
+        replay_log = out / "logs" / "replayer.err.log"
+        with open(replay_log, "wb") as err:  # the replayer's stdout (its summary) goes to the terminal
+            replay = subprocess.Popen(svc.cmd(*replay_args), env=svc.env(), stderr=err)
+            time.sleep(3.0)
+            print("[5] hyloc status while replaying:", flush=True)
+            print(svc.run("status", "status", "--window", "1.5"), flush=True)
+            replay.wait()
+        if replay.returncode != 0:
+            raise DemoError(f"replayer failed with exit code {replay.returncode}: "
+                            f"{last_line(replay_log.read_text(errors='replace'))} (log: {replay_log})")
         time.sleep(0.5)
     finally:
         print("[6] stopping services", flush=True)

@@ -6,8 +6,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from common.bus import add_bus_arguments, bus_config_from_args
-from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
+from common.bus import add_bus_arguments
+from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
 from common.errors import ConfigError
 from services.mcl.node_config import MclServiceConfig
 
@@ -44,13 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = resolve_config(MclServiceConfig, args, {"map": args.map, "rng_seed": args.rng_seed, "pose": args.pose})
-    if args.init is not None:
-        cfg.filter.init = args.init
-    if args.particles is not None:
-        cfg.filter.n_sys2 = args.particles
-    bus_cfg = bus_config_from_args(args)
-    if maybe_dump(cfg, args):
+    cfg = resolve_config(MclServiceConfig, args, {"map": args.map, "rng_seed": args.rng_seed, "pose": args.pose,
+                                                  "filter": {"init": args.init, "n_sys2": args.particles}})
+    bus_cfg = resolve_bus(args)
+    if maybe_dump(cfg, args, bus_cfg):
         return 0
     if not cfg.map:
         raise ConfigError("mcl: --map MAP is required (build one with `hyloc map build`)")

@@ -18,21 +18,21 @@ import zenoh
 
 from common import topics
 from common.bus import Bus, BusConfig, Received
-from common.errors import DecodeError, HylocError
+from common.errors import ConfigError, DecodeError
 from common.geometry import Pose, euler_to_matrix, invert_transform, make_transform
 from common.log import get_logger
 from common.messages import Odometry, ParticleSet, PointCloud, PoseEstimate, PoseSeed, Transform
+from common.ndt_map import NdtMap
 from common.stamp_sync import OdometryBuffer, SeedBuffer
 from services.mcl.core import Estimate, NdtMcl
-from services.mcl.ndt_map import NdtMap
 from services.mcl.node_config import MclServiceConfig
-from services.mcl.seeding import Seed
+from services.mcl.seeding import PosePrior
 
 log = get_logger("mcl")
 
 
-def seed_from_message(m: PoseSeed) -> Seed:
-    return Seed(position=np.array(m.position), position_cov=np.array(m.position_cov),
+def seed_from_message(m: PoseSeed) -> PosePrior:
+    return PosePrior(position=np.array(m.position), position_cov=np.array(m.position_cov),
                 quaternion=np.array(m.quaternion), orientation_cov=np.array(m.orientation_cov),
                 source_stamp_ns=m.source_stamp_ns)
 
@@ -53,46 +53,34 @@ class MclNode:
     def __init__(self, bus: Bus, cfg: MclServiceConfig, ndt_map: NdtMap) -> None:
         self.bus, self.cfg, self.map = bus, cfg, ndt_map
         self.core = NdtMcl(ndt_map, cfg.filter, np.random.default_rng(cfg.rng_seed))
-        if cfg.filter.init == "pose":
-            if cfg.pose is None:
-                raise HylocError("mcl: --init pose needs --pose X,Y,Z,YAW")
+        try:  # MclServiceConfig validates this; a caller may have assigned cfg.filter since
+            cfg.check()
+        except ValueError as e:
+            raise ConfigError(f"mcl: {e}") from e
+        if cfg.filter.init == "pose" and cfg.pose is not None:
             self.core.initialise_pose(pose_matrix(cfg.pose))
         self.odom = OdometryBuffer()
-        self.seeds: SeedBuffer[Seed] = SeedBuffer()
+        self.seeds: SeedBuffer[PosePrior] = SeedBuffer()
         self.updates = 0
         self.status_counts: dict[str, int] = {}
         self.no_odometry = 0
         self.seeds_of_other_world = 0
-        self._resets: list[Seed | None] = []
+        self._resets: list[PosePrior | None] = []
         self._reset_lock = threading.Lock()
-        self.scans = bus.subscribe(bus.key(topics.LIDAR_POINTS), capacity=64)
-        bus.subscribe(bus.key(topics.ODOM), capacity=0, on_sample=self._on_odom)
-        bus.subscribe(bus.key(topics.GP_SEED), capacity=0, on_sample=self._on_seed)
+        self.scans = bus.subscribe_typed(bus.key(topics.LIDAR_POINTS), PointCloud, capacity=64)
+        self.odom_sub = bus.subscribe_typed(bus.key(topics.ODOM), Odometry, self._on_odom)
+        self.seed_sub = bus.subscribe_typed(bus.key(topics.GP_SEED), PoseSeed, self._on_seed)
         self.pub_pose = bus.publisher(bus.key(topics.MCL_POSE))
         self.pub_particles = bus.publisher(bus.key(topics.MCL_PARTICLES))
         self.pub_tf = bus.publisher(bus.key(topics.TF_MAP_ODOM))
         bus.queryable(bus.key(topics.MCL_RESET), self._on_reset)
 
     # -------------------------------------------------------------- callbacks (Zenoh threads: quick)
-    def _bad(self, rec: Received, e: Exception) -> None:
-        self.bus.stats.count_bad()
-        log.warning("%s: dropped a bad message: %s", rec.key, e)
-
-    def _on_odom(self, rec: Received) -> None:
-        try:
-            m = Odometry.decode(rec.payload)
-        except DecodeError as e:
-            self._bad(rec, e)
-            return
+    def _on_odom(self, m: Odometry, rec: Received) -> None:
         if not self.odom.add(m.stamp_ns, m.T_odom_base.matrix()):
             log.debug("odometry out of order at %d", m.stamp_ns)
 
-    def _on_seed(self, rec: Received) -> None:
-        try:
-            m = PoseSeed.decode(rec.payload)
-        except DecodeError as e:
-            self._bad(rec, e)
-            return
+    def _on_seed(self, m: PoseSeed, rec: Received) -> None:
         if m.world_id != self.map.world_id:
             self.seeds_of_other_world += 1
             if self.seeds_of_other_world == 1:
@@ -130,7 +118,7 @@ class MclNode:
                 return T
             time.sleep(0.005)
 
-    def _seed_for(self, stamp_ns: int) -> Seed | None:
+    def _seed_for(self, stamp_ns: int) -> PosePrior | None:
         if self.cfg.filter.init not in ("gp", "fixed"):
             return None
         seed = self.seeds.wait_exact(stamp_ns, self.cfg.seed_wait_s)
@@ -140,13 +128,8 @@ class MclNode:
                 seed = None
         return seed
 
-    def process(self, rec: Received) -> Estimate | None:
-        """One scan through the filter; returns the estimate (None when the scan was dropped)."""
-        try:
-            scan = PointCloud.decode(rec.payload)
-        except DecodeError as e:
-            self._bad(rec, e)
-            return None
+    def process(self, scan: PointCloud) -> Estimate | None:
+        """One scan through the filter; returns the estimate (None when the scan was skipped)."""
         t = scan.stamp_ns
         T_odom = self._odometry_at(t)
         if T_odom is None:
@@ -168,9 +151,9 @@ class MclNode:
     def run(self) -> None:
         while not self.bus.stop.is_set():
             self._apply_resets()
-            rec = self.scans.get(timeout=0.1)
-            if rec is not None:
-                self.process(rec)
+            got = self.scans.get(timeout=0.1)
+            if got is not None:
+                self.process(got[0])
 
     def summary(self) -> str:
         t = self.bus.stats.totals()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from common.config import ServiceConfig
 from services.mcl.config import MclConfig
@@ -25,3 +25,13 @@ class MclServiceConfig(ServiceConfig):
         if v is not None and len(v) != 4:
             raise ValueError(f"pose is X,Y,Z,YAW (4 numbers), found {len(v)}")
         return v
+
+    @model_validator(mode="after")
+    def _pose_for_pose_mode(self) -> MclServiceConfig:
+        self.check()
+        return self
+
+    def check(self) -> None:
+        """The cross-field rules (also for a config whose nested filter was assigned to after validation)."""
+        if self.filter.init == "pose" and self.pose is None:
+            raise ValueError("filter.init pose (--init pose) needs pose (--pose X,Y,Z,YAW)")

@@ -6,8 +6,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from common.bus import add_bus_arguments, bus_config_from_args
-from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
+from common.bus import add_bus_arguments
+from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
 from services.recorder.config import RecorderConfig
 
 
@@ -30,8 +30,8 @@ def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(RecorderConfig, args, {"output": args.output, "keys": args.keys,
                                                 "duration_s": args.duration})
-    bus_cfg = bus_config_from_args(args)
-    if maybe_dump(cfg, args):
+    bus_cfg = resolve_bus(args)
+    if maybe_dump(cfg, args, bus_cfg):
         return 0
     from services.recorder.node import run_recorder
     return run_recorder(cfg, bus_cfg)

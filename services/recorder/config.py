@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from common import topics
 from common.config import ServiceConfig
@@ -23,3 +23,21 @@ class RecorderConfig(ServiceConfig):
         if not v:
             raise ValueError("at least one key expression")
         return v
+
+
+class RecordingToolConfig(ServiceConfig):
+    """`hyloc recording recover|info`: its arguments, so --dump-config shows them and --config sets them."""
+
+    cmd: str = Field("info", pattern="^(recover|info)$", description="recover or info")
+    broken: str | None = Field(None, description="recover: the truncated MCAP to read")
+    fixed: str | None = Field(None, description="recover: the finished MCAP to write")
+    file: str | None = Field(None, description="info: the recording to describe")
+    json_output: bool = Field(False, description="info: print JSON")
+
+    @model_validator(mode="after")
+    def _files_of_the_command(self) -> RecordingToolConfig:
+        need = ("broken", "fixed") if self.cmd == "recover" else ("file",)
+        missing = [k for k in need if not getattr(self, k)]
+        if missing:
+            raise ValueError(f"recording {self.cmd} needs {' and '.join(missing)}")
+        return self

@@ -23,41 +23,19 @@ def run_recorder(cfg: RecorderConfig, bus_cfg: BusConfig) -> int:
     with Bus("recorder", bus_cfg) as bus:
         subs = [bus.subscribe(k, capacity=cfg.queue_messages, max_bytes=cfg.queue_bytes) for k in cfg.keys]
         print(f"recorder: recording {', '.join(cfg.keys)} -> {cfg.output} ({bus.endpoints()})", flush=True)
-        deadline = time.monotonic() + cfg.duration_s if cfg.duration_s else None
+        deadline = time.time_ns() + int(cfg.duration_s * 1e9) if cfg.duration_s else None
         try:
-            while not bus.stop.is_set():
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                got = False
-                for sub in subs:
-                    rec = sub.get(timeout=0.05 if len(subs) == 1 else 0.0)
-                    if rec is not None:
-                        core.on_sample(rec)
-                        got = True
-                        # drain what is queued without waiting, up to a bound so flushes stay timely
-                        for _ in range(256):
-                            more = sub.get(timeout=0)
-                            if more is None:
-                                break
-                            core.on_sample(more)
-                if not got and len(subs) > 1:
-                    time.sleep(0.01)
-                core.tick(time.time_ns())
+            core.run(subs, stop=bus.stop.is_set, clock_ns=time.time_ns, deadline_ns=deadline)
         finally:
-            # Unsubscribe first so nothing arrives after the drain, then write what is queued.
-            for sub in subs:
-                sub.undeclare()
-            for sub in subs:
-                for rec in sub.drain():
-                    core.on_sample(rec)
-            dropped = sum(s.dropped for s in subs)
-            writer.add_metadata("hyloc.recorder.stats", {
-                "recorded": str(core.counts.recorded), "bytes": str(core.counts.bytes),
-                "dropped": str(dropped), "foreign": str(writer.stats.foreign),
-                "bad_header": str(writer.stats.bad_header)})
-            core.finish()
+            c = core.counts
+            try:
+                writer.add_metadata("hyloc.recorder.stats", {
+                    "recorded": str(c.recorded), "bytes": str(c.bytes), "dropped": str(c.dropped),
+                    "foreign": str(writer.stats.foreign), "bad_header": str(writer.stats.bad_header)})
+            finally:
+                core.finish()
             t = bus.stats.totals()
-            print(f"recorder: done: messages in {t['in']}, recorded {core.counts.recorded}, "
-                  f"dropped {dropped}, bad {writer.stats.bad_header}, foreign {writer.stats.foreign} "
+            print(f"recorder: done: messages in {t['in']}, recorded {c.recorded}, "
+                  f"dropped {c.dropped}, bad {writer.stats.bad_header}, foreign {writer.stats.foreign} "
                   f"-> {cfg.output}", flush=True)
     return 0

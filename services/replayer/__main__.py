@@ -6,10 +6,10 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from common.bus import Bus, add_bus_arguments, bus_config_from_args
-from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
-from common.topics import key_matches
-from services.replayer.core import ReplayTimingConfig, Timeline, parse_rate
+from common.bus import add_bus_arguments
+from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
+from services.replayer.config import ReplayConfig
+from services.replayer.core import parse_rate
 
 
 def _add_timing(p: argparse.ArgumentParser) -> None:
@@ -20,14 +20,14 @@ def _add_timing(p: argparse.ArgumentParser) -> None:
     g.add_argument("--start", type=float, metavar="S", help="start S seconds after the first message")
     g.add_argument("--end", type=float, metavar="S", help="stop S seconds after the first message")
     g.add_argument("--loop", action="store_true", default=None, help="start again at the end")
-    g.add_argument("--wait-subscribers", type=float, default=5.0, metavar="S",
+    g.add_argument("--wait-subscribers", type=float, metavar="S",
                    help="wait up to S seconds for a subscriber before starting (default 5)")
-    g.add_argument("--lockstep", action="store_true",
+    g.add_argument("--lockstep", action="store_true", default=None,
                    help="publish the next scan only after the mcl/pose of the previous one arrived (as fast as "
                         "the slowest service; ignores --rate); the messages between two scans go out at once")
-    g.add_argument("--lockstep-timeout", type=float, default=10.0, metavar="S",
+    g.add_argument("--lockstep-timeout", type=float, metavar="S",
                    help="under --lockstep, go on after S seconds without a pose (default 10)")
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Publish every recorded message on its recorded key, byte-identical, "
                                    "paced by the recorded receive times. Example: "
                                    "hyloc replay mcap run.mcap --rate max --topics 'hyloc/*/lidar/**'")
-    m.add_argument("file", help="MCAP recording (hyloc record)")
+    m.add_argument("file", nargs="?", help="MCAP recording (hyloc record)")
     m.add_argument("--topics", nargs="+", metavar="K", help="key expressions to replay (default: all)")
     _add_timing(m)
     add_bus_arguments(m)
@@ -50,8 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Publish a session's scans on lidar/points, odometry on odom (100 Hz, "
                                    "and once at each scan's stamp before the scan), ground truth at each "
                                    "scan's stamp (before the scan), and replay/status.")
-    n.add_argument("--data", required=True, metavar="DIR", help="NCLT root (any layout of NCLT_FORMAT.md)")
-    n.add_argument("--session", required=True, metavar="D", help="session date, e.g. 2012-02-12")
+    n.add_argument("--data", metavar="DIR", help="NCLT root (any layout of NCLT_FORMAT.md; required)")
+    n.add_argument("--session", metavar="D", help="session date, e.g. 2012-02-12 (required)")
     n.add_argument("--topics", nargs="+", metavar="K", help="key expressions to replay (default: all)")
     _add_timing(n)
     add_bus_arguments(n)
@@ -61,31 +61,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    timing = resolve_config(ReplayTimingConfig, args, {
-        "rate": "max" if args.lockstep else args.rate, "start_s": args.start, "end_s": args.end,
-        "loop": args.loop, "topics": args.topics})
-    bus_cfg = bus_config_from_args(args)
-    if maybe_dump(timing, args):
+    cfg = resolve_config(ReplayConfig, args, {
+        "source": args.source, "file": getattr(args, "file", None), "data": getattr(args, "data", None),
+        "session": getattr(args, "session", None), "rate": args.rate, "start_s": args.start, "end_s": args.end,
+        "loop": args.loop, "topics": args.topics, "wait_subscribers_s": args.wait_subscribers,
+        "lockstep": args.lockstep, "lockstep_timeout_s": args.lockstep_timeout, "progress": args.progress})
+    bus_cfg = resolve_bus(args)
+    if maybe_dump(cfg, args, bus_cfg):
         return 0
-    if args.source == "mcap":
+    from services.replayer.node import ReplaySource, run_replay
+
+    source: ReplaySource
+    if cfg.source == "mcap":  # opened before the bus: a bad input fails without touching it
         from services.replayer.mcap_source import McapSource
-        src = McapSource(args.file)
-        own_status = not any(k.endswith("/replay/status") for k in src.keys)
-        with Bus("replayer", bus_cfg) as bus:
-            from services.replayer.node import ReplayNode, summary_line
-            node = ReplayNode(bus, source="mcap", session=str(args.file), total=src.total, rate=timing.rate,
-                              publish_status=own_status)
-            if args.lockstep:
-                node.enable_lockstep(args.lockstep_timeout)
-            print(f"replayer: {args.file} ({src.total} messages, {len(src.keys)} keys) at rate "
-                  f"{timing.rate or 'max'} ({bus.endpoints()})", flush=True)
-            replayed = [k for k in src.keys if timing.topics is None or any(key_matches(e, k) for e in timing.topics)]
-            rc = node.run(Timeline(src, timing), wait_key=replayed[0] if replayed else None,
-                          wait_s=args.wait_subscribers, progress=not args.no_progress)
-            print(summary_line(node), flush=True)
-            return rc
-    from services.replayer.nclt_source import run_nclt_replay
-    return run_nclt_replay(args, timing, bus_cfg)
+        assert cfg.file is not None  # ReplayConfig's validator
+        source = McapSource(cfg.file)
+    else:
+        from common.nclt import NcltSession
+        from services.replayer.nclt_source import NcltSource
+        assert cfg.data is not None and cfg.session is not None
+        source = NcltSource(NcltSession.open(cfg.data, cfg.session), bus_cfg.robot)
+    return run_replay(cfg, bus_cfg, source)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

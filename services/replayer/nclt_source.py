@@ -11,18 +11,16 @@ stays continuous; ground truth jumps back to the start, which `replay/status` an
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Iterator
 from functools import partial
 
 import numpy as np
 
 from common import topics
-from common.bus import Bus, BusConfig
 from common.geometry import Pose, invert_transform, matrix_to_quat
 from common.messages import Message, Odometry, PointCloud, PoseStamped
 from common.nclt import NcltSession
-from services.replayer.core import ReplayItem, ReplayTimingConfig, Timeline
+from services.replayer.core import ReplayItem, ReplayTimingConfig
 
 ODOM, SCAN_ODOM, GT, SCAN = 0, 1, 2, 3
 
@@ -52,6 +50,18 @@ class NcltSource:
         self._q_odom = matrix_to_quat(s.odometry.T[:, :3, :3])
         self._q_scan_odom = matrix_to_quat(s.T_odom_base[:, :3, :3])
         self._q_gt = matrix_to_quat(s.T_map_base[:, :3, :3])
+        self.kind = "nclt"
+        self.label = session.date
+        self.publishes_status = True
+
+    def wait_key(self, cfg: ReplayTimingConfig) -> str | None:
+        return self.keys[SCAN]
+
+    def describe(self) -> str:
+        s = self.session
+        skipped = {k: v for k, v in s.skipped.items() if v}
+        return (f"NCLT {s.paths.root} session {s.date}: {len(s)} scans ({s.duration_s:.0f} s)"
+                f"{f', skipped {skipped}' if skipped else ''}")
 
     def count_in_window(self, cfg: ReplayTimingConfig) -> int:
         rel = self.stamps - self.stamps[0]
@@ -96,30 +106,3 @@ class NcltSource:
         makers = {ODOM: self._odom, SCAN_ODOM: self._scan_odom, GT: self._gt, SCAN: self._scan}
         for t, k, i in zip(self.stamps.tolist(), self.kinds.tolist(), self.index.tolist(), strict=True):
             yield ReplayItem(t_ns=t, key=self.keys[k], build=partial(makers[k], i), is_scan=k == SCAN)
-
-
-def run_nclt_replay(args: argparse.Namespace, timing: ReplayTimingConfig, bus_cfg: BusConfig) -> int:
-    from services.replayer.node import ReplayNode, summary_line
-
-    session = NcltSession.open(args.data, args.session)
-    with Bus("replayer", bus_cfg) as bus:
-        src = NcltSource(session, bus.robot)
-        total = src.count_in_window(timing)
-        node = ReplayNode(bus, source="nclt", session=args.session, total=total, rate=timing.rate)
-        if args.lockstep:
-            node.enable_lockstep(args.lockstep_timeout)
-        skipped = {k: v for k, v in session.skipped.items() if v}
-        print(f"replayer: NCLT {args.data} session {args.session}: {len(session)} scans "
-              f"({session.duration_s:.0f} s), {total} messages at rate {timing.rate or 'max'}"
-              f"{f', skipped {skipped}' if skipped else ''} ({bus.endpoints()})", flush=True)
-        last_pass = [0]
-
-        def on_published(s) -> None:  # type: ignore[no-untyped-def]
-            if s.pass_index != last_pass[0]:
-                last_pass[0] = s.pass_index
-                node.events.append({"type": "loop", "pass": s.pass_index, "stamp_ns": s.item.t_ns + s.shift_ns})
-
-        rc = node.run(Timeline(src, timing), wait_key=src.keys[SCAN], wait_s=args.wait_subscribers,
-                      on_published=on_published, progress=not args.no_progress)
-        print(summary_line(node), flush=True)
-        return rc

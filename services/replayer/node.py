@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Iterable
+from typing import Any, Protocol
 
 from tqdm import tqdm
 
 from common import topics
-from common.bus import Bus, Publisher, wait_for_subscribers
+from common.bus import Bus, BusConfig, Publisher, TypedSubscription, wait_for_subscribers
 from common.errors import DecodeError, HylocError
 from common.log import get_logger
 from common.messages import Message, PoseEstimate, ReplayStatus, peek_header
-from services.replayer.core import Scheduled, Timeline, sleep_needed_s
+from services.replayer.config import ReplayConfig
+from services.replayer.core import ReplayItem, ReplayTimingConfig, Scheduled, Timeline, sleep_needed_s
 
 log = get_logger("replay")
 
@@ -36,14 +37,16 @@ class ReplayNode:
         self.lockstep_timeouts = 0
         self._pending_scan_ns: int | None = None  # lockstep: the scan whose pose is awaited
         self.skipped: list[str] = []  # messages that could not be built (bad input), with the reason
-        self._poses: Any = None
+        self._poses: TypedSubscription[PoseEstimate] | None = None
+        self.finished = False  # the timeline ran to its end (not stopped by a signal)
 
     def enable_lockstep(self, timeout_s: float) -> None:
         """Publish the next scan only once the `mcl/pose` of the previous one has arrived (DESIGN §6)."""
         self._lockstep_timeout_s = timeout_s
-        self._poses = self.bus.subscribe(self.bus.key(topics.MCL_POSE), capacity=4096)
+        self._poses = self.bus.subscribe_typed(self.bus.key(topics.MCL_POSE), PoseEstimate, capacity=4096)
 
     def _await_pose(self, scan_stamp_ns: int) -> None:
+        assert self._poses is not None
         deadline = time.monotonic() + self._lockstep_timeout_s
         while not self.bus.stop.is_set():
             left = deadline - time.monotonic()
@@ -52,16 +55,8 @@ class ReplayNode:
                 log.warning("lockstep: no mcl/pose for scan %d within %.1f s; going on",
                             scan_stamp_ns, self._lockstep_timeout_s)
                 return
-            rec = self._poses.get(timeout=min(left, 0.1))
-            if rec is None:
-                continue
-            try:
-                pose = PoseEstimate.decode(rec.payload)
-            except DecodeError as e:
-                self.bus.stats.count_bad()
-                log.warning("lockstep: bad mcl/pose payload: %s", e)
-                continue
-            if pose.source_stamp_ns >= scan_stamp_ns:
+            got = self._poses.get(timeout=min(left, 0.1))  # a bad mcl/pose is counted and logged there
+            if got is not None and got[0].source_stamp_ns >= scan_stamp_ns:
                 return
 
     def _publisher(self, key: str, encoding: str) -> Publisher:
@@ -147,13 +142,60 @@ class ReplayNode:
             else:
                 self._await_previous_pose()  # the last scan's pose, so its consumers see the whole run
                 self.status("finished")
+                self.finished = True
         finally:
             bar.close()
         return 0
 
 
 def summary_line(node: ReplayNode) -> str:
+    """The exit summary, every counter real: messages in/out on the bus (out includes replay/status),
+    dropped (samples our own subscriptions' queues could not take), bad (undecodable mcl/pose, scan
+    headers), then what was replayed, skipped as corrupt, and lockstep timeouts."""
     t = node.bus.stats.totals()
-    extra = f", lockstep timeouts {node.lockstep_timeouts}" if node.lockstep_timeouts else ""
-    return (f"replayer: done: messages in {t['in']}, out {node.published}, dropped 0, bad {t['bad']}"
-            f"{extra}")
+    line = (f"replayer: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
+            f"replayed {node.published}")
+    if node.total is not None and not node.finished:
+        line += f" of {node.total} (stopped early)"
+    line += f", skipped {len(node.skipped)} corrupt"
+    if node._poses is not None:
+        line += f", lockstep timeouts {node.lockstep_timeouts}"
+    return line
+
+
+class ReplaySource(Protocol):
+    """What the runner needs of a source (NcltSource, McapSource): its items and how to describe them."""
+
+    kind: str  # "nclt" or "mcap", as in replay/status
+    label: str  # the session date or the recording's path
+    publishes_status: bool  # False when the source replays a recorded replay/status itself
+
+    def __call__(self) -> Iterable[ReplayItem]: ...
+    def count_in_window(self, cfg: ReplayTimingConfig) -> int: ...
+    def wait_key(self, cfg: ReplayTimingConfig) -> str | None: ...
+    def describe(self) -> str: ...
+
+
+def run_replay(cfg: ReplayConfig, bus_cfg: BusConfig, source: ReplaySource) -> int:
+    """The one runner of both sources: Timeline(source) through a ReplayNode, loop passes announced as
+    replay/status events, the summary line at the end (also when stopped by a signal)."""
+    total = source.count_in_window(cfg)
+    with Bus("replayer", bus_cfg) as bus:
+        node = ReplayNode(bus, source=source.kind, session=source.label, total=total, rate=cfg.rate,
+                          publish_status=source.publishes_status)
+        if cfg.lockstep:
+            node.enable_lockstep(cfg.lockstep_timeout_s)
+        pace = "in lockstep" if cfg.lockstep else f"at rate {cfg.rate or 'max'}"
+        print(f"replayer: {source.describe()}; {total} messages {pace} ({bus.endpoints()})", flush=True)
+        last_pass = [0]
+
+        def on_published(s: Scheduled) -> None:
+            if s.pass_index != last_pass[0]:
+                last_pass[0] = s.pass_index
+                node.events.append({"type": "loop", "pass": s.pass_index, "stamp_ns": s.item.t_ns + s.shift_ns})
+
+        try:
+            return node.run(Timeline(source, cfg), wait_key=source.wait_key(cfg), wait_s=cfg.wait_subscribers_s,
+                            on_published=on_published, progress=cfg.progress)
+        finally:
+            print(summary_line(node), flush=True)

@@ -6,8 +6,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from common.bus import add_bus_arguments, bus_config_from_args
-from common.cli_support import add_common_arguments, run_main
+from common.bus import add_bus_arguments
+from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, run_main
 from services.router.core import DEFAULT_ROUTER_LISTEN
 from services.router.node import run_router
 
@@ -25,9 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    bus_cfg = bus_config_from_args(args, mode="router", listen=DEFAULT_ROUTER_LISTEN, connect=[])
-    if args.dump_config:
-        print(bus_cfg.model_dump_json(indent=2))
+    bus_cfg = resolve_bus(args, mode="router", listen=DEFAULT_ROUTER_LISTEN, connect=[])
+    if maybe_dump(None, args, bus_cfg):  # the router has no settings beyond its bus section
         return 0
     return run_router(bus_cfg)
 

@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from common.cli_support import add_common_arguments, maybe_dump, run_main
 from common.config import build_config, read_config_file
-from common.log import get_logger, setup_logging
+from common.log import get_logger
 from services.sim.config import PRESETS, SimConfig, deep_merge, preset_data
 from services.sim.sessions import select_dates, split_roles
 
@@ -59,8 +59,6 @@ def resolve(args: argparse.Namespace) -> SimConfig:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    if args.log_level:
-        setup_logging(args.log_level)
     cfg = resolve(args)
     if maybe_dump(cfg, args):
         return 0

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from dataclasses import asdict
 
 from common import topics
-from common.bus import Bus, BusConfig, Received
-from common.errors import DecodeError
+from common.bus import Bus, BusConfig, Received, TypedDecoder
 from common.messages import parse_encoding, peek_header
 from services.status.core import RateTracker, format_table
 
@@ -19,12 +17,12 @@ def run_status(bus_cfg: BusConfig, *, window_s: float, watch: bool, as_json: boo
     with Bus("status", bus_cfg, token=False) as bus:
         tracker = RateTracker(time.time_ns())
 
+        header = TypedDecoder(peek_header, bus.stats)  # a bad header: counted bad, logged rate-limited
+
         def on_sample(rec: Received) -> None:
-            seq = None
-            if parse_encoding(rec.encoding) is not None:
-                with contextlib.suppress(DecodeError):  # a bad header is counted as a message all the same
-                    seq = peek_header(rec.payload)["seq"]
-            tracker.add(rec.key, len(rec.payload), seq)
+            head = header(rec) if parse_encoding(rec.encoding) is not None else None
+            # a message with a bad header is still a message on its key: its rate counts it
+            tracker.add(rec.key, len(rec.payload), None if head is None else head["seq"])
 
         bus.subscribe(topics.ALL_KEYS, capacity=0, on_sample=on_sample)
         while True:

@@ -10,7 +10,7 @@ import pytest
 
 from common.bus import Bus, BusConfig
 from common.messages import PoseSeed
-from services.mcl.ndt_map import NdtMap
+from common.ndt_map import NdtMap
 from services.mcl.node import MclNode
 from services.mcl.node_config import MclServiceConfig
 from tests.mcl_fixtures import TinySim, make_tiny_sim
@@ -84,21 +84,25 @@ def test_bad_messages_are_logged_counted_and_the_node_keeps_serving(tiny: TinySi
         with Bus("mcl", conn, handle_signals=False) as bus:
             node = MclNode(bus, cfg, NdtMap.load(tiny.map_path))
             key = bus.key("lidar/points")
-            assert node.process(Received(key, b"\x93garbage", "application/msgpack;PointCloud/1", 0)) is None
-            node._on_odom(Received(bus.key("odom"), b"", "", 0))
-            node._on_seed(Received(bus.key("gp/seed"), PointCloud(
+            # bad payloads reach the typed subscriptions exactly as the Zenoh callback hands them on
+            node.scans.offer(Received(key, b"\x93garbage", "application/msgpack;PointCloud/1", 0))
+            assert node.scans.get(timeout=0) is None  # garbage on the scan queue: counted, skipped
+            node.odom_sub.offer(Received(bus.key("odom"), b"", "", 0))
+            node.seed_sub.offer(Received(bus.key("gp/seed"), PointCloud(
                 stamp_ns=1, points=np.zeros((1, 3), np.float32), intensity=np.zeros(1, np.uint8),
                 ring=np.zeros(1, np.uint8)).encode(), "", 0))  # the wrong schema on gp/seed
-            assert bus.stats.bad == 3
+            assert bus.stats.bad == 3 and node.seeds.newest_not_after(2**62) is None
             # a scan without odometry is counted, not guessed
             scan = PointCloud(stamp_ns=5_000, points=np.random.default_rng(0).uniform(-20, 20, (3000, 3)),
                               intensity=np.zeros(3000, np.uint8), ring=np.zeros(3000, np.uint8))
-            assert node.process(Received(key, scan.encode(), scan.encoding(), 0)) is None
+            node.scans.offer(Received(key, scan.encode(), scan.encoding(), 0))
+            got = node.scans.get(timeout=0)
+            assert got is not None and node.process(got[0]) is None
             assert node.no_odometry == 1
             # and a good scan with its odometry is served as usual
-            node._on_odom(Received(bus.key("odom"), Odometry(stamp_ns=5_000, T_odom_base=Pose.identity(),
-                                                               covariance=None).encode(), "", 0))
-            est = node.process(Received(key, scan.encode(), scan.encoding(), 0))
+            node.odom_sub.offer(Received(bus.key("odom"), Odometry(stamp_ns=5_000, T_odom_base=Pose.identity(),
+                                                                   covariance=None).encode(), "", 0))
+            est = node.process(scan)
             assert est is not None and est.T_map_base is not None and node.updates == 1
             assert "bad 3" in node.summary() and "1 scans without odometry" in node.summary()
     finally:

@@ -1,0 +1,105 @@
+"""Typed subscriptions (common/bus.py subscribe_typed): on a real loopback bus a good message arrives
+decoded; garbage bytes and a wrong schema are counted in stats.bad and logged (rate-limited per key);
+the service goes on receiving."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import Bus, BusConfig, Received, TypedDecoder
+from common.geometry import Pose
+from common.messages import Odometry, PointCloud, PoseStamped
+from tests.support.procs import free_port
+
+
+def odom(stamp_ns: int) -> Odometry:
+    return Odometry(stamp_ns=stamp_ns, T_odom_base=Pose(np.array([stamp_ns * 1.0, 2.0, 3.0]),
+                                                        np.array([0.0, 0.0, 0.0, 1.0])), covariance=None)
+
+
+def wait_until(cond, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.fixture
+def buses():
+    """Two peers on loopback: one listens on a free port, the other connects to it."""
+    port = free_port()
+    a = Bus("typedsub", BusConfig(listen=[f"tcp/127.0.0.1:{port}"], connect=[]), handle_signals=False)
+    b = Bus("typedpub", BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), token=False, handle_signals=False)
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+def test_handler_gets_decoded_messages_and_bad_ones_are_counted(buses, caplog) -> None:
+    sub_bus, pub_bus = buses
+    key = sub_bus.key("odom")
+    got: list[tuple[Odometry, Received]] = []
+    sub_bus.subscribe_typed(key, Odometry, lambda m, rec: got.append((m, rec)))
+    pub = pub_bus.publisher(key)
+    assert wait_until(lambda: pub._pub.matching_status.matching)
+    caplog.set_level(logging.WARNING, logger="hyloc.bus")
+    pub.publish(odom(1))
+    pub.put_raw(b"\x93garbage")  # not a msgpack map
+    pub.put_raw(PoseStamped(stamp_ns=2, T_map_base=Pose.identity()).encode())  # the wrong schema
+    pub.publish(odom(3))  # and the service goes on
+    assert wait_until(lambda: len(got) == 2 and sub_bus.stats.bad == 2)
+    assert [m.stamp_ns for m, _ in got] == [1, 3]
+    assert isinstance(got[0][0], Odometry) and got[1][0].T_odom_base.position[0] == 3.0
+    assert got[0][1].key == key and got[0][1].encoding == Odometry.encoding()
+    assert sub_bus.stats.totals()["in"] == 4
+    warnings = [r.getMessage() for r in caplog.records if "bad message" in r.getMessage()]
+    assert len(warnings) == 1 and key in warnings[0]  # once per key within the period: no log flood
+    assert "msgpack" in warnings[0]  # the DecodeError's text
+
+
+def test_queued_get_skips_bad_messages_in_order(buses) -> None:
+    sub_bus, pub_bus = buses
+    key = sub_bus.key("lidar/points")
+    sub = sub_bus.subscribe_typed(key, PointCloud, capacity=8)
+    pub = pub_bus.publisher(key, block=True)
+    assert wait_until(lambda: pub._pub.matching_status.matching)
+    clouds = [PointCloud(stamp_ns=t, points=np.full((5, 3), t, np.float32), intensity=np.zeros(5, np.uint8),
+                         ring=np.zeros(5, np.uint8)) for t in (10, 20)]
+    pub.publish(clouds[0])
+    pub.put_raw(b"")
+    pub.put_raw(odom(15).encode())
+    pub.publish(clouds[1])
+    assert wait_until(lambda: len(sub) == 4)
+    first = sub.get(timeout=1.0)
+    second = sub.get(timeout=1.0)
+    assert first is not None and second is not None
+    assert [first[0].stamp_ns, second[0].stamp_ns] == [10, 20]
+    np.testing.assert_array_equal(second[0].points, clouds[1].points)
+    assert sub_bus.stats.bad == 2
+    assert sub.get(timeout=0.05) is None  # nothing left: a timeout, not a bad message
+
+
+def test_bad_message_log_is_rate_limited_per_key(caplog) -> None:
+    from common.bus import ServiceStats
+
+    now = [0.0]
+    stats = ServiceStats()
+    dec = TypedDecoder(Odometry.decode, stats, period_s=10.0, clock=lambda: now[0])
+    caplog.set_level(logging.WARNING, logger="hyloc.bus")
+    for t in (0.0, 1.0, 2.0, 10.5, 11.0):
+        now[0] = t
+        assert dec(Received("k/a", b"junk", "", 0)) is None
+    assert dec(Received("k/b", b"junk", "", 0)) is None
+    good = dec(Received("k/a", odom(7).encode(), "", 0))
+    assert good is not None and good.stamp_ns == 7 and stats.bad == 6  # a good one is no bad one
+    msgs = [r.getMessage() for r in caplog.records]
+    assert [m.split(":")[0] for m in msgs] == ["k/a", "k/a", "k/b"]  # t=0, t=10.5 (period over), k/b's first
+    assert "2 more bad on this key not logged" in msgs[1]
