@@ -33,21 +33,21 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.score_floor import gather_floor
 from common.geometry import make_transform
 from common.nclt import NcltSession
-from services.mcl.config import MclConfig, NdtMapConfig
+from common.ndt_map import NdtMap, NdtMapConfig
+from services.map.__main__ import build_map
+from services.mcl.config import MclConfig
 from services.mcl.core import PHASES, NdtMcl
-from services.mcl.map_cli import build_map
-from services.mcl.ndt_map import NdtMap
 from services.mcl.ndt_score import (
     ScoreMap,
     d2d_constants,
-    gather_floor,
     scan_soa,
     score_kernel,
     score_kernel_parallel,
 )
-from services.mcl.seeding import Seed
+from services.mcl.seeding import PosePrior
 
 PAPER_MS = 73.0
 TARGET_MS = 10.0
@@ -193,7 +193,7 @@ def bench_updates(ndt_map: NdtMap, session: NcltSession, scans: list[np.ndarray]
         k = n % len(scans)
         G = session.T_map_base[k]
         noisy = make_transform(G[:3, :3], G[:3, 3] + rng.normal(0, 1.0, 3) * [1, 1, 0.2])
-        seed = Seed.from_pose(noisy, np.diag([1.0, 1.0, 0.1]), np.diag([0.0025, 0.0025, 0.01]),
+        seed = PosePrior.from_pose(noisy, np.diag([1.0, 1.0, 0.1]), np.diag([0.0025, 0.0025, 0.01]),
                               int(session.stamps_ns[k]))
         est = mcl.update(scans[k], int(session.stamps_ns[k]), session.T_odom_base[k], seed)
         if n >= warmup:

@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bev": ("services.bev.__main__", "accumulate scans into bird's-eye-view images"),
     "gp": ("services.gp.__main__", "System 1: train or serve the deep-kernel GP pose predictor"),
     "mcl": ("services.mcl.__main__", "System 2: NDT Monte Carlo localisation filter"),
-    "map": ("services.mcl.map_cli", "build or inspect the NDT map of the training sessions"),
+    "map": ("services.map.__main__", "build or inspect the NDT map of the training sessions"),
     "evaluate": ("services.evaluate.__main__", "the paper's evaluation protocol (Tables I and II)"),
     "export": ("services.export.__main__", "export recordings (Foxglove MCAP, TUM trajectories)"),
     "foxglove": ("services.foxglove.__main__", "live Foxglove WebSocket bridge on 127.0.0.1"),

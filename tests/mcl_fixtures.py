@@ -187,7 +187,7 @@ class TinySim:
 def make_tiny_sim(base: Path) -> TinySim:
     """`hyloc sim --preset tiny` (4 training and 2 test sessions of 300 scans) and `hyloc map build`,
     once per test session (a marker file makes a second call free)."""
-    from services.mcl.map_cli import main as map_main
+    from services.map.__main__ import main as map_main
 
     root = base / "nclt"
     split = base / "split.json"

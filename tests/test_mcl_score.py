@@ -6,14 +6,14 @@ import numba as nb
 import numpy as np
 import pytest
 
+from bench.score_floor import gather_floor
 from common.geometry import euler_to_matrix
-from services.mcl.cells import matrix_to_cov6
-from services.mcl.ndt_map import NdtLevel
+from common.ndt_cells import matrix_to_cov6
+from common.ndt_map import NdtLevel
 from services.mcl.ndt_score import (
     ScoreMap,
     d2d_constants,
     exp_neg,
-    gather_floor,
     scan_soa,
     score_kernel_parallel,
     score_particles,
@@ -100,7 +100,7 @@ def test_score_peaks_at_the_true_pose() -> None:
     T_t = level.means.mean(axis=0)
     pick = rng.choice(len(level), 200, replace=False)
     mu_b = (level.means[pick] - T_t) @ T_R  # R^T (m - t)
-    from services.mcl.cells import cov6_to_matrix
+    from common.ndt_cells import cov6_to_matrix
 
     cov_b = matrix_to_cov6(np.einsum("ji,njk,kl->nil", T_R, cov6_to_matrix(level.covs[pick]), T_R))
     d1, d2 = d2d_constants(1.0)

@@ -24,8 +24,8 @@ anywhere on a campus), map cells gathered through the dense grid index. Scan and
 structures of arrays and the loop over scan cells is branch-free (an out-of-map cell gathers cell 0 and
 is masked; exp is a branch-free polynomial; error_model="numpy" drops the division-by-zero branch), so
 LLVM vectorises it (8 float32 lanes with hardware gathers): 3x faster than the same loop scalar.
-`score_reference` is the slow obvious float64 implementation the kernel is tested against;
-`gather_floor` does the same map-cell gathers with no D2D arithmetic (the memory floor).
+`score_reference` is the slow obvious float64 implementation the kernel is tested against; the memory
+floor of the kernel (its gathers alone) is bench/score_floor.py.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import numpy as np
 from numba.core import config as nb_config
 from numpy.typing import NDArray
 
-from services.mcl.ndt_map import NdtLevel
+from common.ndt_map import NdtLevel
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
@@ -213,45 +213,6 @@ def score_kernel_parallel(R, t, sc, grid, dims, offset, inv_res, mc, d1, d2, out
         out[p] = -d1 * np.float64(_score_one(R, t, p, sc, grid, dims, offset, inv_res, mc, half_d2))
 
 
-@nb.njit(cache=True, fastmath=True, nogil=True, error_model="numpy")
-def gather_floor(R, t, sc, grid, dims, offset, inv_res, mc, out):  # pragma: no cover - numba
-    """The memory floor of `score_kernel`: the same lookups (scan cell -> map voxel -> grid -> the 9
-    floats of the map cell) with no D2D arithmetic; out[p] = a checksum so nothing is optimised away."""
-    zero = np.int32(0)
-    one = np.int32(1)
-    nx = dims[0]
-    ny = dims[1]
-    nz = dims[2]
-    for p in range(R.shape[0]):
-        r00 = R[p, 0, 0]
-        r01 = R[p, 0, 1]
-        r02 = R[p, 0, 2]
-        r10 = R[p, 1, 0]
-        r11 = R[p, 1, 1]
-        r12 = R[p, 1, 2]
-        r20 = R[p, 2, 0]
-        r21 = R[p, 2, 1]
-        r22 = R[p, 2, 2]
-        tx = t[p, 0]
-        ty = t[p, 1]
-        tz = t[p, 2]
-        acc = np.float32(0.0)
-        for i in range(sc.shape[1]):
-            ux = sc[0, i]
-            uy = sc[1, i]
-            uz = sc[2, i]
-            mx = r00 * ux + r01 * uy + r02 * uz + tx
-            my = r10 * ux + r11 * uy + r12 * uz + ty
-            mz = r20 * ux + r21 * uy + r22 * uz + tz
-            gx = min(max(np.int32(np.floor(mx * inv_res)) - offset[0], zero), nx - one)
-            gy = min(max(np.int32(np.floor(my * inv_res)) - offset[1], zero), ny - one)
-            gz = min(max(np.int32(np.floor(mz * inv_res)) - offset[2], zero), nz - one)
-            j = max(grid[(gx * ny + gy) * nz + gz], zero)
-            acc += (mc[0, j] + mc[1, j] + mc[2, j] + mc[3, j] + mc[4, j] + mc[5, j] + mc[6, j] + mc[7, j]
-                    + mc[8, j])
-        out[p] = acc
-
-
 @dataclass(eq=False)
 class ScoreMap:
     """A map level laid out for the kernel: SoA float32 cells relative to `origin` (small numbers keep
@@ -326,7 +287,7 @@ def score_reference(R: F64, t: F64, scan_mu: F64, scan_cov6: F64, lookup: Callab
 
     `lookup(ijk (3,) int) -> cell index or -1` finds the map cell of a voxel (e.g. GridIndex.lookup);
     extra_var (C,) the v_i of scan_soa (None: zeros)."""
-    from services.mcl.cells import cov6_to_matrix
+    from common.ndt_cells import cov6_to_matrix
 
     out = np.zeros(len(R))
     Cs = cov6_to_matrix(scan_cov6)

@@ -18,10 +18,10 @@ import pytest
 from common.geometry import Pose, matrix_to_euler, rotation_angle
 from common.messages import PoseEstimate
 from common.nclt import NcltSession
+from common.ndt_map import NdtMap
 from common.recording import read_recording
 from services.demo.gt_seeder import NoisyGroundTruth
 from services.mcl.core import NdtMcl
-from services.mcl.ndt_map import NdtMap
 from services.mcl.node import pose_matrix
 from services.mcl.node_config import MclServiceConfig
 from tests.mcl_fixtures import SIM_TEST, TinySim, make_tiny_sim

@@ -1,4 +1,4 @@
-"""Points -> NDT cells (services.mcl.cells): voxel statistics against numpy, regularisation, the scan path."""
+"""Points -> NDT cells (common.ndt_cells): voxel statistics against numpy, regularisation, the scan path."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from common.geometry import euler_to_matrix, make_transform
-from services.mcl.cells import (
+from common.ndt_cells import (
     ScanVoxeliser,
     cov6_to_matrix,
     matrix_to_cov6,
@@ -25,7 +25,7 @@ def _numpy_cells(p: np.ndarray, res: float, min_points: int) -> dict[tuple[int, 
     for k, key in enumerate(keys):
         q = p[inv.ravel() == k]
         if len(q) >= min_points:
-            out[tuple(int(v) for v in key)] = (len(q), q.mean(axis=0), np.cov(q.T))
+            out[(int(key[0]), int(key[1]), int(key[2]))] = (len(q), q.mean(axis=0), np.cov(q.T))
     return out
 
 

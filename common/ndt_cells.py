@@ -1,7 +1,8 @@
 """Point sets -> NDT cells: per-voxel sufficient statistics, then mean and regularised covariance.
 
-One voxeliser serves both the map build (scans placed at their ground-truth poses, merged over many
-scans) and the per-update scan -> cells step of the filter, so both NDTs are built the same way.
+One voxeliser serves both the map build (services/map: scans placed at their ground-truth poses, merged
+over many scans) and the per-update scan -> cells step of the filter (services/mcl), so both NDTs are
+built the same way; that is why it lives in common/.
 
 - Voxel of a point p at resolution r: ijk = floor(p / r) (int64 per axis, |ijk| < 2^20).
 - Per voxel we accumulate count n, Σ l and Σ l lᵀ of *local* coordinates l = p - ijk·r ∈ [0, r)³:
@@ -49,7 +50,8 @@ def hash_slot(key, shift, mask):
 
 
 @nb.njit(cache=True)
-def _table_shift(table_cap):
+def table_shift(table_cap):
+    """The `shift` of hash_slot for a table of table_cap = 2^b slots: 64 - b."""
     b = 0
     c = table_cap
     while c > 1:
@@ -59,7 +61,8 @@ def _table_shift(table_cap):
 
 
 @nb.njit(cache=True)
-def _grow(keys, ijk, cnt, s, ss, new_cap):  # pragma: no cover - numba
+def grow_stats(keys, ijk, cnt, s, ss, new_cap):  # pragma: no cover - numba
+    """Copies of the voxel statistics arrays with room for new_cap voxels (the first len(keys) kept)."""
     m = keys.shape[0]
     k2 = np.empty(new_cap, np.int64)
     i2 = np.empty((new_cap, 3), np.int64)
@@ -75,9 +78,10 @@ def _grow(keys, ijk, cnt, s, ss, new_cap):  # pragma: no cover - numba
 
 
 @nb.njit(cache=True)
-def _rehash(keys, m, table_cap):  # pragma: no cover - numba
+def rehash(keys, m, table_cap):  # pragma: no cover - numba
+    """A fresh open-addressing table of table_cap slots (a power of 2) holding keys[:m] -> their index."""
     mask = table_cap - 1
-    shift = _table_shift(table_cap)
+    shift = table_shift(table_cap)
     table = np.full(table_cap, -1, np.int64)
     for c in range(m):
         slot = hash_slot(keys[c], shift, mask)
@@ -85,6 +89,22 @@ def _rehash(keys, m, table_cap):  # pragma: no cover - numba
             slot = (slot + 1) & mask
         table[slot] = c
     return table
+
+
+@nb.njit(cache=True, inline="always")
+def add_point_stats(c, lx, ly, lz, cnt, s, ss):  # pragma: no cover - numba
+    """Add one point, at local coordinates (lx, ly, lz) m in its voxel, to voxel c's count, Σl and Σllᵀ.
+    Inlined into the accumulation loops at numba IR level, so it costs no call."""
+    cnt[c] += 1
+    s[c, 0] += lx
+    s[c, 1] += ly
+    s[c, 2] += lz
+    ss[c, 0] += lx * lx
+    ss[c, 1] += lx * ly
+    ss[c, 2] += lx * lz
+    ss[c, 3] += ly * ly
+    ss[c, 4] += ly * lz
+    ss[c, 5] += lz * lz
 
 
 @nb.njit(cache=True)
@@ -137,19 +157,7 @@ def _accumulate_hash(points, start, R, t, resolution, min_r2, max_r2, table, shi
             if keys[c] == key:
                 break
             slot = (slot + 1) & mask
-        lx = x - fx * resolution
-        ly = y - fy * resolution
-        lz = z - fz * resolution
-        cnt[c] += 1
-        s[c, 0] += lx
-        s[c, 1] += ly
-        s[c, 2] += lz
-        ss[c, 0] += lx * lx
-        ss[c, 1] += lx * ly
-        ss[c, 2] += lx * lz
-        ss[c, 3] += ly * ly
-        ss[c, 4] += ly * lz
-        ss[c, 5] += lz * lz
+        add_point_stats(c, x - fx * resolution, y - fy * resolution, z - fz * resolution, cnt, s, ss)
     return points.shape[0], m, dropped
 
 
@@ -176,14 +184,14 @@ def voxel_stats(points, R, t, resolution, min_range, max_range):  # pragma: no c
     n = points.shape[0]
     while True:
         k, m, d = _accumulate_hash(points, k, R, t, resolution, min_range * min_range, max_range * max_range,
-                                   table, _table_shift(table_cap), keys, ijk, cnt, s, ss, m)
+                                   table, table_shift(table_cap), keys, ijk, cnt, s, ss, m)
         dropped += d
         if k >= n:
             break
         cap *= 2
-        keys, ijk, cnt, s, ss = _grow(keys, ijk, cnt, s, ss, cap)
+        keys, ijk, cnt, s, ss = grow_stats(keys, ijk, cnt, s, ss, cap)
         table_cap = 4 * cap
-        table = _rehash(keys, m, table_cap)
+        table = rehash(keys, m, table_cap)
     return keys[:m].copy(), ijk[:m].copy(), cnt[:m].copy(), s[:m].copy(), ss[:m].copy(), dropped
 
 
@@ -226,19 +234,7 @@ def _accumulate_dense(points, start, grid, resolution, offset, min_r2, max_r2,
             ijk[c, 1] = gy
             ijk[c, 2] = gz
             m += 1
-        lx = x - fx * resolution
-        ly = y - fy * resolution
-        lz = z - fz * resolution
-        cnt[c] += 1
-        s[c, 0] += lx
-        s[c, 1] += ly
-        s[c, 2] += lz
-        ss[c, 0] += lx * lx
-        ss[c, 1] += lx * ly
-        ss[c, 2] += lx * lz
-        ss[c, 3] += ly * ly
-        ss[c, 4] += ly * lz
-        ss[c, 5] += lz * lz
+        add_point_stats(c, x - fx * resolution, y - fy * resolution, z - fz * resolution, cnt, s, ss)
     return points.shape[0], m, dropped
 
 
@@ -252,7 +248,7 @@ def voxel_stats_dense(points, grid, resolution, offset, min_range, max_range):  
     Returns ijk (M, 3) int64 (absolute voxel indices), count (M,), sum (M, 3), sumsq (M, 6), dropped.
     """
     cap = 2048
-    keys = np.empty(cap, np.int64)  # unused here; keeps _grow's signature
+    keys = np.empty(cap, np.int64)  # unused here; keeps grow_stats' signature
     ijk = np.empty((cap, 3), np.int64)
     cnt = np.zeros(cap, np.int64)
     s = np.zeros((cap, 3))
@@ -268,7 +264,7 @@ def voxel_stats_dense(points, grid, resolution, offset, min_range, max_range):  
         if k >= n:
             break
         cap *= 2
-        keys, ijk, cnt, s, ss = _grow(keys, ijk, cnt, s, ss, cap)
+        keys, ijk, cnt, s, ss = grow_stats(keys, ijk, cnt, s, ss, cap)
     for c in range(m):
         grid[ijk[c, 0], ijk[c, 1], ijk[c, 2]] = -1
         ijk[c, 0] += offset[0]

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from services.mcl.ndt_map import NdtMap
+from common.ndt_map import NdtMap
 
 
 def height_image(ndt_map: NdtMap, level: int = 0) -> tuple[np.ndarray, tuple[float, float, float, float]]:

@@ -1,22 +1,27 @@
-"""The NDT map (services.mcl.ndt_map, map_cli): incremental build, file format, refusals, the CLI."""
+"""The NDT map: its build (services.map.core), file format and typed build config (common.ndt_map),
+refusals, the CLI (services.map.__main__)."""
 
 from __future__ import annotations
 
 import json
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from common.errors import MapError
 from common.geometry import euler_to_matrix, make_transform
+from common.ndt_cells import points_to_cells
+from common.ndt_map import NdtMap, NdtMapConfig
 from common.splits import load_split, world_id
-from services.mcl.cells import points_to_cells
-from services.mcl.config import NdtMapConfig
-from services.mcl.map_cli import main as map_main
-from services.mcl.ndt_map import NdtMap, NdtMapBuilder
+from services.map.__main__ import main as map_main
+from services.map.core import NdtMapBuilder
 from tests.mcl_fixtures import TinySim, make_tiny_sim, sim_available
+
+Arrays = dict[str, np.ndarray]
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +107,7 @@ def test_save_load_roundtrip_and_grid_lookup(tmp_path: Path) -> None:
     assert lv.index.lookup(far[None])[0] == -1
 
 
-def _rewrite(src: Path, dst: Path, edit) -> None:  # type: ignore[no-untyped-def]
+def _rewrite(src: Path, dst: Path, edit: Callable[[Arrays], None]) -> None:
     with np.load(src) as z:
         arrays = {k: z[k] for k in z.files}
     edit(arrays)
@@ -124,14 +129,14 @@ def test_load_refuses_wrong_or_corrupt_files(tmp_path: Path) -> None:
     with pytest.raises(MapError, match="expected world 'other:1'"):
         NdtMap.load(p, expected_world_id="other:1")
 
-    def corrupt(a):  # type: ignore[no-untyped-def]
+    def corrupt(a: Arrays) -> None:
         a["L0_means"] = a["L0_means"].copy()
         a["L0_means"][3, 1] += 1e-3
     _rewrite(p, tmp_path / "bad.npz", corrupt)
     with pytest.raises(MapError, match="'L0_means' is corrupt: SHA-256"):
         NdtMap.load(tmp_path / "bad.npz")
 
-    def version(a):  # type: ignore[no-untyped-def]
+    def version(a: Arrays) -> None:
         h = json.loads(bytes(a["header"]).decode())
         h["version"] = 99
         a["header"] = np.frombuffer(json.dumps(h).encode(), np.uint8)
@@ -139,7 +144,7 @@ def test_load_refuses_wrong_or_corrupt_files(tmp_path: Path) -> None:
     with pytest.raises(MapError, match="expected hyloc-ndt-map version 1, found version 99"):
         NdtMap.load(tmp_path / "v99.npz")
 
-    def drop(a):  # type: ignore[no-untyped-def]
+    def drop(a: Arrays) -> None:
         del a["L1_covs"]
     _rewrite(p, tmp_path / "drop.npz", drop)
     with pytest.raises(MapError, match="'L1_covs' listed in the header is missing"):
@@ -148,6 +153,35 @@ def test_load_refuses_wrong_or_corrupt_files(tmp_path: Path) -> None:
         z.writestr("header.npy", b"garbage")
     with pytest.raises(MapError, match=r"other\.npz"):
         NdtMap.load(tmp_path / "other.npz")
+
+
+def test_map_config_is_the_typed_build_config_and_refuses_missing_or_bad_fields(tmp_path: Path) -> None:
+    m = small_map()
+    want = NdtMapConfig(resolutions=[1.0, 2.0], min_range=0.0, min_travel_m=0.0)
+    assert m.map_config == want
+    p = m.save(tmp_path / "m.npz")
+    assert NdtMap.load(p).map_config == want
+
+    def header(edit: Callable[[dict[str, Any]], object]) -> Callable[[Arrays], None]:
+        def f(a: Arrays) -> None:
+            h = json.loads(bytes(a["header"]).decode())
+            edit(h["build_config"])
+            a["header"] = np.frombuffer(json.dumps(h).encode(), np.uint8)
+        return f
+
+    _rewrite(p, tmp_path / "nomap.npz", header(lambda bc: bc.pop("map")))
+    nomap = NdtMap.load(tmp_path / "nomap.npz")  # the file is intact: only the typed view refuses
+    with pytest.raises(MapError, match=r"nomap\.npz: build_config\['map'\]: expected the NdtMapConfig"):
+        _ = nomap.map_config
+    _rewrite(p, tmp_path / "missing.npz", header(lambda bc: bc["map"].pop("eig_ratio")))
+    with pytest.raises(MapError, match=r"missing\.npz: build_config\['map'\] lacks field\(s\) eig_ratio"):
+        _ = NdtMap.load(tmp_path / "missing.npz").map_config
+    _rewrite(p, tmp_path / "bad.npz", header(lambda bc: bc["map"].update(eig_ratio=-1.0)))
+    with pytest.raises(MapError, match=r"bad\.npz: .*not a valid NdtMapConfig: eig_ratio: .*found -1\.0"):
+        _ = NdtMap.load(tmp_path / "bad.npz").map_config
+    _rewrite(p, tmp_path / "extra.npz", header(lambda bc: bc["map"].update(colour="red")))
+    with pytest.raises(MapError, match=r"extra\.npz: .*colour: Extra inputs are not permitted"):
+        _ = NdtMap.load(tmp_path / "extra.npz").map_config
 
 
 def test_map_build_cli_on_tiny_sim(tiny: TinySim, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -16,10 +16,10 @@ from common.cli_support import add_common_arguments, maybe_dump, resolve_config,
 from common.errors import ConfigError
 from common.log import get_logger
 from common.nclt import NcltSession
+from common.ndt_map import NdtMap, NdtMapConfig
 from common.splits import load_split, world_id
-from services.mcl.config import NdtMapConfig
-from services.mcl.map_view import render_top_view
-from services.mcl.ndt_map import NdtMap, NdtMapBuilder
+from services.map.core import NdtMapBuilder
+from services.map.view import render_top_view
 
 log = get_logger("map")
 
@@ -41,7 +41,6 @@ build config and world_id (dataset root name + hash of the training dates); a PN
 written beside it (MAP.png).
 """
 
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hyloc map", description=DESCRIPTION,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -61,7 +60,6 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("map", metavar="MAP")
     add_common_arguments(i)
     return p
-
 
 def build_map(data: Path, split_path: str | None, cfg: NdtMapConfig, progress: bool = True) -> NdtMap:
     """The work of `hyloc map build` (importable: tests and the evaluation call it)."""
@@ -90,7 +88,6 @@ def build_map(data: Path, split_path: str | None, cfg: NdtMapConfig, progress: b
                     "split": split.to_json(), "sessions": sessions}
     return builder.finish(world_id(data, split), build_config)
 
-
 def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -118,10 +115,8 @@ def _main(argv: Sequence[str] | None) -> int:
     log.debug("cells per level: %s", [int(np.asarray(len(lv))) for lv in m.levels])
     return 0
 
-
 def main(argv: Sequence[str] | None = None) -> int:
     return run_main(_main, argv)
-
 
 if __name__ == "__main__":
     sys.exit(main())

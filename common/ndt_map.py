@@ -1,6 +1,7 @@
-"""The NDT map: cells of mean and covariance from training scans at ground-truth poses, the explored
-training positions (for the uniform baseline), a dense grid index for O(1) cell lookups, and the
-versioned file it is saved in.
+"""The NDT map artifact: cells of mean and covariance from training scans at ground-truth poses, the
+explored training positions (for the uniform baseline), a dense grid index for O(1) cell lookups, the
+versioned file it is saved in, and NdtMapConfig, the build config the file carries. It is read by mcl,
+the evaluation, the demo and the exports, hence common/; it is built by services/map.
 
 File format (`.npz`, no pickles; FORMAT = "hyloc-ndt-map", VERSION = 1):
 - `header`: a uint8 array holding UTF-8 JSON: format, version, world_id, build_config (NdtMapConfig),
@@ -11,7 +12,8 @@ File format (`.npz`, no pickles; FORMAT = "hyloc-ndt-map", VERSION = 1):
 - `explored_positions` (K, 3) f8: ground-truth positions of every training scan, in `map`.
 `NdtMap.load` refuses, with a MapError naming the file and what it expected and found: a missing or
 unreadable file, a non-npz file, a missing header or array, another format or version, a checksum
-mismatch (corruption), inconsistent shapes, and (when asked) another world_id.
+mismatch (corruption), inconsistent shapes, and (when asked) another world_id. `NdtMap.map_config`
+refuses a build config that is not a complete, valid NdtMapConfig.
 """
 
 from __future__ import annotations
@@ -26,20 +28,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numba as nb
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import Field, ValidationError, model_validator
 
+from common.config import ServiceConfig
 from common.errors import MapError
-from services.mcl.cells import (
-    _grow,
-    _rehash,
-    _table_shift,
-    finalise_stats,
-    hash_slot,
-    voxel_stats,
-)
-from services.mcl.config import NdtMapConfig
 
 FORMAT = "hyloc-ndt-map"
 VERSION = 1
@@ -47,6 +41,34 @@ VERSION = 1
 MAX_GRID_BYTES = 2 << 30
 
 F64 = NDArray[np.float64]
+
+
+class NdtMapConfig(ServiceConfig):
+    """How `hyloc map build` turns training scans at ground-truth poses into an NDT map."""
+
+    resolutions: list[float] = Field(
+        default=[1.0], min_length=1, max_length=4,
+        description="cell sizes (m) of the map levels; the first is the one the filter scores against")
+    min_points: int = Field(default=5, ge=3, description="points a voxel needs to become a cell")
+    eig_ratio: float = Field(default=0.01, gt=0, le=1,
+                             description="eigenvalues of a cell covariance are raised to >= eig_ratio·λmax")
+    eig_floor: float = Field(default=1e-4, gt=0, description="absolute eigenvalue floor (m²)")
+    min_range: float = Field(default=1.5, ge=0, description="drop points closer to base_link (m): the robot")
+    max_range: float = Field(default=80.0, gt=0, description="drop points farther than this (m)")
+    scan_stride: int = Field(default=1, ge=1, description="use every k-th scan of a session")
+    min_travel_m: float = Field(
+        default=0.5, ge=0,
+        description="skip a scan until the robot moved this far since the last used one (no standstill bias)")
+    max_cells: int = Field(default=30_000_000, ge=1000,
+                           description="per level; the build stops with MapError beyond it (memory bound)")
+
+    @model_validator(mode="after")
+    def _check(self) -> NdtMapConfig:
+        if any(r <= 0 for r in self.resolutions):
+            raise ValueError(f"resolutions must be > 0, found {self.resolutions}")
+        if self.max_range <= self.min_range:
+            raise ValueError(f"max_range ({self.max_range}) must exceed min_range ({self.min_range})")
+        return self
 
 
 @dataclass(eq=False)
@@ -124,6 +146,26 @@ class NdtMap:
     @property
     def fine(self) -> NdtLevel:
         return self.levels[0]
+
+    @property
+    def map_config(self) -> NdtMapConfig:
+        """build_config["map"] as the NdtMapConfig the map was built with. MapError naming the file and the
+        field when it is absent, incomplete (a default would silently stand in for what the build used) or
+        invalid."""
+        where = str(self.source) if self.source is not None else "NDT map (not from a file)"
+        raw = self.build_config.get("map")
+        if not isinstance(raw, dict):
+            raise MapError(f"{where}: build_config['map']: expected the NdtMapConfig the map was built with, "
+                           f"found {type(raw).__name__ if raw is not None else 'nothing'}")
+        missing = [k for k in NdtMapConfig.model_fields if k not in raw]
+        if missing:
+            raise MapError(f"{where}: build_config['map'] lacks field(s) {', '.join(missing)} of NdtMapConfig")
+        try:
+            return NdtMapConfig.model_validate(raw)
+        except ValidationError as e:
+            parts = [f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} (found {err.get('input')!r})"
+                     for err in e.errors()]
+            raise MapError(f"{where}: build_config['map'] is not a valid NdtMapConfig: " + "; ".join(parts)) from e
 
     # ------------------------------------------------------------------ file
 
@@ -245,151 +287,3 @@ def _read(npz: Any, name: str, p: Path) -> np.ndarray:
         return np.asarray(npz[name])
     except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as e:
         raise MapError(f"{p}: array {name!r} cannot be read (corrupt file): {e}") from e
-
-
-# ---------------------------------------------------------------------- incremental build
-
-
-@nb.njit(cache=True)
-def _merge(table, shift, gkeys, gijk, gcnt, gs, gss, m, keys, ijk, cnt, s, ss):  # pragma: no cover
-    """Add per-scan voxel statistics into the global table. Returns the new number of cells, or -1 (and
-    changes nothing) when the new voxels would not fit: the caller grows the arrays and merges again."""
-    cap = gkeys.shape[0]
-    mask = table.shape[0] - 1
-    # count the new keys first so a merge either completes or changes nothing
-    new = 0
-    for k in range(keys.shape[0]):
-        slot = hash_slot(keys[k], shift, mask)
-        while True:
-            c = table[slot]
-            if c < 0:
-                new += 1
-                break
-            if gkeys[c] == keys[k]:
-                break
-            slot = (slot + 1) & mask
-    if m + new > cap:
-        return -1
-    for k in range(keys.shape[0]):
-        key = keys[k]
-        slot = hash_slot(key, shift, mask)
-        while True:
-            c = table[slot]
-            if c < 0:
-                c = m
-                table[slot] = c
-                gkeys[c] = key
-                gijk[c, 0] = ijk[k, 0]
-                gijk[c, 1] = ijk[k, 1]
-                gijk[c, 2] = ijk[k, 2]
-                m += 1
-                break
-            if gkeys[c] == key:
-                break
-            slot = (slot + 1) & mask
-        gcnt[c] += cnt[k]
-        for j in range(3):
-            gs[c, j] += s[k, j]
-        for j in range(6):
-            gss[c, j] += ss[k, j]
-    return m
-
-
-class _LevelAccumulator:
-    """Per-voxel sufficient statistics of one map level, merged scan by scan (memory ~ 88 B per voxel)."""
-
-    def __init__(self, resolution: float, max_cells: int) -> None:
-        self.resolution = resolution
-        self.max_cells = max_cells
-        self.m = 0
-        cap = 1 << 16
-        self.keys = np.empty(cap, np.int64)
-        self.ijk = np.empty((cap, 3), np.int64)
-        self.cnt = np.zeros(cap, np.int64)
-        self.s = np.zeros((cap, 3))
-        self.ss = np.zeros((cap, 6))
-        self.table = np.full(4 * cap, -1, np.int64)
-
-    def add(self, points_base: NDArray[np.floating], T_map_base: F64, min_range: float, max_range: float) -> None:
-        keys, ijk, cnt, s, ss, _ = voxel_stats(points_base, np.ascontiguousarray(T_map_base[:3, :3]),
-                                               np.ascontiguousarray(T_map_base[:3, 3]), self.resolution,
-                                               min_range, max_range)
-        while True:
-            m = _merge(self.table, _table_shift(self.table.shape[0]), self.keys, self.ijk, self.cnt, self.s,
-                       self.ss, self.m, keys, ijk, cnt, s, ss)
-            if m >= 0:
-                self.m = m
-                return
-            cap = 2 * self.keys.shape[0]
-            if self.m + len(keys) > self.max_cells:
-                raise MapError(f"map level at {self.resolution} m exceeds max_cells={self.max_cells} voxels "
-                               "(memory bound): use a coarser resolution or raise max_cells")
-            self.keys, self.ijk, self.cnt, self.s, self.ss = _grow(
-                self.keys[:self.m], self.ijk[:self.m], self.cnt[:self.m], self.s[:self.m], self.ss[:self.m], cap)
-            self.table = _rehash(self.keys, self.m, 4 * cap)
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.keys, self.ijk, self.cnt, self.s, self.ss, self.table))
-
-    def finish(self, cfg: NdtMapConfig) -> NdtLevel:
-        m = self.m
-        sel, means, covs = finalise_stats(self.ijk[:m], self.cnt[:m], self.s[:m], self.ss[:m], self.resolution,
-                                          cfg.min_points, cfg.eig_ratio, cfg.eig_floor)
-        return NdtLevel(self.resolution, self.ijk[sel].astype(np.int32), means, covs,
-                        self.cnt[sel].astype(np.int32))
-
-
-class NdtMapBuilder:
-    """Builds an NdtMap incrementally: `add_scan` per scan (placed at its ground-truth pose),
-    `add_explored` for the explored positions, `finish` for the map. Memory grows with the number of
-    occupied voxels (bounded by cfg.max_cells), never with the number of points or scans."""
-
-    def __init__(self, cfg: NdtMapConfig) -> None:
-        self.cfg = cfg
-        self.levels = [_LevelAccumulator(r, cfg.max_cells) for r in cfg.resolutions]
-        self._explored: list[F64] = []
-        self.scans_used = 0
-        self.points_seen = 0
-        self._last_used: F64 | None = None
-
-    def wants(self, T_map_base: F64) -> bool:
-        """Whether a scan at this pose adds to the map under cfg.min_travel_m (call it in time order)."""
-        if self._last_used is None:
-            return True
-        return bool(np.linalg.norm(T_map_base[:3, 3] - self._last_used) >= self.cfg.min_travel_m)
-
-    def new_session(self) -> None:
-        """Travel is counted within a session: the next scan is always used."""
-        self._last_used = None
-
-    def add_scan(self, points_base: NDArray[np.floating], T_map_base: F64) -> None:
-        """Accumulate one scan (N, 3) in base_link at T_map_base (4, 4)."""
-        pts = np.ascontiguousarray(points_base)
-        if pts.ndim != 2 or pts.shape[1] != 3:
-            raise ValueError(f"add_scan: expected (N, 3) points, found {pts.shape}")
-        T = np.asarray(T_map_base, np.float64)
-        for lv in self.levels:
-            lv.add(pts, T, self.cfg.min_range, self.cfg.max_range)
-        self.scans_used += 1
-        self.points_seen += len(pts)
-        self._last_used = T[:3, 3].copy()
-
-    def add_explored(self, positions: F64) -> None:
-        """(K, 3) ground-truth positions (m, `map`) of training scans, used or not."""
-        self._explored.append(np.asarray(positions, np.float64).reshape(-1, 3))
-
-    @property
-    def nbytes(self) -> int:
-        return sum(lv.nbytes for lv in self.levels)
-
-    def finish(self, world_id: str, build_config: dict[str, Any] | None = None) -> NdtMap:
-        if self.scans_used == 0:
-            raise MapError("no scan was added: the map would be empty")
-        levels = tuple(lv.finish(self.cfg) for lv in self.levels)
-        if len(levels[0]) == 0:
-            raise MapError(f"no voxel reached min_points={self.cfg.min_points}: the map would be empty")
-        explored = np.concatenate(self._explored) if self._explored else np.zeros((0, 3))
-        cfg = build_config if build_config is not None else {"map": self.cfg.model_dump(mode="json")}
-        return NdtMap(levels, explored, world_id, cfg,
-                      datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"))
