@@ -244,7 +244,7 @@ class Message:
             spec = f.metadata["spec"]
             where = f"{name}.{f.name}"
             if f.name not in obj:
-                if isinstance(spec, ScalarSpec | EventsSpec) and f.default is not dataclasses.MISSING:
+                if _may_be_missing(f):
                     continue
                 raise DecodeError(f"{where}: missing field")
             raw = obj[f.name]
@@ -517,29 +517,54 @@ def parse_encoding(encoding: str) -> tuple[str, int] | None:
     return schema, int(version)
 
 
+def _nullable(schema: dict[str, Any], optional: bool) -> dict[str, Any]:
+    return {"anyOf": [schema, {"type": "null"}]} if optional else schema
+
+
 def json_schema(cls: type[Message]) -> dict[str, Any]:
-    """A JSON Schema describing the decoded message (stored in MCAP schema records)."""
-    props: dict[str, Any] = {k: {"type": t} for k, t in (
-        ("schema", "string"), ("version", "integer"), ("stamp_ns", "integer"), ("seq", "integer"),
-        ("frame_id", "string"))}
+    """A JSON Schema (draft 2020-12) of the message as unpacked from msgpack (stored in MCAP schema records).
+
+    Array `data` is msgpack bin: JSON has no bytes type, so it is declared a string with
+    contentMediaType application/octet-stream (validators are told to take bytes for it). Optional
+    fields accept null, as they are sent. Unknown keys are allowed (decoders ignore them: forward
+    compatibility)."""
+    props: dict[str, Any] = {
+        "schema": {"type": "string", "const": cls.SCHEMA},
+        "version": {"type": "integer", "const": cls.VERSION},
+        "stamp_ns": {"type": "integer"}, "seq": {"type": "integer"}, "frame_id": {"type": "string"},
+    }
     for f in cls._body_fields():
         spec = f.metadata["spec"]
         if isinstance(spec, ArraySpec):
-            props[f.name] = {"type": "object", "description": f"array {spec.dtype} shape {list(spec.shape)}",
-                             "properties": {"dtype": {"const": np.dtype(spec.dtype).str},
-                                            "shape": {"type": "array"}, "data": {"type": "string",
-                                                                                 "contentEncoding": "binary"}}}
+            dims = [{"type": "integer", "const": d} if isinstance(d, int) else {"type": "integer", "minimum": 0}
+                    for d in spec.shape]
+            props[f.name] = _nullable({
+                "type": "object", "description": f"array {spec.dtype} shape {list(spec.shape)}",
+                "required": ["dtype", "shape", "data"],
+                "properties": {"dtype": {"const": np.dtype(spec.dtype).str},
+                               "shape": {"type": "array", "prefixItems": dims, "minItems": len(dims),
+                                         "maxItems": len(dims)},
+                               "data": {"type": "string", "contentMediaType": "application/octet-stream"}}},
+                spec.optional)
         elif isinstance(spec, PoseSpec):
-            props[f.name] = {"type": ["object", "null"] if spec.optional else "object", "properties": {
-                "position": {"type": "array", "minItems": 3, "maxItems": 3},
-                "orientation": {"type": "array", "minItems": 4, "maxItems": 4,
-                                "description": "quaternion x, y, z, w"}}}
+            props[f.name] = _nullable({"type": "object", "required": ["position", "orientation"], "properties": {
+                "position": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+                "orientation": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4,
+                                "description": "quaternion x, y, z, w"}}}, spec.optional)
         elif isinstance(spec, EventsSpec):
             props[f.name] = {"type": "array", "items": {"type": "object"}}
         else:
             t = {int: "integer", float: "number", str: "string", bool: "boolean"}[spec.kind]
-            props[f.name] = {"type": [t, "null"] if spec.optional else t}
+            scalar: dict[str, Any] = {"type": t}
             if spec.choices:
-                props[f.name]["enum"] = list(spec.choices)
-    return {"title": f"hyloc.{cls.SCHEMA}", "description": (cls.__doc__ or "").strip(),
-            "type": "object", "properties": props, "required": list(props)}
+                scalar["enum"] = list(spec.choices)
+            props[f.name] = _nullable(scalar, spec.optional)
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"hyloc.{cls.SCHEMA}",
+            "description": (cls.__doc__ or "").strip(), "type": "object", "properties": props,
+            "required": [*HEADER_KEYS, *(f.name for f in cls._body_fields() if not _may_be_missing(f))]}
+
+
+def _may_be_missing(f: dataclasses.Field[Any]) -> bool:
+    """A scalar or event field with a default may be missing on the wire (an older publisher): the decoder
+    fills in the default."""
+    return isinstance(f.metadata["spec"], ScalarSpec | EventsSpec) and f.default is not dataclasses.MISSING

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import jsonschema
 import msgpack
 import numpy as np
 import pytest
@@ -27,7 +28,6 @@ from common.messages import (
     HEADER_KEYS,
     MESSAGE_TYPES,
     STATUS_VALUES,
-    ArraySpec,
     BevImage,
     Message,
     Odometry,
@@ -101,6 +101,8 @@ def variant_messages() -> list[Message]:
                     weights=np.zeros(0, np.float32)),
         PoseEstimate(stamp_ns=5, source_stamp_ns=5, T_map_base=POSE_B, covariance=np.eye(6), status="lost",
                      n_particles=0, n_eff=0.0, update_ms=0.0, frame_id="other_map"),
+        PoseEstimate(stamp_ns=6, source_stamp_ns=6, T_map_base=None, covariance=None, status="initialising",
+                     n_particles=0, n_eff=0.0, update_ms=0.1),
     ]
 
 
@@ -530,18 +532,57 @@ def test_parse_encoding(encoding: str, expected: tuple[str, int] | None) -> None
     assert parse_encoding(encoding) == expected
 
 
+def _schema_validator(cls: type[Message]) -> jsonschema.protocols.Validator:
+    """A draft 2020-12 validator of cls's JSON schema for msgpack-unpacked payloads: msgpack bin (bytes) counts
+    as a string, as the schema's contentMediaType says (JSON itself has no bytes)."""
+    base = jsonschema.Draft202012Validator
+    checker = base.TYPE_CHECKER.redefine(
+        "string", lambda _checker, v: isinstance(v, str | bytes))
+    validator_cls = jsonschema.validators.extend(base, type_checker=checker)
+    doc = json_schema(cls)
+    base.check_schema(doc)  # the schema itself is valid draft 2020-12
+    return validator_cls(doc)
+
+
+@pytest.mark.parametrize("msg", ALL_SAMPLES, ids=lambda m: f"{m.SCHEMA}-{m.stamp_ns}")
+def test_encoded_messages_validate_against_their_json_schema(msg: Message) -> None:
+    """Real encoded messages, optional fields sent as null included (PoseEstimate while initialising,
+    Odometry without covariance), are valid instances of the schema the recorder stores."""
+    doc = json_schema(type(msg))
+    assert json.loads(json.dumps(doc)) == doc
+    errors = sorted(_schema_validator(type(msg)).iter_errors(_wire(msg)), key=str)
+    assert not errors, [f"{list(e.absolute_path)}: {e.message}" for e in errors]
+
+
+def test_json_schema_covers_the_null_optional_arrays() -> None:
+    nulls = [m for m in ALL_SAMPLES if isinstance(m, PoseEstimate | Odometry) and m.covariance is None]
+    assert {type(m) for m in nulls} == {PoseEstimate, Odometry}  # the samples do send them as null
+
+
+@pytest.mark.parametrize(("schema", "mutate"), [
+    ("PointCloud", lambda w: w["points"].update(dtype="<f8")),
+    ("PointCloud", lambda w: w["points"].update(shape=[5])),
+    ("PointCloud", lambda w: w.pop("ring")),
+    ("PoseSeed", lambda w: w.update(position=None)),
+    ("PoseEstimate", lambda w: w.update(status="confused")),
+    ("PoseStamped", lambda w: w["T_map_base"].update(position=[0.0, 1.0])),
+    ("Odometry", lambda w: w.update(schema="PoseSeed")),
+    ("ReplayStatus", lambda w: w.update(state="paused")),
+    ("ReplayStatus", lambda w: w.update(version=2)),
+])
+def test_json_schema_rejects_what_the_decoder_rejects(schema: str, mutate: Any) -> None:
+    """The schema is not vacuous: each change the decoder refuses also fails validation."""
+    wire = _wire(golden_messages()[schema])
+    mutate(wire)
+    with pytest.raises(DecodeError):
+        MESSAGE_TYPES[schema].decode(_pack(wire))
+    assert list(_schema_validator(MESSAGE_TYPES[schema]).iter_errors(wire))
+
+
 @pytest.mark.parametrize("name", sorted(MESSAGE_TYPES))
-def test_json_schema_is_serialisable_and_complete(name: str) -> None:
+def test_json_schema_lists_every_field(name: str) -> None:
     cls = MESSAGE_TYPES[name]
     doc = json_schema(cls)
-    assert json.loads(json.dumps(doc)) == doc
     assert doc["title"] == f"hyloc.{name}"
-    fields = [f.name for f in cls._body_fields()]
-    assert list(doc["properties"]) == list(HEADER_KEYS) + fields
-    assert set(doc["required"]) == set(doc["properties"])
-    for f in cls._body_fields():
-        spec = f.metadata["spec"]
-        if isinstance(spec, ArraySpec):
-            assert doc["properties"][f.name]["properties"]["dtype"]["const"] == np.dtype(spec.dtype).str
-    # every field of the golden message appears in the schema
+    assert list(doc["properties"]) == list(HEADER_KEYS) + [f.name for f in cls._body_fields()]
     assert set(_wire(golden_messages()[name])) == set(doc["properties"])
