@@ -1,0 +1,123 @@
+"""`hyloc gp train ...`: train System 1 (also under `torchrun --nproc-per-node N -m services.gp train ...`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from common.cli_support import add_common_arguments, run_main
+from common.config import dump_config, read_config_file
+from common.errors import ConfigError
+from common.log import get_logger
+from services.gp.config import GpTrainConfig, preset
+
+log = get_logger("gp")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hyloc gp", description="System 1: the deep-kernel GP pose predictor.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train on the training sessions of an NCLT root",
+                       description="Render BEVs of the split's training sessions (cached), train stage 1 (network, "
+                                   "pose + geometric-consistency losses) and stage 2 (SVGP by the ELBO, backbone "
+                                   "frozen), checkpointing every epoch to MODEL. Under torchrun it trains with "
+                                   "DistributedDataParallel (gloo on CPU, NCCL on CUDA); rank 0 writes.")
+    t.add_argument("--data", help="NCLT root (real or simulated)")
+    t.add_argument("--split", help="split file (default: the shipped paper split)")
+    t.add_argument("-o", "--out", help="model file to write (and to resume from)")
+    t.add_argument("--preset", choices=["small", "paper"], default="small", help="network and optimiser preset")
+    t.add_argument("--device", choices=["cpu", "cuda"], help="training device (default cpu)")
+    t.add_argument("--resume", action="store_true", help="continue the run checkpointed in MODEL")
+    t.add_argument("--cache", metavar="DIR", help="BEV frame cache (default: bev_cache/ beside MODEL)")
+    t.add_argument("--epochs1", type=int, metavar="N", help="stage-1 epochs (overrides the preset)")
+    t.add_argument("--epochs2", type=int, metavar="N", help="stage-2 epochs (overrides the preset)")
+    t.add_argument("--seed", type=int, help="seed of initial weights, data order and augmentation")
+    t.add_argument("--threads", type=int, help="torch CPU threads per process")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_common_arguments(t)
+    return p
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def resolve_train_config(args: argparse.Namespace) -> GpTrainConfig:
+    """Preset <- --config FILE <- flags."""
+    data = preset(args.preset).model_dump(mode="json")
+    if args.config:
+        data = _merge(data, read_config_file(args.config))
+    flags: dict[str, Any] = {"device": args.device, "seed": args.seed, "threads": args.threads}
+    data.update({k: v for k, v in flags.items() if v is not None})
+    if args.epochs1 is not None:
+        data["stage1"]["epochs"] = args.epochs1
+    if args.epochs2 is not None:
+        data["stage2"]["epochs"] = args.epochs2
+    try:
+        return GpTrainConfig.model_validate(data)
+    except ValueError as e:
+        raise ConfigError(f"{args.config or 'command line'}: invalid GpTrainConfig: {e}") from e
+
+
+def _train(args: argparse.Namespace) -> int:
+    cfg = resolve_train_config(args)
+    if args.dump_config:
+        print(dump_config(cfg))
+        return 0
+    if not args.data or not args.out:
+        raise ConfigError("hyloc gp train: --data DIR and -o MODEL are required")
+    import torch
+
+    from common.splits import load_split, world_id
+    from services.bev.config import BevConfig
+    from services.gp.dataset import build_frames
+    from services.gp.train import init_distributed, train
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    di = init_distributed(cfg.device)
+    split = load_split(args.split)
+    world = world_id(args.data, split)
+    bev = BevConfig.from_preset(cfg.bev_preset, k=cfg.bev_scans)
+    if (bev.pixels - cfg.crop_px) % 2 or cfg.crop_px > bev.pixels:
+        raise ConfigError(f"crop_px {cfg.crop_px} does not fit centred in the {bev.pixels} px BEV of preset "
+                          f"{cfg.bev_preset!r} (expected crop <= {bev.pixels}, difference even)")
+    out = Path(args.out)
+    cache = Path(args.cache) if args.cache else out.parent / "bev_cache"
+    # every rank builds (or loads) the frames; rank 0 first so the others read its cache
+    if di.rank != 0:
+        torch.distributed.barrier()
+    frames = build_frames(args.data, split.train, bev, world, cfg.frame_stride, cache, progress=di.rank == 0)
+    if di.rank == 0 and di.distributed:
+        torch.distributed.barrier()
+    log.info("%d training frames of %d sessions, world %s", len(frames), len(split.train), world)
+    meta = {"world_id": world, "split": split.to_json(), "bev_config": json.loads(bev.model_dump_json()),
+            "frames": len(frames)}
+    net = train(frames, cfg, out, meta, resume=args.resume, progress=not args.no_progress, di=di)
+    if di.rank == 0:
+        print(f"gp: model {out} (stage {net.stage}), world {world}")
+    if di.distributed:
+        torch.distributed.destroy_process_group()
+    return 0
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.cmd == "train":
+        return _train(args)
+    raise ConfigError(f"hyloc gp: unknown subcommand {args.cmd!r}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

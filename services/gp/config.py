@@ -1,0 +1,117 @@
+"""Configuration of System 1: the network, the GP head and the two training stages (DESIGN §7 gp).
+
+Two presets: `small` (a CPU network of about 57 MFLOP per 150 x 150 crop of the 200 x 200 `small` BEV,
+see bench/gp.py) and `paper` (ResNet-50 widths and the paper's optimiser settings: stage 1 Adam
+200 epochs, lr 1e-4 x0.95 per epoch, gradient clip 5.0, lr floor 1e-7; stage 2 100 epochs,
+lr 1e-3 x0.95, FC layers x0.1, context stack x0.01, 350 inducing points).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from common.config import ServiceConfig
+from common.errors import ConfigError
+
+
+class BackboneConfig(ServiceConfig):
+    """ResNet-style backbone: a stem, then one stage per entry of `widths` (stride 1 first, then 2)."""
+
+    block: Literal["basic", "bottleneck"] = "basic"
+    stem_width: int = Field(default=16, ge=1)
+    stem_kernel: int = Field(default=5, ge=1)
+    stem_pool: bool = True
+    widths: list[int] = Field(default_factory=lambda: [16, 32, 64, 128], min_length=1)
+    blocks: list[int] = Field(default_factory=lambda: [1, 1, 1, 1], min_length=1)
+    #: GroupNorm groups (capped by the channel count). GroupNorm, not BatchNorm: the result of a step
+    #: does not depend on how a global batch is split over DDP processes, and small CPU batches are fine.
+    norm_groups: int = Field(default=8, ge=1)
+
+    @model_validator(mode="after")
+    def _same_length(self) -> BackboneConfig:
+        if len(self.widths) != len(self.blocks):
+            raise ValueError(f"widths ({len(self.widths)} stages) and blocks ({len(self.blocks)}) differ in length")
+        return self
+
+
+class ModelConfig(ServiceConfig):
+    """Backbone -> context stack -> pooled flatten -> MLP -> position (GP) and quaternion branches."""
+
+    backbone: BackboneConfig = Field(default_factory=lambda: BackboneConfig())
+    context_layers: int = Field(default=2, ge=0)
+    context_width: int = Field(default=64, ge=1)
+    #: the context stack's output is average-pooled to pool x pool before the MLP: keeps where
+    #: structures lie around the robot (a global pool would throw the geometry away).
+    pool: int = Field(default=3, ge=1)
+    mlp: list[int] = Field(default_factory=lambda: [256, 128], min_length=1)
+    #: dimension of the learned features the GP's RBF kernel sees
+    feature_dim: int = Field(default=32, ge=1)
+    inducing_points: int = Field(default=350, ge=1)
+
+
+class StageConfig(ServiceConfig):
+    epochs: int = Field(..., ge=0)
+    lr: float = Field(..., gt=0)
+    lr_decay: float = Field(default=0.95, gt=0, le=1)
+    lr_floor: float = Field(default=1e-7, ge=0)
+    grad_clip: float | None = Field(default=5.0, gt=0)
+
+
+class GpTrainConfig(ServiceConfig):
+    """Everything `hyloc gp train` needs; stored in every checkpoint as JSON."""
+
+    preset: str = "small"
+    model: ModelConfig = Field(default_factory=lambda: ModelConfig())
+    #: BEV renderer preset of services.bev (the image the network is trained on and served with)
+    bev_preset: Literal["small", "paper"] = "small"
+    #: scans superimposed per BEV (the bev service's window)
+    bev_scans: int = Field(default=10, ge=1)
+    #: side of the square training crop and of the centre crop at inference, pixels
+    crop_px: int = Field(default=150, ge=8)
+    #: rotation augmentation about the robot: uniform in +-max_rotation_deg, with the matching yaw shift
+    max_rotation_deg: float = Field(default=180.0, ge=0, le=180)
+    #: weight of the angular loss 1 - <q^, q>^2 against the position error in metres. Not given in the
+    #: paper. 1 - <q^,q>^2 = sin^2(theta/2): 10 makes 3 deg weigh like ~7 mm; small, but its gradient
+    #: reaches the separate quaternion branch untouched by the position term.
+    lam: float = Field(default=10.0, ge=0)
+    #: weight of the geometric-consistency loss on frame pairs k in [1, max_pair_gap] apart
+    consistency_weight: float = Field(default=1.0, ge=0)
+    max_pair_gap: int = Field(default=10, ge=1)
+    #: every val_every-th training frame is held out for the per-epoch validation error
+    val_every: int = Field(default=10, ge=2)
+    #: only every frame_stride-th scan of a session becomes a training frame (consecutive scans overlap)
+    frame_stride: int = Field(default=1, ge=1)
+    batch_size: int = Field(default=32, ge=1)
+    stage1: StageConfig = Field(default_factory=lambda: StageConfig.model_validate({"epochs": 30, "lr": 1e-3}))
+    stage2: StageConfig = Field(default_factory=lambda: StageConfig.model_validate({"epochs": 10, "lr": 1e-2}))
+    stage2_fc_lr_scale: float = Field(default=0.1, gt=0)
+    stage2_context_lr_scale: float = Field(default=0.01, gt=0)
+    #: floor of the per-axis std used to normalise position targets (z hardly varies on a campus)
+    min_position_std_m: float = Field(default=1.0, gt=0)
+    seed: int = 0
+    device: Literal["cpu", "cuda"] = "cpu"
+    threads: int | None = Field(default=None, ge=1)
+
+
+PAPER: dict[str, object] = {
+    "preset": "paper",
+    "model": {"backbone": {"block": "bottleneck", "stem_width": 64, "stem_kernel": 7, "stem_pool": True,
+                           "widths": [256, 512, 1024, 2048], "blocks": [3, 4, 6, 3], "norm_groups": 32},
+              "context_layers": 6, "context_width": 128, "pool": 10, "mlp": [4096, 4096, 128], "feature_dim": 128,
+              "inducing_points": 350},
+    "bev_preset": "paper", "crop_px": 300, "batch_size": 16,
+    "stage1": {"epochs": 200, "lr": 1e-4, "lr_decay": 0.95, "lr_floor": 1e-7, "grad_clip": 5.0},
+    "stage2": {"epochs": 100, "lr": 1e-3, "lr_decay": 0.95, "lr_floor": 1e-7, "grad_clip": 5.0},
+    "stage2_fc_lr_scale": 0.1, "stage2_context_lr_scale": 0.01,
+}
+
+
+def preset(name: str) -> GpTrainConfig:
+    """The named preset (`small` or `paper`); ConfigError for another name."""
+    if name == "small":
+        return GpTrainConfig.model_validate({"preset": "small"})
+    if name == "paper":
+        return GpTrainConfig.model_validate(PAPER)
+    raise ConfigError(f"--preset: expected 'small' or 'paper', found {name!r}")

@@ -1,0 +1,126 @@
+"""The paper's losses (DESIGN §7 gp) and the two stages' parameter groups.
+
+Stage 1: L = ||p^ - p||_2 + lam (1 - <q^, q>^2) per frame, plus the geometric-consistency loss, the
+same L on the relative pose (T^_a)^-1 T^_b against (T_a)^-1 T_b of a frame pair k in [1, 10] apart.
+Positions in metres, quaternions (x, y, z, w). Stage 2: -ELBO of the SVGP on normalised positions plus
+lam times the angular loss; the backbone is frozen, the FC layers and the context stack train at
+reduced learning rates.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gpytorch
+import torch
+from torch import Tensor
+
+from services.gp.config import GpTrainConfig
+from services.gp.model import PoseNet
+
+
+def quat_conj(q: Tensor) -> Tensor:
+    """Conjugate of (..., 4) xyzw quaternions."""
+    return torch.cat([-q[..., :3], q[..., 3:]], dim=-1)
+
+
+def quat_mul(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product a * b of (..., 4) xyzw quaternions."""
+    av, aw = a[..., :3], a[..., 3:]
+    bv, bw = b[..., :3], b[..., 3:]
+    v = aw * bv + bw * av + torch.cross(av, bv, dim=-1)
+    w = aw * bw - (av * bv).sum(-1, keepdim=True)
+    return torch.cat([v, w], dim=-1)
+
+
+def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
+    """Rotate (..., 3) vectors by unit (..., 4) xyzw quaternions: v + 2w(u x v) + 2u x (u x v)."""
+    u, w = q[..., :3], q[..., 3:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def angular_loss(q_hat: Tensor, q: Tensor) -> Tensor:
+    """1 - <q^, q>^2 per row (sign-invariant: q and -q are the same rotation), (N,)."""
+    return 1.0 - (q_hat * q).sum(-1) ** 2
+
+
+def pose_loss(p_hat: Tensor, q_hat: Tensor, p: Tensor, q: Tensor, lam: float) -> Tensor:
+    """Mean over the batch of ||p^ - p||_2 + lam (1 - <q^, q>^2); p in metres (N, 3), q (N, 4)."""
+    return (torch.linalg.vector_norm(p_hat - p, dim=-1) + lam * angular_loss(q_hat, q)).mean()
+
+
+def relative(p_a: Tensor, q_a: Tensor, p_b: Tensor, q_b: Tensor) -> tuple[Tensor, Tensor]:
+    """T_a^-1 T_b as (translation in a's frame (N, 3), quaternion (N, 4))."""
+    qa_inv = quat_conj(q_a)
+    return quat_rotate(qa_inv, p_b - p_a), quat_mul(qa_inv, q_b)
+
+
+def consistency_loss(p_hat: tuple[Tensor, Tensor], q_hat: tuple[Tensor, Tensor],
+                     p: tuple[Tensor, Tensor], q: tuple[Tensor, Tensor], lam: float) -> Tensor:
+    """The paper's L_C: pose_loss of the predicted relative pose of a pair against the true one."""
+    t_hat, r_hat = relative(p_hat[0], q_hat[0], p_hat[1], q_hat[1])
+    t, r = relative(p[0], q[0], p[1], q[1])
+    return pose_loss(t_hat, r_hat, t, r, lam)
+
+
+def stage1_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tensor], q: tuple[Tensor, Tensor],
+                cfg: GpTrainConfig, net: PoseNet) -> tuple[Tensor, dict[str, float]]:
+    """Stage-1 loss of a batch of pairs. `model` is the net or its DDP wrapper (called), `net` the net itself.
+
+    images: (anchor, partner) each (B, 1, C, C); p in metres (B, 3); q (B, 4).
+    """
+    b = images[0].shape[0]
+    p_norm, q_hat = model(torch.cat(images, 0))
+    p_hat = net.to_metres(p_norm)
+    pa, pb = p_hat[:b], p_hat[b:]
+    qa, qb = q_hat[:b], q_hat[b:]
+    l_abs = pose_loss(p_hat, q_hat, torch.cat(p, 0), torch.cat(q, 0), cfg.lam)
+    l_con = consistency_loss((pa, pb), (qa, qb), p, q, cfg.lam)
+    loss = l_abs + cfg.consistency_weight * l_con
+    return loss, {"loss": float(loss.detach()), "abs": float(l_abs.detach()), "cons": float(l_con.detach())}
+
+
+def stage2_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tensor], q: tuple[Tensor, Tensor],
+                cfg: GpTrainConfig, net: PoseNet, num_data: int) -> tuple[Tensor, dict[str, float]]:
+    """Stage-2 loss: -ELBO (per frame) of the SVGP on normalised positions + lam * angular loss."""
+    f_dist, q_hat = model(torch.cat(images, 0))
+    mll = gpytorch.mlls.VariationalELBO(net.likelihood, net.gp, num_data=num_data)
+    y = net.to_norm(torch.cat(p, 0))
+    l_elbo = -mll(f_dist, y)
+    l_ang = angular_loss(q_hat, torch.cat(q, 0)).mean()
+    loss = l_elbo + cfg.lam * l_ang
+    return loss, {"loss": float(loss.detach()), "elbo": float(-l_elbo.detach()), "ang": float(l_ang.detach())}
+
+
+def stage_param_groups(net: PoseNet, stage: int, cfg: GpTrainConfig) -> list[dict[str, Any]]:
+    """Set requires_grad for `stage` and return the optimiser's parameter groups (lr = the stage's base lr x scale).
+
+    Stage 1 trains backbone, context stack, MLP, both branches and the linear position head; the GP and
+    its likelihood are frozen. Stage 2 freezes the backbone and the stage-1 position head and trains the
+    GP and likelihood (x1), the FC layers (x stage2_fc_lr_scale) and the context stack (x stage2_context_lr_scale).
+    """
+    for p in net.parameters():
+        p.requires_grad_(False)
+    if stage == 1:
+        mods = [net.backbone, net.context, *net.fc_modules(), net.pos_head]
+        groups: list[dict[str, Any]] = [{"params": [p for m in mods for p in m.parameters()], "lr_scale": 1.0}]
+    else:
+        groups = [
+            {"params": [*net.gp.parameters(), *net.likelihood.parameters()], "lr_scale": 1.0},
+            {"params": [p for m in net.fc_modules() for p in m.parameters()], "lr_scale": cfg.stage2_fc_lr_scale},
+            {"params": list(net.context.parameters()), "lr_scale": cfg.stage2_context_lr_scale},
+        ]
+    base = cfg.stage1.lr if stage == 1 else cfg.stage2.lr
+    for g in groups:
+        for p in g["params"]:
+            p.requires_grad_(True)
+        g["lr"] = base * g["lr_scale"]
+    net.stage = stage
+    return [g for g in groups if g["params"]]
+
+
+def lr_at(cfg: GpTrainConfig, stage: int, epoch: int) -> float:
+    """Base learning rate of `stage` in `epoch` (0-based): lr * decay^epoch, never under the floor."""
+    s = cfg.stage1 if stage == 1 else cfg.stage2
+    return max(s.lr * s.lr_decay**epoch, s.lr_floor)

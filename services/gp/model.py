@@ -1,0 +1,253 @@
+"""The System 1 network (DESIGN §7 gp): ResNet-style backbone -> context stack -> MLP -> two branches.
+
+Position branch: learned features f (feature_dim) -> a linear regressor in stage 1, and in stage 2 a
+gpytorch SVGP on f. The SVGP is ONE GP shared by x, y and z: one set of learned inducing locations
+and one RBF kernel (ScaleKernel) on f, with a separate variational mean/covariance per axis
+(`IndependentMultitaskVariationalStrategy` over a `VariationalStrategy` whose variational
+distribution has batch shape [3] but whose inducing points and kernel are unbatched). Why: "which
+places look alike" is one notion for all three coordinates, so they share the kernel and the inducing
+locations; a full multitask (LMC) covariance between axes buys nothing for a diagonal seed covariance.
+Quaternion branch: a 4-vector normalised to unit length.
+
+Inputs are BEV crops, (N, 1, H, W) uint8 (or float in [0, 1]). Positions are predicted in the `map`
+frame, metres, via the training poses' per-axis mean/std (`PositionNorm`) so the GP prior (zero-ish
+mean, unit scale) is sensible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gpytorch
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F  # noqa: N812 (torch's own idiom)
+
+from services.gp.config import BackboneConfig, ModelConfig
+
+
+def _norm(channels: int, groups: int) -> nn.GroupNorm:
+    g = min(groups, channels)
+    while channels % g:
+        g -= 1
+    return nn.GroupNorm(g, channels)
+
+
+class BasicBlock(nn.Module):
+    """Two 3x3 convs with a residual (ResNet-18/34 block)."""
+
+    expansion = 1
+
+    def __init__(self, c_in: int, width: int, stride: int, groups: int) -> None:
+        super().__init__()
+        c_out = width * self.expansion
+        self.conv1 = nn.Conv2d(c_in, width, 3, stride, 1, bias=False)
+        self.n1 = _norm(width, groups)
+        self.conv2 = nn.Conv2d(width, c_out, 3, 1, 1, bias=False)
+        self.n2 = _norm(c_out, groups)
+        self.down: nn.Module = nn.Identity()
+        if stride != 1 or c_in != c_out:
+            self.down = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), _norm(c_out, groups))
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.n1(self.conv1(x)))
+        y = self.n2(self.conv2(y))
+        return F.relu(y + self.down(x))
+
+
+class Bottleneck(nn.Module):
+    """1x1 reduce, 3x3, 1x1 expand (x4) with a residual (ResNet-50 block; `width` = the output width)."""
+
+    expansion = 4
+
+    def __init__(self, c_in: int, width: int, stride: int, groups: int) -> None:
+        super().__init__()
+        mid = max(1, width // self.expansion)
+        self.conv1 = nn.Conv2d(c_in, mid, 1, bias=False)
+        self.n1 = _norm(mid, groups)
+        self.conv2 = nn.Conv2d(mid, mid, 3, stride, 1, bias=False)
+        self.n2 = _norm(mid, groups)
+        self.conv3 = nn.Conv2d(mid, width, 1, bias=False)
+        self.n3 = _norm(width, groups)
+        self.down: nn.Module = nn.Identity()
+        if stride != 1 or c_in != width:
+            self.down = nn.Sequential(nn.Conv2d(c_in, width, 1, stride, bias=False), _norm(width, groups))
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.n1(self.conv1(x)))
+        y = F.relu(self.n2(self.conv2(y)))
+        y = self.n3(self.conv3(y))
+        return F.relu(y + self.down(x))
+
+
+class Backbone(nn.Module):
+    """Stem (conv stride 2, optional max-pool) then stages of blocks; stage i > 0 halves the resolution."""
+
+    def __init__(self, cfg: BackboneConfig) -> None:
+        super().__init__()
+        layers: list[nn.Module] = [
+            nn.Conv2d(1, cfg.stem_width, cfg.stem_kernel, 2, cfg.stem_kernel // 2, bias=False),
+            _norm(cfg.stem_width, cfg.norm_groups), nn.ReLU(inplace=True)]
+        if cfg.stem_pool:
+            layers.append(nn.MaxPool2d(3, 2, 1))
+        c = cfg.stem_width
+        for i, (w, n) in enumerate(zip(cfg.widths, cfg.blocks, strict=True)):
+            for j in range(n):
+                stride = 2 if (i > 0 and j == 0) else 1
+                if cfg.block == "basic":
+                    layers.append(BasicBlock(c, w, stride, cfg.norm_groups))
+                    c = w
+                else:
+                    layers.append(Bottleneck(c, w, stride, cfg.norm_groups))
+                    c = w
+        self.body = nn.Sequential(*layers)
+        self.out_channels = c
+
+    def forward(self, x: Tensor) -> Tensor:
+        out: Tensor = self.body(x)
+        return out
+
+
+class ContextStack(nn.Module):
+    """`n` 3x3 conv layers of `width` filters (the paper: 6 x 128) on the backbone's feature map."""
+
+    def __init__(self, c_in: int, n: int, width: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for _ in range(n):
+            layers += [nn.Conv2d(c_in, width, 3, 1, 1), nn.ReLU(inplace=True)]
+            c_in = width
+        self.body = nn.Sequential(*layers)
+        self.out_channels = c_in
+
+    def forward(self, x: Tensor) -> Tensor:
+        out: Tensor = self.body(x)
+        return out
+
+
+class PositionSVGP(gpytorch.models.ApproximateGP):
+    """One sparse variational GP for x, y, z: shared inducing locations (learned) and RBF kernel."""
+
+    def __init__(self, inducing: Tensor) -> None:
+        m = inducing.shape[0]
+        vd = gpytorch.variational.CholeskyVariationalDistribution(m, batch_shape=torch.Size([3]))
+        base = gpytorch.variational.VariationalStrategy(self, inducing, vd, learn_inducing_locations=True)
+        super().__init__(gpytorch.variational.IndependentMultitaskVariationalStrategy(base, num_tasks=3))
+        self.mean_module = gpytorch.means.ConstantMean(batch_shape=torch.Size([3]))
+        self.covar_module = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel())
+
+    def forward(self, x: Tensor) -> gpytorch.distributions.MultivariateNormal:
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+@dataclass
+class Prediction:
+    """Per-frame prediction in `map`: position (N, 3) m, variance (N, 3) m^2 (None in stage 1), quat (N, 4) xyzw."""
+
+    position: Tensor
+    variance: Tensor | None
+    quaternion: Tensor
+
+
+class PoseNet(nn.Module):
+    """The whole System 1 model. `stage` 1: linear position head; `stage` 2: the SVGP head.
+
+    Buffers `pos_mean`/`pos_std` (3,) hold the normalisation of position targets (metres); the
+    network and GP work in normalised units, `predict` returns metres in `map`.
+    """
+
+    def __init__(self, cfg: ModelConfig, pos_mean: Tensor | None = None, pos_std: Tensor | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = Backbone(cfg.backbone)
+        self.context = ContextStack(self.backbone.out_channels, cfg.context_layers, cfg.context_width)
+        self.pool = nn.AdaptiveAvgPool2d(cfg.pool)
+        mlp: list[nn.Module] = []
+        c = self.context.out_channels * cfg.pool * cfg.pool
+        for w in cfg.mlp:
+            mlp += [nn.Linear(c, w), nn.ReLU(inplace=True)]
+            c = w
+        self.mlp = nn.Sequential(*mlp)
+        self.pos_branch = nn.Linear(c, cfg.feature_dim)
+        self.pos_head = nn.Linear(cfg.feature_dim, 3)
+        self.quat_branch = nn.Linear(c, 4)
+        # placeholder inducing points; `init_gp` puts them at real features before stage 2
+        self.gp = PositionSVGP(torch.randn(cfg.inducing_points, cfg.feature_dim))
+        self.likelihood = gpytorch.likelihoods.MultitaskGaussianLikelihood(num_tasks=3, rank=0)
+        self.register_buffer("pos_mean", torch.zeros(3) if pos_mean is None else pos_mean.float().clone())
+        self.register_buffer("pos_std", torch.ones(3) if pos_std is None else pos_std.float().clone())
+        self.stage = 1
+
+    # -- parameter groups of the two stages (DESIGN §7): used to freeze and to set learning rates
+    def fc_modules(self) -> list[nn.Module]:
+        return [self.mlp, self.pos_branch, self.quat_branch]
+
+    def features(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        """(N, 1, H, W) images -> GP features (N, feature_dim) and unit quaternions (N, 4)."""
+        x = images.float() / 255.0 if images.dtype == torch.uint8 else images
+        h = self.mlp(torch.flatten(self.pool(self.context(self.backbone(x))), 1))
+        q = F.normalize(self.quat_branch(h), dim=1)
+        return self.pos_branch(h), q
+
+    def forward(self, images: Tensor) -> tuple[Tensor | gpytorch.distributions.MultivariateNormal, Tensor]:
+        """Stage 1: (normalised positions (N, 3), quaternions); stage 2: (the GP's latent MVN, quaternions)."""
+        f, q = self.features(images)
+        if self.stage == 1:
+            return self.pos_head(f), q
+        return self.gp(f), q
+
+    def norm_stats(self) -> tuple[Tensor, Tensor]:
+        """Position normalisation: per-axis mean and std of the training positions (3,) each, metres."""
+        return self.get_buffer("pos_mean"), self.get_buffer("pos_std")
+
+    def to_metres(self, p_norm: Tensor) -> Tensor:
+        mean, std = self.norm_stats()
+        return p_norm * std + mean
+
+    def to_norm(self, p_m: Tensor) -> Tensor:
+        mean, std = self.norm_stats()
+        return (p_m - mean) / std
+
+    @torch.no_grad()
+    def init_gp(self, feats: Tensor, noise: float = 0.01) -> None:
+        """Start stage 2 from the stage-1 regressor, not from the prior (the GP is sensitive to its start).
+
+        feats (N, feature_dim): features of training frames; the M inducing points go to evenly spaced ones.
+        The RBF lengthscale is the median distance between them; the (whitened) variational mean is the
+        stage-1 head's prediction there, its covariance small (0.1^2 I): near the training features the GP
+        starts confident and as good as stage 1, far from them it reverts to the prior (unit variance in
+        normalised units: the spread of the training positions). `noise`: initial per-axis likelihood noise.
+        """
+        base = self.gp.variational_strategy.base_variational_strategy
+        m = base.inducing_points.shape[0]
+        idx = torch.linspace(0, feats.shape[0] - 1, m).round().long()
+        z = feats[idx].to(base.inducing_points)
+        base.inducing_points.copy_(z)
+        d = torch.cdist(z, z)
+        ls = d[d > 0].median() if bool((d > 0).any()) else torch.tensor(1.0)
+        self.gp.covar_module.base_kernel.lengthscale = ls.clamp_min(1e-3)
+        self.gp.covar_module.outputscale = torch.tensor(1.0)
+        self.gp.mean_module.constant.zero_()
+        K = self.gp.covar_module(z).to_dense() + 1e-4 * torch.eye(m, dtype=z.dtype, device=z.device)
+        L = torch.linalg.cholesky(K)
+        target = self.pos_head(z).T  # (3, M) stage-1 predictions, normalised
+        vd = base._variational_distribution
+        vd.variational_mean.copy_(torch.linalg.solve_triangular(L, target[..., None], upper=False)[..., 0])
+        vd.chol_variational_covar.copy_(0.1 * torch.eye(m, dtype=z.dtype, device=z.device).expand(3, m, m))
+        self.likelihood.task_noises = torch.full((3,), noise, dtype=z.dtype, device=z.device)
+
+    @torch.no_grad()
+    def predict(self, images: Tensor) -> Prediction:
+        """Inference (eval mode, fast_pred_var): position and per-axis predictive variance in metres."""
+        was_training = self.training
+        self.eval()
+        try:
+            f, q = self.features(images)
+            if self.stage == 1:
+                return Prediction(self.to_metres(self.pos_head(f)), None, q)
+            with gpytorch.settings.fast_pred_var():
+                out = self.likelihood(self.gp(f))
+            std = self.norm_stats()[1]
+            return Prediction(self.to_metres(out.mean), out.variance * std**2, q)
+        finally:
+            self.train(was_training)

@@ -1,0 +1,283 @@
+"""Training of System 1 in two stages (DESIGN §7 gp), on one process or many (torchrun + DDP).
+
+Stage 1 trains the network with the pose and geometric-consistency losses; stage 2 freezes the
+backbone and trains the SVGP by the ELBO with the FC layers and context stack at reduced rates.
+A checkpoint is written after every epoch (rank 0 only); `resume=True` continues from it to the same
+parameters as an uninterrupted run: the data order (DistributedSampler, seeded by cfg.seed and the
+epoch), the augmentation (a pure function of seed, stage, epoch, index), the optimiser state and
+the learning rate (a function of the epoch) all restart where they were.
+
+Distributed: `cfg.batch_size` is the GLOBAL batch; each of the W processes takes batch_size / W
+pairs and DistributedDataParallel averages the gradients (losses are per-frame means, so the
+average over equal shards is the full-batch gradient). GroupNorm, not BatchNorm, keeps a step
+independent of the split.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler
+
+from common.errors import ConfigError, ModelError
+from common.log import get_logger
+from services.gp.checkpoint import load_checkpoint, save_checkpoint
+from services.gp.config import GpTrainConfig, ModelConfig
+from services.gp.dataset import FrameSet, PairDataset, centre_crop, split_train_val
+from services.gp.losses import lr_at, stage1_loss, stage2_loss, stage_param_groups
+from services.gp.model import PoseNet, Prediction
+
+log = get_logger("gp.train")
+KIND = "hyloc-gp-model"
+
+
+@dataclass
+class DistInfo:
+    """This process's place in a run: rank, world size, torch device."""
+
+    rank: int = 0
+    world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+
+def init_distributed(device: str) -> DistInfo:
+    """From torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK): gloo on CPU, NCCL on CUDA."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is available (expected a GPU, found none)")
+    if world <= 1:
+        return DistInfo(0, 1, torch.device("cuda" if device == "cuda" else "cpu"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "cuda":
+        torch.cuda.set_device(local)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device == "cuda" else "gloo")
+    dev = torch.device("cuda", local) if device == "cuda" else torch.device("cpu")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), dev)
+
+
+def position_norm(T_map_base: NDArray[np.float64], min_std: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-axis mean and std (floored at min_std) of training positions, metres (3,) each."""
+    p = T_map_base[:, :3, 3]
+    return torch.from_numpy(p.mean(0)).float(), torch.from_numpy(np.maximum(p.std(0), min_std)).float()
+
+
+def build_model(cfg: ModelConfig, pos_mean: torch.Tensor, pos_std: torch.Tensor, seed: int) -> PoseNet:
+    """A fresh model; the seed fixes its initial weights (the same on every DDP process)."""
+    torch.manual_seed(seed)
+    return PoseNet(cfg, pos_mean, pos_std)
+
+
+def make_optimizer(net: PoseNet, stage: int, cfg: GpTrainConfig) -> torch.optim.Adam:
+    return torch.optim.Adam(stage_param_groups(net, stage, cfg))
+
+
+def set_lr(opt: torch.optim.Optimizer, cfg: GpTrainConfig, stage: int, epoch: int) -> None:
+    base = lr_at(cfg, stage, epoch)
+    for g in opt.param_groups:
+        g["lr"] = base * g.get("lr_scale", 1.0)
+
+
+def wrap(net: PoseNet, di: DistInfo) -> Any:
+    """The module the loss calls: the net itself, or its DDP wrapper over the parameters of this stage."""
+    if not di.distributed:
+        return net
+    ids = [di.device.index] if di.device.type == "cuda" else None
+    return DistributedDataParallel(net, device_ids=ids, broadcast_buffers=False)
+
+
+def train_step(model: Any, net: PoseNet, opt: torch.optim.Optimizer, batch: tuple[torch.Tensor, ...], stage: int,
+               cfg: GpTrainConfig, num_data: int, device: torch.device) -> dict[str, float]:
+    """One optimiser step on a batch of pairs (img_a, p_a, q_a, img_b, p_b, q_b)."""
+    ia, pa, qa, ib, pb, qb = (t.to(device) for t in batch)
+    opt.zero_grad(set_to_none=True)
+    if stage == 1:
+        loss, stats = stage1_loss(model, (ia, ib), (pa, pb), (qa, qb), cfg, net)
+    else:
+        loss, stats = stage2_loss(model, (ia, ib), (pa, pb), (qa, qb), cfg, net, num_data)
+    loss.backward()
+    clip = (cfg.stage1 if stage == 1 else cfg.stage2).grad_clip
+    if clip is not None:
+        torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], clip)
+    opt.step()
+    return stats
+
+
+def predict_frames(net: PoseNet, frames: FrameSet, idx: NDArray[np.int64], crop_px: int, batch: int = 64,
+                   device: torch.device | None = None) -> Prediction:
+    """Centre-crop predictions for frames[idx]: position (N, 3) m, variance (N, 3) or None, quat (N, 4)."""
+    dev = device or torch.device("cpu")
+    outs: list[Prediction] = []
+    for a in range(0, len(idx), batch):
+        imgs = torch.from_numpy(np.ascontiguousarray(centre_crop(frames.images[idx[a:a + batch]], crop_px)))
+        outs.append(net.predict(imgs[:, None].to(dev)))
+    if not outs:
+        return Prediction(torch.zeros(0, 3), None, torch.zeros(0, 4))
+    var = None if outs[0].variance is None else torch.cat([o.variance for o in outs if o.variance is not None])
+    return Prediction(torch.cat([o.position for o in outs]).cpu(), None if var is None else var.cpu(),
+                      torch.cat([o.quaternion for o in outs]).cpu())
+
+
+def pose_errors(pred: Prediction, T_map_base: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """3D position error (m) and rotation angle error (deg) per frame."""
+    p = T_map_base[:, :3, 3]
+    et = np.linalg.norm(pred.position.double().numpy() - p, axis=1)
+    from common.geometry import quat_to_matrix, rotation_angle
+    R_hat = quat_to_matrix(pred.quaternion.double().numpy())
+    er = np.degrees(rotation_angle(R_hat.reshape(-1, 3, 3), T_map_base[:, :3, :3]))
+    return et, np.asarray(er, np.float64).reshape(-1)
+
+
+@torch.no_grad()
+def init_inducing_points(net: PoseNet, frames: FrameSet, train_idx: NDArray[np.int64], crop_px: int,
+                         device: torch.device) -> None:
+    """Stage 2 starts with the inducing points at the features of evenly spaced training frames."""
+    m = net.cfg.inducing_points
+    pick = train_idx[np.linspace(0, len(train_idx) - 1, m).round().astype(np.int64)]
+    feats = []
+    net.eval()
+    for a in range(0, len(pick), 64):
+        imgs = torch.from_numpy(np.ascontiguousarray(centre_crop(frames.images[pick[a:a + 64]], crop_px)))
+        feats.append(net.features(imgs[:, None].to(device))[0])
+    net.train()
+    net.init_gp(torch.cat(feats))
+
+
+def run_meta(cfg: GpTrainConfig, extra: dict[str, Any], net: PoseNet, stage: int, epoch: int, complete: bool,
+             history: list[dict[str, Any]]) -> dict[str, Any]:
+    pos_mean, pos_std = net.norm_stats()
+    return {"kind": KIND, "config": cfg.model_dump(mode="json"), **extra, "stage": stage, "epoch": epoch,
+            "complete": complete, "history": history,
+            "normalisation": {"mean_m": pos_mean.tolist(), "std_m": pos_std.tolist()}}
+
+
+def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], extra_meta: dict[str, Any],
+          resume: bool = False, progress: bool = True, di: DistInfo | None = None,
+          stop_after_epochs: int | None = None, on_epoch: Callable[[dict[str, Any]], None] | None = None) -> PoseNet:
+    """Train both stages on `frames`; checkpoint to `out` every epoch. Returns the trained net.
+
+    extra_meta (world_id, split, bev_config, ...) is stored in every checkpoint. stop_after_epochs
+    ends the run after that many epochs of this call (an interruption, for the resume test).
+    """
+    di = di or DistInfo()
+    out = Path(out)
+    train_idx, val_idx = split_train_val(frames, cfg.val_every)
+    if len(train_idx) < 2:
+        raise ConfigError(f"{out}: training needs at least 2 training frames, found {len(train_idx)}")
+    pos_mean, pos_std = position_norm(frames.T_map_base[train_idx], cfg.min_position_std_m)
+    net = build_model(cfg.model, pos_mean, pos_std, cfg.seed).to(di.device)
+    stage0, epoch0, history, opt_state = 1, 0, [], None
+    if resume and out.is_file():
+        meta, state = load_checkpoint(out)
+        if meta.get("config") != cfg.model_dump(mode="json"):
+            raise ConfigError(f"{out}: --resume with another config than the checkpoint's "
+                              "(expected the same preset and values; see its meta config)")
+        for k in ("world_id", "split"):
+            if k in extra_meta and meta.get(k) != extra_meta[k]:
+                raise ModelError(f"{out}: --resume: checkpoint {k} {meta.get(k)!r}, this run {extra_meta[k]!r}")
+        net.load_state_dict(state["model"])
+        stage0, epoch0, history = int(meta["stage"]), int(meta["epoch"]), list(meta["history"])
+        opt_state = state.get("optimizer")
+        torch.set_rng_state(state["torch_rng"])
+        log.info("resuming %s at stage %d after epoch %d", out, stage0, epoch0)
+    dataset = PairDataset(frames, train_idx, cfg.crop_px, cfg.max_pair_gap, math.radians(cfg.max_rotation_deg),
+                          cfg.seed)
+    per_rank = max(1, cfg.batch_size // di.world)
+    sampler: DistributedSampler[int] = DistributedSampler(dataset, num_replicas=di.world, rank=di.rank,
+                                                          shuffle=True, seed=cfg.seed)
+    loader = DataLoader(dataset, batch_size=per_rank, sampler=sampler, num_workers=0)
+    t0 = time.perf_counter()
+    done_this_call = 0
+    minutes0 = history[-1]["minutes"] if history else 0.0
+    for stage in (1, 2):
+        n_ep = (cfg.stage1 if stage == 1 else cfg.stage2).epochs
+        start = epoch0 if stage == stage0 else (0 if stage > stage0 else n_ep)
+        if start >= n_ep:
+            continue
+        if stage == 2 and start == 0:
+            stage_param_groups(net, 2, cfg)
+            init_inducing_points(net, frames, train_idx, cfg.crop_px, di.device)
+        opt = make_optimizer(net, stage, cfg)
+        if opt_state is not None and stage == stage0 and start > 0:
+            opt.load_state_dict(opt_state)
+        model = wrap(net, di)
+        bar = None
+        if progress and di.rank == 0:
+            from tqdm import tqdm
+            bar = tqdm(total=(n_ep - start) * len(loader), desc=f"stage {stage}", unit="batch")
+        for epoch in range(start, n_ep):
+            set_lr(opt, cfg, stage, epoch)
+            sampler.set_epoch(epoch + 1000 * (stage - 1))
+            dataset.set_epoch(stage, epoch)
+            net.train()
+            losses = []
+            for batch in loader:
+                s = train_step(model, net, opt, batch, stage, cfg, len(train_idx), di.device)
+                losses.append(s["loss"])
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(epoch=f"{epoch + 1}/{n_ep}", loss=f"{s['loss']:.3f}")
+            entry: dict[str, Any] = {"stage": stage, "epoch": epoch + 1, "train_loss": float(np.mean(losses)),
+                                     "minutes": minutes0 + (time.perf_counter() - t0) / 60.0}
+            if di.rank == 0:
+                if len(val_idx):
+                    pred = predict_frames(net, frames, val_idx, cfg.crop_px, device=di.device)
+                    et, er = pose_errors(pred, frames.T_map_base[val_idx])
+                    entry.update(val_median_m=float(np.median(et)), val_mean_m=float(np.mean(et)),
+                                 val_median_deg=float(np.median(er)))
+                    if bar is not None:
+                        bar.set_postfix(epoch=f"{epoch + 1}/{n_ep}", loss=f"{entry['train_loss']:.3f}",
+                                        val_m=f"{entry['val_median_m']:.2f}")
+                history.append(entry)
+                complete = epoch + 1 == n_ep and (stage == 2 or cfg.stage2.epochs == 0)
+                save_checkpoint(out, run_meta(cfg, extra_meta, net, stage, epoch + 1, complete, history),
+                                {"model": net.state_dict(), "optimizer": opt.state_dict(),
+                                 "torch_rng": torch.get_rng_state()})
+                log.info("stage %d epoch %d/%d: %s", stage, epoch + 1, n_ep,
+                         ", ".join(f"{k} {v:.3f}" for k, v in entry.items() if isinstance(v, float)))
+                if on_epoch is not None:
+                    on_epoch(entry)
+            else:
+                history.append(entry)
+            done_this_call += 1
+            if stop_after_epochs is not None and done_this_call >= stop_after_epochs:
+                if bar is not None:
+                    bar.close()
+                return net
+        if bar is not None:
+            bar.close()
+        del model
+        gc.collect()  # a stage's DDP reducer must be gone before the next stage wraps the net again
+    net.eval()
+    return net
+
+
+def load_model(path: str | os.PathLike[str], device: str = "cpu") -> tuple[PoseNet, dict[str, Any]]:
+    """A trained model for inference (eval mode) and its metadata; ModelError on a bad file."""
+    meta, state = load_checkpoint(path)
+    if meta.get("kind") != KIND:
+        raise ModelError(f"{path}: expected a {KIND} checkpoint, found kind {meta.get('kind')!r}")
+    try:
+        cfg = GpTrainConfig.model_validate(meta["config"])
+        net = PoseNet(cfg.model)
+        net.load_state_dict(state["model"])
+    except (KeyError, ValueError, RuntimeError) as e:
+        raise ModelError(f"{path}: checkpoint does not match its own config ({type(e).__name__}: {e})") from e
+    net.stage = 2 if int(meta["stage"]) == 2 else 1
+    return net.to(device).eval(), meta
