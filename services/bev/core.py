@@ -64,6 +64,15 @@ class BevAccumulator:
     def n_scans(self) -> int:
         return int(np.count_nonzero(self._used))
 
+    def warm_up(self) -> None:
+        """Load (or compile) the kernels now, so the first scan is not late; the window stays as it is."""
+        g = self._grid
+        empty = np.zeros((0, 3), np.float32)
+        _crop_kernel(empty, g.r2_min, g.r2_max, empty.copy())
+        _advance_render_kernel(np.zeros((1, 0, 3), np.float32), np.zeros(1, np.int64), 0, True, np.eye(3),
+                               np.zeros(3), g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m, g.z_scale,
+                               np.zeros((g.pixels, g.pixels), np.uint8))
+
     def clear(self) -> None:
         """Forget the window (the next scan starts a new one, not reported as a reset)."""
         self._counts[:] = 0

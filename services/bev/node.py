@@ -1,0 +1,116 @@
+"""BEV node: lidar/points + odom in, bev out (DESIGN §4, §7 bev).
+
+Each scan is paired with the odometry at its exact stamp (the replayer sends one; live, it is
+interpolated between the bracketing 100 Hz samples), waiting up to odom_wait_s for it; a scan without
+odometry is counted and skipped, never guessed. One BevImage per scan, published with congestion control
+BLOCK. Window resets (odometry gap or jump) are logged and carried in the message.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from common import topics
+from common.bus import Bus, BusConfig, Received
+from common.errors import DecodeError
+from common.log import get_logger
+from common.messages import BevImage, Odometry, PointCloud
+from common.stamp_sync import OdometryBuffer
+from services.bev.config import BevServiceConfig
+from services.bev.core import BevAccumulator, BevResult
+
+log = get_logger("bev")
+
+
+def bev_message(res: BevResult, node_cfg: BevServiceConfig) -> BevImage:
+    c = node_cfg.bev
+    return BevImage(stamp_ns=res.source_stamp_ns, image=res.image, resolution_m=c.resolution_m, size_m=c.size_m,
+                    z_min_m=c.z_min_m, z_max_m=c.z_max_m, n_scans=res.n_scans, source_stamp_ns=res.source_stamp_ns,
+                    window_reset=res.window_reset, reset_reason=res.reset_reason)
+
+
+class BevNode:
+    def __init__(self, bus: Bus, cfg: BevServiceConfig) -> None:
+        self.bus, self.cfg = bus, cfg
+        self.acc = BevAccumulator(cfg.bev)
+        self.odom = OdometryBuffer()
+        self.images = 0
+        self.no_odometry = 0
+        self.update_ms: list[float] = []
+        # scans queue (never block Zenoh's thread); odometry goes straight into the buffer
+        self.scans = bus.subscribe(bus.key(topics.LIDAR_POINTS), capacity=64)
+        bus.subscribe(bus.key(topics.ODOM), capacity=0, on_sample=self._on_odom)
+        self.pub = bus.publisher(bus.key(topics.BEV), block=True)
+
+    def _bad(self, rec: Received, e: Exception) -> None:
+        self.bus.stats.count_bad()
+        log.warning("%s: dropped a bad message: %s", rec.key, e)
+
+    def _on_odom(self, rec: Received) -> None:
+        try:
+            m = Odometry.decode(rec.payload)
+        except DecodeError as e:
+            self._bad(rec, e)
+            return
+        if not self.odom.add(m.stamp_ns, m.T_odom_base.matrix()):
+            log.debug("odometry out of order at %d", m.stamp_ns)
+
+    def _odometry_at(self, stamp_ns: int) -> np.ndarray | None:
+        deadline = time.monotonic() + self.cfg.odom_wait_s
+        while True:
+            T = self.odom.at(stamp_ns)
+            if T is not None or time.monotonic() >= deadline or self.bus.stop.is_set():
+                return T
+            time.sleep(0.002)
+
+    def process(self, rec: Received) -> BevResult | None:
+        """One scan into the window and one BevImage out; None when the scan was dropped."""
+        try:
+            scan = PointCloud.decode(rec.payload)
+        except DecodeError as e:
+            self._bad(rec, e)
+            return None
+        t = scan.stamp_ns
+        T_odom = self._odometry_at(t)
+        if T_odom is None:
+            self.no_odometry += 1
+            log.warning("scan %d: no odometry at its stamp (newest %s); skipped", t, self.odom.newest_stamp())
+            return None
+        t0 = time.perf_counter()
+        res = self.acc.update(t, scan.points, T_odom)
+        self.update_ms.append(1e3 * (time.perf_counter() - t0))
+        if res.window_reset:
+            log.warning("scan %d: BEV window reset: %s", t, res.reset_reason)
+        self.pub.publish(bev_message(res, self.cfg))
+        self.images += 1
+        return res
+
+    def run(self) -> None:
+        while not self.bus.stop.is_set():
+            rec = self.scans.get(timeout=0.1)
+            if rec is not None:
+                self.process(rec)
+
+    def summary(self) -> str:
+        t = self.bus.stats.totals()
+        ms = f", update median {np.median(self.update_ms):.2f} ms" if self.update_ms else ""
+        return (f"bev: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
+                f"{self.images} images, {self.acc.resets} window resets, {self.no_odometry} scans without "
+                f"odometry{ms}")
+
+
+def run_bev(cfg: BevServiceConfig, bus_cfg: BusConfig) -> int:
+    with Bus("bev", bus_cfg) as bus:
+        node = BevNode(bus, cfg)
+        node.acc.warm_up()
+        c = cfg.bev
+        print(f"bev: {c.pixels}x{c.pixels} px at {c.resolution_m:g} m ({c.preset} preset geometry {c.size_m:g} m), "
+              f"k {c.k}, z {c.z_min_m:g}..{c.z_max_m:g} m; in {bus.key(topics.LIDAR_POINTS)}, "
+              f"{bus.key(topics.ODOM)}; out {bus.key(topics.BEV)} ({bus.endpoints()})", flush=True)
+        try:
+            node.run()
+        finally:
+            print(node.summary(), flush=True)
+    return 0
