@@ -123,7 +123,8 @@ def violations(root: Path) -> dict[str, list[str]]:
         elif tgt_top in ("tests", "bench"):
             out["service"].append(f"{i.where(root)}: shipped code imports {i.target}")
         if src_svc is not None and tgt_svc is not None and tgt_svc != src_svc:
-            composer_ok = src_svc in COMPOSERS and leaf(i.target) not in ADAPTERS and leaf(i.src) not in ADAPTERS
+            # the exception is on what is imported (never a node or __main__); a composer's node is rule "node"
+            composer_ok = src_svc in COMPOSERS and leaf(i.target) not in ADAPTERS
             if not composer_ok:
                 out["service"].append(f"{i.where(root)}: service {src_svc} imports {i.target} of service {tgt_svc}")
         if src_svc is not None and leaf(i.src) == "core" and tgt_top == "services":
@@ -236,6 +237,8 @@ def test_the_rules_catch_what_they_forbid(tmp_path: Path) -> None:
         "services/evaluate/__init__.py": "",
         "services/evaluate/core.py": "from services.y.core import F\n",
         "services/evaluate/run.py": "from services.y.node import N\n",
+        "services/evaluate/__main__.py": "from services.y.core import F\n",
+        "services/evaluate/node.py": "from services.y.core import F\n",
     }
     for name, text in files.items():
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
@@ -244,8 +247,10 @@ def test_the_rules_catch_what_they_forbid(tmp_path: Path) -> None:
     assert v["common"] == ["common/a.py:1: common imports services.x.core"]
     assert any("services/x/core.py:1: service x imports services.y.core" in s for s in v["service"])
     assert any("services/evaluate/run.py:1: service evaluate imports services.y.node" in s for s in v["service"])
-    assert not any("services/evaluate/core.py" in s for s in v["service"] + v["core"])  # the composer's exception
+    for ok in ("services/evaluate/core.py", "services/evaluate/__main__.py"):  # the composer's exception
+        assert not any(ok in s for s in v["service"] + v["core"])
     assert sorted(s.split(":")[1] for s in v["core"] if s.startswith("services/x/core.py")) == ["1", "2"]
-    assert v["node"] == ["services/x/node.py:1: services.x.node (a node) imports services.y.node"]
+    assert v["node"] == ["services/evaluate/node.py:1: services.evaluate.node (a node) imports services.y.core",
+                         "services/x/node.py:1: services.x.node (a node) imports services.y.node"]
     assert v["private"] == ["services/x/node.py:2: services.x.node imports private _hidden from services.x.core"]
     assert v["cycle"] == ["common.b -> common.c", "services.x.core -> services.x.node"]
