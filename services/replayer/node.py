@@ -149,17 +149,16 @@ class ReplayNode:
 
 
 def summary_line(node: ReplayNode) -> str:
-    """The exit summary, every counter real: messages in/out on the bus (out includes replay/status),
-    dropped (samples our own subscriptions' queues could not take), bad (undecodable mcl/pose, scan
-    headers), then what was replayed, skipped as corrupt, and lockstep timeouts."""
+    """The exit summary, every counter real: messages in, out (the replayed ones), dropped (samples our
+    own subscriptions' queues could not take), bad (undecodable mcl/pose or scan headers), items skipped
+    as corrupt, replay/status messages sent, lockstep timeouts, and whether it stopped early."""
     t = node.bus.stats.totals()
-    line = (f"replayer: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
-            f"replayed {node.published}")
-    if node.total is not None and not node.finished:
-        line += f" of {node.total} (stopped early)"
-    line += f", skipped {len(node.skipped)} corrupt"
+    line = (f"replayer: done: messages in {t['in']}, out {node.published}, dropped {t['dropped']}, "
+            f"bad {t['bad']}; skipped {len(node.skipped)} corrupt, replay/status {t['out'] - node.published}")
     if node._poses is not None:
         line += f", lockstep timeouts {node.lockstep_timeouts}"
+    if node.total is not None and not node.finished:
+        line += f"; stopped early after {node.published} of {node.total}"
     return line
 
 
