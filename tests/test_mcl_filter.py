@@ -121,9 +121,36 @@ def test_fixed_seeds_10m_off_localise_within_140_updates_in_19_of_20(ndt_map: Nd
     assert successes >= 19, f"{successes}/20 localised; updates needed {updates_needed}"
 
 
-def test_gp_seeds_localise_and_keep_the_set_at_500_plus_500(ndt_map: NdtMap, winter: Drive) -> None:
-    """`gp`: each update's seed (noisy ground truth with its own covariance) adds N_sys1 = 500
-    particles to the propagated 500, resampled back to 500; the filter localises and holds."""
+class ScoredCounter:
+    """Counts the particles the filter really weighs, independently of what it reports: a spy on the D2D
+    kernel that sums the particles of every call made with the full scan (the screening of seed candidates
+    runs on a smaller cell subset and is not counted)."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        import services.mcl.core as core
+
+        self.calls: list[int] = []
+        real = core.score_particles
+        screen_cells = MclConfig().seed_screen_cells
+
+        def spy(R, t, soa, *args, **kwargs):  # type: ignore[no-untyped-def]
+            if soa.shape[1] != screen_cells:
+                self.calls.append(len(t))
+            return real(R, t, soa, *args, **kwargs)
+
+        monkeypatch.setattr(core, "score_particles", spy)
+
+    def take(self) -> int:
+        n, self.calls = sum(self.calls), []
+        return n
+
+
+def test_gp_seeds_localise_and_weigh_500_plus_500(ndt_map: NdtMap, winter: Drive,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """`gp`: each update weighs the propagated N_sys2 = 500 plus N_sys1 = 500 fresh seeds (1000 seeds on the
+    first update), resampled back to 500 (counted by a spy on the kernel, not by the filter's report); once
+    localised the n_eff gate may drop an update's seeds and keep the 500. The filter localises and holds."""
+    scored = ScoredCounter(monkeypatch)
     rng = np.random.default_rng(7)
     mcl = NdtMcl(ndt_map, MclConfig(init="gp"), np.random.default_rng(7))
     held, first = 0, None
@@ -131,10 +158,15 @@ def test_gp_seeds_localise_and_keep_the_set_at_500_plus_500(ndt_map: NdtMap, win
         G = winter.T_map_base[k]
         noisy = make_transform(G[:3, :3] @ euler_to_matrix(0.0, 0.0, rng.normal(0, 0.05)),
                                G[:3, 3] + rng.normal(0, 2.0, 3) * [1, 1, 0.2])
-        s = PosePrior.from_pose(noisy, np.diag([4.0, 4.0, 0.2]), np.diag([0.0025, 0.0025, 0.01]), int(winter.stamps_ns[k]))
+        s = PosePrior.from_pose(noisy, np.diag([4.0, 4.0, 0.2]), np.diag([0.0025, 0.0025, 0.01]),
+                                int(winter.stamps_ns[k]))
+        was_localised = mcl.status == "localised"
         est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
-        assert est.n_particles == (1000 if n == 0 else 500 + est.n_seeds)
-        assert mcl.n_particles == 500
+        weighed = scored.take()
+        expected = {1000} if n == 0 else ({1000, 500} if was_localised else {1000})
+        assert weighed in expected, (n, weighed, mcl.status)
+        assert est.n_particles == (weighed if est.resampled else 500)
+        assert len(mcl.t) == 500
         e, _ = winter.error(est.T_map_base, k)  # type: ignore[arg-type]
         if first is None and e < 0.75:
             first = n
@@ -143,6 +175,36 @@ def test_gp_seeds_localise_and_keep_the_set_at_500_plus_500(ndt_map: NdtMap, win
     assert first is not None and first < 20, f"first success at {first}"
     assert held >= 0.95 * (139 - first)
     assert mcl.status == "localised"
+
+
+def test_neff_gate_keeps_the_propagated_set_and_its_weights(ndt_map: NdtMap, winter: Drive) -> None:
+    """Once localised, an update whose propagated set keeps n_eff >= neff_gate·N (and that no seed beats) is
+    not resampled: the set keeps its particles (no resampling duplicates) and its unequal weights, and the
+    update's seeds are dropped. With neff_gate = 0 every update resamples. Tracking stays precise."""
+
+    def run(gate: float) -> tuple[int, float]:
+        rng = np.random.default_rng(11)
+        mcl = NdtMcl(ndt_map, MclConfig(init="fixed", neff_gate=gate), np.random.default_rng(11))
+        mcl.initialise_pose(winter.T_map_base[0])
+        gated, worst = 0, 0.0
+        for k in range(60):
+            before = mcl.t.copy()
+            s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+            worst = max(worst, winter.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+            if est.resampled:
+                continue
+            gated += 1
+            assert len(mcl.t) == len(before) == 500  # the seeds were dropped, nothing was added
+            assert len(np.unique(mcl.t, axis=0)) == 500  # no resampling duplicates: the propagated set itself
+            assert np.ptp(mcl.log_w) > 1e-3  # unequal weights carried to the next update
+            assert abs(np.logaddexp.reduce(mcl.log_w)) < 1e-9  # ... normalised
+        return gated, worst
+
+    gated, worst = run(MclConfig().neff_gate)
+    assert gated >= 3, f"the gate kept the weights in only {gated} of 60 localised updates"
+    assert worst < 0.2, f"tracking error {worst:.3f} m with the gate"
+    assert run(0.0)[0] == 0
 
 
 def test_uniform_baseline_localises_on_the_tiny_map(ndt_map: NdtMap, winter: Drive) -> None:
@@ -184,7 +246,7 @@ def test_kidnap_is_detected_and_fixed_seeds_relocalise(ndt_map: NdtMap, winter: 
     assert all(st == "localised" for st in statuses[:60]) and max(errors[:60]) < 0.2
     assert "lost" in statuses[60:65], statuses[58:66]
     back = [i for i in range(61, len(frames)) if statuses[i] == "localised" and errors[i] < 0.75]
-    assert back and back[0] < 60 + 140
+    assert back and back[0] < 60 + 40, f"re-localised {back[0] - 60 if back else None} updates after the kidnap"
     assert all(e < 0.75 for e, st in zip(errors[back[0]:], statuses[back[0]:], strict=True) if st == "localised")
 
 
