@@ -6,6 +6,7 @@ Pure: the runner asks `plan()` what to do and executes it; tests check the plan 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from pydantic import Field
 
@@ -67,6 +68,23 @@ class LocalisationReport:
     status: tuple[str, ...]
     first_success: int | None  # index of the first estimate within 0.75 m (the paper's success)
     first_localised: int | None  # index of the first `localised` status
+
+    def figures(self) -> dict[str, Any]:
+        """The report as JSON-ready figures (what `localisation.json` holds; tests read it)."""
+        import numpy as np
+
+        after = np.array(self.error_m[self.first_localised:]) if self.first_localised is not None else np.zeros(0)
+        deg = np.array(self.error_deg[self.first_localised:]) if self.first_localised is not None else np.zeros(0)
+        finite = after[np.isfinite(after)]
+        return {
+            "scans": len(self.stamps_ns),
+            "first_success_update": None if self.first_success is None else self.first_success + 1,
+            "first_localised_update": None if self.first_localised is None else self.first_localised + 1,
+            "statuses": {s: self.status.count(s) for s in sorted(set(self.status))},
+            "median_error_after_localised_m": float(np.median(finite)) if len(finite) else None,
+            "max_error_after_localised_m": float(np.max(finite)) if len(finite) else None,
+            "median_rot_error_after_localised_deg": float(np.nanmedian(deg)) if len(finite) else None,
+        }
 
     def summary(self) -> str:
         import numpy as np

@@ -229,8 +229,9 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
         print(f"      {k}: {n}", flush=True)
     if has_mcl:
         report = report_localisation(recording, out / "localisation.png")
+        (out / "localisation.json").write_text(json.dumps(report.figures(), indent=2) + "\n")
         print(f"[8] System 2 against ground truth: {report.summary()}", flush=True)
-        print(f"    plot: {out / 'localisation.png'}", flush=True)
+        print(f"    plot: {out / 'localisation.png'}, figures: {out / 'localisation.json'}", flush=True)
     print(f"hyloc demo: done in {time.monotonic() - t0:.0f} s. Replay it with: "
           f"hyloc replay mcap {recording}", flush=True)
     return 0
