@@ -40,7 +40,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
+
+from common.progress import progress_bar
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -290,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     def run_all(c: MclConfig) -> list[dict[str, Any]]:
         out: list[dict[str, Any]] = []
         for d in sessions:  # one session at a time (its decoded scans kept, then dropped)
-            for _, start, i in tqdm([x for x in plan if x[0] == d], desc=d, disable=args.no_progress):
+            for _, start, i in progress_bar([x for x in plan if x[0] == d], desc=d, disable=args.no_progress):
                 a = run_attempt(ndt_map, c, frames[d], start, args.updates, [args.seed, i], args.sigma_xy)
                 a["attempt"] = i
                 out.append(a)

@@ -253,14 +253,13 @@ def _stats(t_err: F64Array, r_err_deg: F64Array, ms: F64Array, cpu_ms: F64Array,
 
 def build_database(data: Path, train: Sequence[str], cfg: ScanContextConfig, progress: bool = True) -> ScanContextDb:
     """The database of the training sessions: a scan every cfg.db_min_travel_m of ground-truth travel."""
-    from tqdm import tqdm
-
     from common.nclt import NcltSession
+    from common.progress import progress_bar
 
     db = ScanContextDb(cfg)
     for date in train:
         s = NcltSession.open(data, date)
-        for i in tqdm(travel_subsample(s.T_map_base[:, :3, 3], cfg.db_min_travel_m).tolist(),
+        for i in progress_bar(travel_subsample(s.T_map_base[:, :3, 3], cfg.db_min_travel_m).tolist(),
                       desc=f"db {date}", unit="scan", disable=not progress, leave=False):
             db.add(s.scan(i).points_base, s.T_map_base[i])
     db.build()
@@ -273,9 +272,8 @@ def evaluate(data: Path, split_path: str | None, cfg: ScanContextConfig, query_s
     baseline_stride > 0: every baseline_stride-th of those is also matched exhaustively against the whole
     database (no ring-key search), the baseline in the same run: what the candidate search costs in accuracy
     and saves in time."""
-    from tqdm import tqdm
-
     from common.nclt import NcltSession
+    from common.progress import progress_bar
     from common.splits import load_split, world_id
 
     split = load_split(split_path)
@@ -296,7 +294,7 @@ def evaluate(data: Path, split_path: str | None, cfg: ScanContextConfig, query_s
         t_err, r_err = [], []
         near = db_xyz.query(s.T_map_base[::query_stride, :3, 3])[0]
         n0 = len(db.query_ms)
-        for q, i in enumerate(tqdm(range(0, len(s), query_stride), desc=f"query {date}", unit="scan",
+        for q, i in enumerate(progress_bar(range(0, len(s), query_stride), desc=f"query {date}", unit="scan",
                                    disable=not progress, leave=False)):
             points = s.scan(i).points_base
             m = db.query(points)

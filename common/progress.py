@@ -1,6 +1,6 @@
 """Progress bars for long work that read well in a terminal and in a log file.
 
-On a terminal `progress` is a plain tqdm bar. Anywhere else (CI, `... > build.log`, a service under
+On a terminal `progress_bar` is a plain tqdm bar. Anywhere else (CI, `... > build.log`, a service under
 systemd) a redrawn bar would write a `\\r` line per update — megabytes for a map build — so there it
 prints one plain line every `interval_s` seconds (and a final one), same text as the bar.
 """
@@ -52,7 +52,7 @@ def is_terminal(stream: Any) -> bool:
         return False
 
 
-def progress(iterable: Iterable[Any] | None = None, *, file: IO[str] | None = None,
+def progress_bar(iterable: Iterable[Any] | None = None, *, file: IO[str] | None = None,
              interval_s: float = LOG_INTERVAL_S, **kwargs: Any) -> tqdm:
     """A tqdm bar (same arguments) on a terminal; a LineProgress writing a line every interval_s
     seconds otherwise. Writes to stderr unless `file` is given."""

@@ -7,7 +7,7 @@ import time
 
 from tqdm import tqdm
 
-from common.progress import LineProgress, progress
+from common.progress import LineProgress, progress_bar
 
 
 class FakeTerminal(io.StringIO):
@@ -17,7 +17,7 @@ class FakeTerminal(io.StringIO):
 
 def test_a_log_gets_a_few_whole_lines_not_one_per_update() -> None:
     log = io.StringIO()
-    bar = progress(total=20_000, desc="map 2012-01-08", unit="scan", file=log, interval_s=0.05)
+    bar = progress_bar(total=20_000, desc="map 2012-01-08", unit="scan", file=log, interval_s=0.05)
     assert isinstance(bar, LineProgress)
     t_end = time.monotonic() + 0.3
     n = 0
@@ -37,7 +37,7 @@ def test_a_log_gets_a_few_whole_lines_not_one_per_update() -> None:
 
 def test_a_terminal_gets_the_redrawn_bar() -> None:
     term = FakeTerminal()
-    bar = progress(range(3), desc="sim", file=term)
+    bar = progress_bar(range(3), desc="sim", file=term)
     assert type(bar) is tqdm
     assert list(bar) == [0, 1, 2]
     assert "\r" in term.getvalue()

@@ -10,13 +10,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
 from common.errors import ConfigError
 from common.log import get_logger
 from common.nclt import NcltSession
 from common.ndt_map import NdtMap, NdtMapConfig
+from common.progress import progress_bar
 from common.splits import load_split, world_id
 from services.map.core import NdtMapBuilder
 from services.map.view import render_top_view
@@ -71,7 +71,7 @@ def build_map(data: Path, split_path: str | None, cfg: NdtMapConfig, progress: b
         builder.new_session()
         builder.add_explored(session.T_map_base[:, :3, 3])
         used = 0
-        bar = tqdm(total=len(session), desc=f"map {date}", unit="scan", disable=not progress, leave=False,
+        bar = progress_bar(total=len(session), desc=f"map {date}", unit="scan", disable=not progress, leave=False,
                    mininterval=0.5)
         for i in range(0, len(session)):
             bar.update(1)

@@ -6,13 +6,12 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
-from tqdm import tqdm
-
 from common import topics
 from common.bus import Bus, BusConfig, Publisher, TypedSubscription, wait_for_subscribers
 from common.errors import DecodeError, HylocError
 from common.log import get_logger
 from common.messages import Message, PoseEstimate, ReplayStatus, peek_header
+from common.progress import progress_bar
 from services.replayer.config import ReplayConfig
 from services.replayer.core import ReplayItem, ReplayTimingConfig, Scheduled, Timeline, sleep_needed_s
 
@@ -120,7 +119,7 @@ class ReplayNode:
             on_published: Callable[[Scheduled], None] | None = None, progress: bool = True) -> int:
         if wait_key and wait_s > 0 and not wait_for_subscribers(self.bus, wait_key, wait_s):
             log.warning("no subscriber on %s after %.1f s; replaying anyway", wait_key, wait_s)
-        bar = tqdm(total=self.total, unit="msg", desc=f"replay {self.session}", disable=not progress,
+        bar = progress_bar(total=self.total, unit="msg", desc=f"replay {self.session}", disable=not progress,
                    mininterval=0.5)
         t_start = time.monotonic_ns()
         next_status = 0.0
