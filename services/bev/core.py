@@ -1,9 +1,9 @@
 """The BEV accumulator (DESIGN §7 bev): the last k scans superimposed in the current base_link by
 odometry, rendered as one height image per scan. Pure: no bus, no files, no clock.
 
-Storage is one preallocated (k, capacity, 3) float32 buffer, a slot per scan used as a ring: a new scan
-is cropped once (`crop_scan`) into the slot of the oldest, and the rest of the window is re-expressed
-by ONE relative motion T_base_cur⁻¹·T_base_prev, in place, fused with the render in a single pass.
+Storage is one preallocated float32 buffer of coordinate rows, (3, k, capacity): a slot per scan, used
+as a ring. A new scan is cropped once (`crop_scan`'s rule) into the slot of the oldest, and the rest of
+the window is re-expressed by ONE relative motion T_base_cur⁻¹·T_base_prev, in place, then rendered.
 Because the window is moved step by step in float32, it drifts from a from-scratch render by float32
 rounding (≈ 1e-5 m after 10 steps at 60 m): see tests/test_bev_core.py for the bound.
 
@@ -23,9 +23,10 @@ from common.geometry import invert_transform
 from services.bev.config import BevConfig
 from services.bev.render import (
     Grid,
-    _advance_render_kernel,
     _check_points,
     _crop_kernel,
+    _move_kernel,
+    _render_slots_kernel,
     crop_scan,
     render_bev,
     render_window,
@@ -52,7 +53,7 @@ class BevAccumulator:
     def __init__(self, cfg: BevConfig, capacity: int = 0) -> None:
         self.cfg = cfg
         self._grid = Grid.of(cfg)
-        self._buf = np.zeros((cfg.k, max(capacity, 0), 3), np.float32)
+        self._buf = np.zeros((3, cfg.k, max(capacity, 0)), np.float32)  # x, y, z rows of every slot
         self._counts = np.zeros(cfg.k, np.int64)
         self._used = np.zeros(cfg.k, np.bool_)  # a slot holds a scan (which may have cropped to 0 points)
         self._newest = -1  # slot of the newest scan
@@ -67,11 +68,12 @@ class BevAccumulator:
     def warm_up(self) -> None:
         """Load (or compile) the kernels now, so the first scan is not late; the window stays as it is."""
         g = self._grid
-        empty = np.zeros((0, 3), np.float32)
-        _crop_kernel(empty, g.r2_min, g.r2_max, empty.copy())
-        _advance_render_kernel(np.zeros((1, 0, 3), np.float32), np.zeros(1, np.int64), 0, True, np.eye(3),
-                               np.zeros(3), g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m, g.z_scale,
-                               np.zeros((g.pixels, g.pixels), np.uint8))
+        rows = np.zeros((3, 1, 0), np.float32)
+        counts = np.zeros(1, np.int64)
+        _crop_kernel(np.zeros((0, 3), np.float32), g.r2_min, g.r2_max, rows[0, 0], rows[1, 0], rows[2, 0])
+        _move_kernel(rows[0], rows[1], rows[2], counts, -1, np.eye(3), np.zeros(3))
+        _render_slots_kernel(rows[0], rows[1], rows[2], counts, g.half_m, g.inv_res, g.pixels, g.z_min_m,
+                             g.z_max_m, g.z_scale, np.zeros((g.pixels, g.pixels), np.uint8))
 
     def clear(self) -> None:
         """Forget the window (the next scan starts a new one, not reported as a reset)."""
@@ -86,7 +88,7 @@ class BevAccumulator:
         k = self.cfg.k
         slots = [(self._newest + 1 + i) % k for i in range(k)]
         slots = [s for s in slots if self._used[s]]
-        return [self._buf[s, : self._counts[s]].copy() for s in slots], slots
+        return [np.ascontiguousarray(self._buf[:, s, : self._counts[s]].T) for s in slots], slots
 
     def _reset_reason(self, stamp_ns: int, T: NDArray[np.float64]) -> tuple[str, NDArray[np.float64] | None]:
         """('' and T_base_cur⁻¹·T_base_prev) to move the window, or (why, None) to reset it."""
@@ -108,10 +110,10 @@ class BevAccumulator:
         return "", T_rel
 
     def _ensure_capacity(self, n: int) -> None:
-        if n <= self._buf.shape[1]:
+        if n <= self._buf.shape[2]:
             return
-        grown = np.zeros((self.cfg.k, max(n + n // 4, 1024), 3), np.float32)
-        grown[:, : self._buf.shape[1]] = self._buf
+        grown = np.zeros((3, self.cfg.k, max(n + n // 4, 1024)), np.float32)
+        grown[:, :, : self._buf.shape[2]] = self._buf
         self._buf = grown
 
     def update(self, stamp_ns: int, points_base: np.ndarray, T_odom_base: np.ndarray) -> BevResult:
@@ -132,15 +134,16 @@ class BevAccumulator:
         self._counts[slot] = 0
         self._ensure_capacity(pts.shape[0])
         g = self._grid
-        self._counts[slot] = _crop_kernel(pts, g.r2_min, g.r2_max, self._buf[slot])
+        X, Y, Z = self._buf
+        self._counts[slot] = _crop_kernel(pts, g.r2_min, g.r2_max, X[slot], Y[slot], Z[slot])
         self._used[slot] = True
         self._newest = slot
+        if T_rel is not None:
+            _move_kernel(X, Y, Z, self._counts, slot, np.ascontiguousarray(T_rel[:3, :3]),
+                         np.ascontiguousarray(T_rel[:3, 3]))
         image = np.zeros((g.pixels, g.pixels), np.uint8)
-        move = T_rel is not None
-        R = np.ascontiguousarray(T_rel[:3, :3]) if T_rel is not None else np.eye(3)
-        t = np.ascontiguousarray(T_rel[:3, 3]) if T_rel is not None else np.zeros(3)
-        _advance_render_kernel(self._buf, self._counts, slot, move, R, t, g.half_m, g.inv_res, g.pixels,
-                               g.z_min_m, g.z_max_m, g.z_scale, image)
+        _render_slots_kernel(X, Y, Z, self._counts, g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m, g.z_scale,
+                             image)
         self._last_stamp_ns, self._last_T = stamp_ns, T
         return BevResult(image=image, n_scans=self.n_scans, source_stamp_ns=stamp_ns, window_reset=bool(reason),
                          reset_reason=reason)

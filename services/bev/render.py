@@ -7,7 +7,9 @@ A pixel holds the highest point of its column with z_min_m <= z <= z_max_m as
 level = min(255, 1 + floor((z − z_min_m) · 254 / (z_max_m − z_min_m))), 0 where no point falls.
 
 Kernels are numba, one pass, max per pixel, not fastmath: the same float64 arithmetic as the numpy
-reference in the tests, so they agree exactly.
+reference in the tests, so they agree exactly. The accumulator's window is stored as coordinate rows
+(structure of arrays): moving it then vectorises, and moving and rendering in two passes measured twice
+as fast as one fused pass over (N, 3) points (bench/gp.py).
 """
 
 from __future__ import annotations
@@ -75,7 +77,9 @@ def _render_kernel(points: np.ndarray, half: float, inv: float, n: int, zmin: fl
 
 
 @nb.njit(cache=True)
-def _crop_kernel(points: np.ndarray, r2_min: float, r2_max: float, out: np.ndarray) -> int:  # pragma: no cover
+def _crop_kernel(points: np.ndarray, r2_min: float, r2_max: float, xs: np.ndarray, ys: np.ndarray,
+                 zs: np.ndarray) -> int:  # pragma: no cover (numba)
+    """Copy the kept points of an (N, 3) scan into the coordinate rows xs, ys, zs; returns how many."""
     m = 0
     for i in range(points.shape[0]):
         x = np.float64(points[i, 0])
@@ -83,42 +87,43 @@ def _crop_kernel(points: np.ndarray, r2_min: float, r2_max: float, out: np.ndarr
         z = np.float64(points[i, 2])
         r2 = x * x + y * y
         if r2 >= r2_min and r2 <= r2_max and np.isfinite(z):
-            out[m, 0] = points[i, 0]
-            out[m, 1] = points[i, 1]
-            out[m, 2] = points[i, 2]
+            xs[m] = points[i, 0]
+            ys[m] = points[i, 1]
+            zs[m] = points[i, 2]
             m += 1
     return m
 
 
 @nb.njit(cache=True)
-def _advance_render_kernel(buf: np.ndarray, counts: np.ndarray, keep_slot: int, move: bool, R: np.ndarray,
-                           t: np.ndarray, half: float, inv: float, n: int, zmin: float, zmax: float,
-                           zscale: float, image: np.ndarray) -> None:  # pragma: no cover (numba)
-    """Re-express every slot but `keep_slot` by (R, t) in place (float64 arithmetic, stored as float32)
-    and render every slot, in one pass over the window."""
+def _move_kernel(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, counts: np.ndarray, keep_slot: int, R: np.ndarray,
+                 t: np.ndarray) -> None:  # pragma: no cover (numba)
+    """Re-express every slot but `keep_slot` by (R, t), in place: float64 arithmetic, stored as float32.
+    Coordinates in separate rows (structure of arrays) and no branch in the inner loop, so it vectorises."""
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
     r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
     t0, t1, t2 = t[0], t[1], t[2]
-    for s in range(buf.shape[0]):
-        pts = buf[s]
-        if s == keep_slot or not move:
-            for i in range(counts[s]):
-                _splat(np.float64(pts[i, 0]), np.float64(pts[i, 1]), np.float64(pts[i, 2]),
-                       half, inv, n, zmin, zmax, zscale, image)
+    for s in range(X.shape[0]):
+        if s == keep_slot:
             continue
+        xs, ys, zs = X[s], Y[s], Z[s]
         for i in range(counts[s]):
-            x = np.float64(pts[i, 0])
-            y = np.float64(pts[i, 1])
-            z = np.float64(pts[i, 2])
-            px = np.float32(r00 * x + r01 * y + r02 * z + t0)
-            py = np.float32(r10 * x + r11 * y + r12 * z + t1)
-            pz = np.float32(r20 * x + r21 * y + r22 * z + t2)
-            pts[i, 0] = px
-            pts[i, 1] = py
-            pts[i, 2] = pz
-            # render what is stored (the float32 values), so the image is a function of the window alone
-            _splat(np.float64(px), np.float64(py), np.float64(pz), half, inv, n, zmin, zmax, zscale, image)
+            x = np.float64(xs[i])
+            y = np.float64(ys[i])
+            z = np.float64(zs[i])
+            xs[i] = np.float32(r00 * x + r01 * y + r02 * z + t0)
+            ys[i] = np.float32(r10 * x + r11 * y + r12 * z + t1)
+            zs[i] = np.float32(r20 * x + r21 * y + r22 * z + t2)
+
+
+@nb.njit(cache=True)
+def _render_slots_kernel(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, counts: np.ndarray, half: float, inv: float,
+                         n: int, zmin: float, zmax: float, zscale: float,
+                         image: np.ndarray) -> None:  # pragma: no cover (numba)
+    for s in range(X.shape[0]):
+        xs, ys, zs = X[s], Y[s], Z[s]
+        for i in range(counts[s]):
+            _splat(np.float64(xs[i]), np.float64(ys[i]), np.float64(zs[i]), half, inv, n, zmin, zmax, zscale, image)
 
 
 def _check_points(points: np.ndarray, where: str) -> F32:
@@ -145,9 +150,9 @@ def crop_scan(points_base: np.ndarray, cfg: BevConfig) -> F32:
     [min_range_m, max_range_m] and finite. Returns a new (M, 3) float32 array, order kept."""
     pts = _check_points(points_base, "crop_scan")
     g = Grid.of(cfg)
-    out = np.empty_like(pts)
-    m = _crop_kernel(pts, g.r2_min, g.r2_max, out)
-    return out[:m].copy()
+    out = np.empty((3, pts.shape[0]), np.float32)
+    m = _crop_kernel(pts, g.r2_min, g.r2_max, out[0], out[1], out[2])
+    return np.ascontiguousarray(out[:, :m].T)
 
 
 def render_window(scans_base: list[np.ndarray], T_odom_base: list[np.ndarray], T_odom_base_cur: np.ndarray,

@@ -1,0 +1,275 @@
+"""Benchmark System 1's input path (and, later, its inference): one section per function, figures in one dict.
+
+Sections:
+- bev: the BEV update per scan (services.bev.core.BevAccumulator: crop the new scan, move the window by one
+  relative motion and render, fused) on simulated HDL-32E scans (~60k points, `hyloc sim --preset tiny` at the
+  real 0.16° azimuth step, as bench/mcl.py makes them), for the `small` and `paper` presets, against
+  baselines in the same run: (a) from scratch as training renders a frame: crop the new scan, move the k
+  cropped scans by their own T_base_cur⁻¹·T_odom_base_i with numpy, concatenate, render
+  (services.bev.core.render_window); (b) the same from scratch but fused in one numba pass (k matrices, no
+  state). Single thread (numba threads 1). Target: <= 5 ms per scan. Also the window kernels alone on a
+  full window: the accumulator's two passes over coordinate rows (move, vectorised; render) against one
+  fused pass over (N, 3) points (move and render together: what the accumulator was first).
+- gp: System 1 inference (to come with services/gp).
+
+    .venv/bin/python bench/gp.py [--data DIR] [--updates 60] [--json] [--png bench/bev_examples.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # one thread everywhere, the baselines' BLAS included
+
+import numba as nb  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.machine_info import machine  # noqa: E402
+from common.geometry import invert_transform  # noqa: E402
+from common.nclt import NcltSession  # noqa: E402
+from services.bev.config import BevConfig, Preset  # noqa: E402
+from services.bev.core import BevAccumulator, crop_scan, render_window  # noqa: E402
+from services.bev.render import Grid, _move_kernel, _render_slots_kernel, _splat  # noqa: E402
+
+TARGET_MS = 5.0
+SESSION = "2012-02-12"
+MCL_CACHE = Path("/tmp/hyloc_bench_mcl")  # bench/mcl.py's simulated data, reused when present
+
+
+def session_scans(root: Path, n: int) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
+    """n consecutive scans (points in base_link), T_odom_base and stamps of the simulated test session;
+    simulated once into `root` unless bench/mcl.py's cache already holds the session."""
+    if (MCL_CACHE / ".complete").exists() and (MCL_CACHE / SESSION).is_dir():
+        root = MCL_CACHE
+    elif not (root / ".complete").exists():
+        root.mkdir(parents=True, exist_ok=True)
+        cfg = root / "sim_config.json"
+        cfg.write_text(json.dumps({"lidar": {"azimuth_step_deg": 0.16},
+                                   "route": {"scans_per_session": [max(n, 20), max(n, 20)]}}))
+        subprocess.run([sys.executable, "-m", "services.sim", "--preset", "tiny", "--out", str(root),
+                        "--config", str(cfg), "--no-progress", "--sessions", SESSION], check=True)
+        (root / ".complete").write_text("ok\n")
+    s = NcltSession.open(root, SESSION)
+    n = min(n, len(s))
+    return ([s.scan(i).points_base for i in range(n)], [s.T_odom_base[i] for i in range(n)],
+            [int(s.stamps_ns[i]) for i in range(n)])
+
+
+@nb.njit(cache=True)
+def _fused_from_scratch(points: np.ndarray, offsets: np.ndarray, T: np.ndarray, half: float, inv: float, n: int,
+                        zmin: float, zmax: float, zscale: float, image: np.ndarray) -> None:  # pragma: no cover
+    """Baseline (b): every stored scan moved by its own (3, 4) transform and rendered, one pass, no state."""
+    for s in range(offsets.shape[0] - 1):
+        for i in range(offsets[s], offsets[s + 1]):
+            x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+            px = np.float32(T[s, 0, 0] * x + T[s, 0, 1] * y + T[s, 0, 2] * z + T[s, 0, 3])
+            py = np.float32(T[s, 1, 0] * x + T[s, 1, 1] * y + T[s, 1, 2] * z + T[s, 1, 3])
+            pz = np.float32(T[s, 2, 0] * x + T[s, 2, 1] * y + T[s, 2, 2] * z + T[s, 2, 3])
+            _splat(np.float64(px), np.float64(py), np.float64(pz), half, inv, n, zmin, zmax, zscale, image)
+
+
+def fused_from_scratch(cropped: list[np.ndarray], poses: list[np.ndarray], T_cur: np.ndarray,
+                       cfg: BevConfig) -> np.ndarray:
+    g = Grid.of(cfg)
+    T_inv = invert_transform(T_cur)
+    T = np.stack([(T_inv @ P)[:3] for P in poses])
+    offsets = np.concatenate([[0], np.cumsum([len(c) for c in cropped])]).astype(np.int64)
+    image = np.zeros((g.pixels, g.pixels), np.uint8)
+    _fused_from_scratch(np.concatenate(cropped), offsets, T, g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m,
+                        g.z_scale, image)
+    return image
+
+
+@nb.njit(cache=True)
+def _fused_aos_kernel(buf: np.ndarray, counts: np.ndarray, R: np.ndarray, t: np.ndarray, half: float, inv: float,
+                      n: int, zmin: float, zmax: float, zscale: float, image: np.ndarray) -> None:  # pragma: no cover
+    """One pass over (k, cap, 3) points: move each in place by (R, t) and render it."""
+    for s in range(buf.shape[0]):
+        pts = buf[s]
+        for i in range(counts[s]):
+            x, y, z = np.float64(pts[i, 0]), np.float64(pts[i, 1]), np.float64(pts[i, 2])
+            px = np.float32(R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0])
+            py = np.float32(R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1])
+            pz = np.float32(R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2])
+            pts[i, 0], pts[i, 1], pts[i, 2] = px, py, pz
+            _splat(np.float64(px), np.float64(py), np.float64(pz), half, inv, n, zmin, zmax, zscale, image)
+
+
+def _best_cpu_ms(fn: Any, repeat: int = 9) -> float:
+    fn()
+    ts = []
+    for _ in range(repeat):
+        c0 = time.thread_time()
+        fn()
+        ts.append(time.thread_time() - c0)
+    return 1e3 * min(ts)
+
+
+def bench_window_kernels(cropped: list[np.ndarray], cfg: BevConfig) -> dict[str, float]:
+    """Best-of thread CPU time of moving (identity motion: same work) and rendering one full window."""
+    g = Grid.of(cfg)
+    k, cap = len(cropped), max(len(c) for c in cropped)
+    counts = np.array([len(c) for c in cropped], np.int64)
+    aos = np.zeros((k, cap, 3), np.float32)
+    for i, c in enumerate(cropped):
+        aos[i, : len(c)] = c
+    soa = np.ascontiguousarray(aos.transpose(2, 0, 1))
+    R, t = np.eye(3), np.zeros(3)
+    img = np.zeros((g.pixels, g.pixels), np.uint8)
+    consts = (g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m, g.z_scale, img)
+    out = {
+        "soa_move_ms": _best_cpu_ms(lambda: _move_kernel(soa[0], soa[1], soa[2], counts, -1, R, t)),
+        "soa_render_ms": _best_cpu_ms(lambda: _render_slots_kernel(soa[0], soa[1], soa[2], counts, *consts)),
+        "fused_aos_one_pass_ms": _best_cpu_ms(lambda: _fused_aos_kernel(aos, counts, R, t, *consts)),
+    }
+    out["soa_two_passes_ms"] = out["soa_move_ms"] + out["soa_render_ms"]
+    out["speedup_two_passes_vs_fused"] = out["fused_aos_one_pass_ms"] / out["soa_two_passes_ms"]
+    return out
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms)
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "min_ms": float(a.min())}
+
+
+def bench_bev(scans: list[np.ndarray], poses: list[np.ndarray], stamps: list[int], preset: Preset,
+              updates: int) -> dict[str, Any]:
+    """Per-scan update time of the accumulator and of the two from-scratch baselines, same scans, same run."""
+    cfg = BevConfig(preset=preset)
+    k = cfg.k
+    n = min(len(scans), updates + k)
+    acc = BevAccumulator(cfg)
+    acc.warm_up()
+    fused_from_scratch([crop_scan(scans[0], cfg)], poses[:1], poses[0], cfg)  # compile outside the timing
+    # each method in its own loop over the same scans, so one does not evict the other's data from the caches
+    inc: list[float] = []
+    inc_cpu: list[float] = []
+    images = []
+    for i in range(n):
+        c0, t0 = time.thread_time(), time.perf_counter()
+        res = acc.update(stamps[i], scans[i], poses[i])
+        t1, c1 = time.perf_counter(), time.thread_time()
+        images.append(res.image)
+        if i >= k:  # a full window from here on
+            inc.append(1e3 * (t1 - t0))
+            inc_cpu.append(1e3 * (c1 - c0))
+    numpy_base: list[float] = []
+    fused_base: list[float] = []
+    cropped: list[np.ndarray] = []
+    diff_px = occupied = 0
+    for i in range(n):
+        t1 = time.perf_counter()
+        cropped.append(crop_scan(scans[i], cfg))
+        t2 = time.perf_counter()
+        ref = render_window(cropped[-k:], poses[max(0, i - k + 1):i + 1], poses[i], cfg)
+        t3 = time.perf_counter()
+        if i >= k:
+            numpy_base.append(1e3 * (t3 - t1))
+            diff_px += int(np.count_nonzero(images[i] != ref))
+            occupied += int(np.count_nonzero(ref))
+    cropped = []
+    for i in range(n):
+        t1 = time.perf_counter()
+        cropped.append(crop_scan(scans[i], cfg))
+        fused = fused_from_scratch(cropped[-k:], poses[max(0, i - k + 1):i + 1], poses[i], cfg)
+        t2 = time.perf_counter()
+        if i >= k:
+            fused_base.append(1e3 * (t2 - t1))
+            assert np.count_nonzero(fused != images[i]) <= 1e-3 * fused.size
+    window_pts = sum(len(c) for c in cropped[-k:])
+    out: dict[str, Any] = {
+        "pixels": cfg.pixels, "resolution_m": cfg.resolution_m, "k": k, "updates": len(inc),
+        "scan_points_mean": float(np.mean([len(s) for s in scans[:n]])), "window_points": window_pts,
+        "incremental": _stats(inc), "incremental_thread_cpu": _stats(inc_cpu),
+        "from_scratch_numpy": _stats(numpy_base), "from_scratch_fused": _stats(fused_base),
+        "pixels_differing_vs_from_scratch": diff_px / max(occupied, 1),
+    }
+    out["speedup_vs_numpy"] = out["from_scratch_numpy"]["median_ms"] / out["incremental"]["median_ms"]
+    out["speedup_vs_fused"] = out["from_scratch_fused"]["median_ms"] / out["incremental"]["median_ms"]
+    # the target is on compute (thread CPU time, as DESIGN §7 counts localisation time): on a shared machine
+    # wall time also holds the time this thread waited for a core; both are reported
+    out["target_met"] = out["incremental_thread_cpu"]["median_ms"] <= TARGET_MS
+    out["target_met_wall"] = out["incremental"]["median_ms"] <= TARGET_MS
+    out["window_kernels_cpu"] = bench_window_kernels(cropped[-k:], cfg)
+    return out
+
+
+def bev_examples_png(scans: list[np.ndarray], poses: list[np.ndarray], stamps: list[int], path: Path,
+                     frames: tuple[int, ...] = (9, 40, 80, 120)) -> None:
+    """A few BEVs of the simulated session (paper and small presets) in one figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frames = tuple(f for f in frames if f < len(scans))
+    fig, axes = plt.subplots(2, len(frames), figsize=(3.2 * len(frames), 6.6), squeeze=False)
+    presets: tuple[Preset, ...] = ("paper", "small")
+    for row, preset in enumerate(presets):
+        cfg = BevConfig(preset=preset)
+        acc = BevAccumulator(cfg)
+        want = set(frames)
+        for i in range(max(frames) + 1):
+            res = acc.update(stamps[i], scans[i], poses[i])
+            if i in want:
+                ax = axes[row][frames.index(i)]
+                ax.imshow(res.image, cmap="inferno", vmin=0, vmax=255, interpolation="nearest")
+                ax.set_title(f"{preset}: scan {i}, {res.n_scans} scans\n{cfg.pixels}x{cfg.pixels} px at "
+                             f"{cfg.resolution_m:g} m", fontsize=8)
+                c = cfg.pixels / 2
+                ax.plot([c], [c], marker="^", color="cyan", markersize=5)  # the robot, forward is up
+                ax.set_xticks([])
+                ax.set_yticks([])
+    fig.suptitle(f"BEV height images of simulated session {SESSION} (forward up, left left; 0 = black)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="/tmp/hyloc_bench_gp", help="cache folder for the simulated session")
+    ap.add_argument("--updates", type=int, default=60, help="timed updates per preset (after k to fill the window)")
+    ap.add_argument("--png", metavar="FILE", help="also save example BEVs to FILE (e.g. bench/bev_examples.png)")
+    ap.add_argument("--json", action="store_true", help="print the figures as one JSON object last")
+    args = ap.parse_args()
+    nb.set_num_threads(1)
+    figures: dict[str, Any] = {"machine": machine("numpy", "numba"), "target_ms": TARGET_MS, "numba_threads": 1}
+    scans, poses, stamps = session_scans(Path(args.data), max(args.updates + 10, 121 if args.png else 0))
+    bev: dict[str, Any] = {}
+    for preset in ("small", "paper"):
+        r = bench_bev(scans, poses, stamps, preset, args.updates)
+        bev[preset] = r
+        print(f"bev {preset:5s} {r['pixels']}x{r['pixels']} k={r['k']} ({r['window_points']} window points): "
+              f"incremental {r['incremental']['median_ms']:.2f} ms (p90 {r['incremental']['p90_ms']:.2f}, "
+              f"thread CPU {r['incremental_thread_cpu']['median_ms']:.2f}), "
+              f"from scratch numpy {r['from_scratch_numpy']['median_ms']:.2f} ms "
+              f"({r['speedup_vs_numpy']:.1f}x), fused {r['from_scratch_fused']['median_ms']:.2f} ms "
+              f"({r['speedup_vs_fused']:.2f}x); target {TARGET_MS:g} ms CPU {'met' if r['target_met'] else 'NOT met'} "
+              f"(wall {'met' if r['target_met_wall'] else 'NOT met'}); "
+              f"pixels differing {r['pixels_differing_vs_from_scratch']:.2e}")
+        w = r["window_kernels_cpu"]
+        print(f"    window kernels (best thread CPU): move {w['soa_move_ms']:.2f} + render {w['soa_render_ms']:.2f} ms "
+              f"vs one fused pass over (N, 3) {w['fused_aos_one_pass_ms']:.2f} ms "
+              f"({w['speedup_two_passes_vs_fused']:.2f}x)")
+    figures["bev"] = bev
+    if args.png:
+        bev_examples_png(scans, poses, stamps, Path(args.png))
+        print(f"wrote {args.png}")
+    if args.json:
+        print(json.dumps(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
