@@ -18,6 +18,7 @@ from common.nclt import NcltSession
 from common.ndt_map import NdtMap, NdtMapConfig
 from common.progress import progress_bar
 from common.splits import load_split, world_id
+from services.map.config import MapBuildConfig, MapInfoConfig
 from services.map.core import NdtMapBuilder
 from services.map.view import render_top_view
 
@@ -53,11 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--resolution", type=float, nargs="+", metavar="R", help="cell size(s) in m, finest first")
     b.add_argument("--scan-stride", type=int, metavar="K", help="use every K-th scan")
     b.add_argument("--min-travel", type=float, metavar="M", help="skip scans until the robot moved M m")
-    b.add_argument("--no-png", action="store_true", help="do not write the PNG top view")
-    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument("--no-png", action="store_false", dest="png", default=None, help="do not write the PNG top view")
+    b.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
     add_common_arguments(b)
     i = sub.add_parser("info", help="print a map file's header (and verify it)")
-    i.add_argument("map", metavar="MAP")
+    i.add_argument("map", metavar="MAP", nargs="?", help="the map file (or map_file in --config FILE)")
     add_common_arguments(i)
     return p
 
@@ -92,23 +93,31 @@ def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.action == "info":
-        m = NdtMap.load(args.map)
+        info = resolve_config(MapInfoConfig, args, {"map_file": args.map})
+        if maybe_dump(info, args):
+            return 0
+        if not info.map_file:
+            raise ConfigError("hyloc map info: the MAP file is required")
+        m = NdtMap.load(info.map_file)
         print(json.dumps({"file": str(m.source), "world_id": m.world_id, "created_utc": m.created_utc,
                           "levels": [{"resolution": lv.resolution, "n_cells": len(lv),
                                       "bounds_m": [b.tolist() for b in lv.bounds()]} for lv in m.levels],
                           "n_explored": len(m.explored_positions), "build_config": m.build_config}, indent=2))
         return 0
-    overrides = {"resolutions": args.resolution, "scan_stride": args.scan_stride, "min_travel_m": args.min_travel}
-    cfg = resolve_config(NdtMapConfig, args, overrides)
+    overrides = {"data": args.data, "split": args.split, "output": args.output, "png": args.png,
+                 "progress": args.progress,
+                 "map": {"resolutions": args.resolution, "scan_stride": args.scan_stride,
+                         "min_travel_m": args.min_travel}}
+    cfg = resolve_config(MapBuildConfig, args, overrides)
     if maybe_dump(cfg, args):
         return 0
-    if not args.data or not args.output:
-        raise ConfigError("hyloc map build: --data DIR and -o MAP are required")
-    m = build_map(Path(args.data), args.split, cfg, progress=not args.no_progress)
-    out = m.save(args.output)
+    if not cfg.data or not cfg.output:
+        raise ConfigError("hyloc map build: --data DIR and -o MAP are required (or data and output in --config FILE)")
+    m = build_map(Path(cfg.data), cfg.split, cfg.map, progress=cfg.progress)
+    out = m.save(cfg.output)
     msg = f"hyloc map: wrote {out}: " + ", ".join(f"{len(lv)} cells at {lv.resolution:g} m" for lv in m.levels)
     msg += f", {len(m.explored_positions)} explored positions, world {m.world_id}"
-    if not args.no_png:
+    if cfg.png:
         png = render_top_view(m, out.with_suffix(".png"))
         msg += f"; top view {png}"
     print(msg)
