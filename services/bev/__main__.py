@@ -7,8 +7,8 @@ import sys
 import textwrap
 from collections.abc import Sequence
 
-from common.bus import add_bus_arguments, bus_config_from_args
-from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
+from common.bus import add_bus_arguments
+from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
 from common.config import build_config
 from services.bev.config import PRESETS, BevConfig, BevServiceConfig
 
@@ -49,8 +49,8 @@ def _main(argv: Sequence[str] | None) -> int:
     flags = {"preset": args.preset, "k": args.k, "resolution_m": args.resolution, "size_m": args.size,
              "max_gap_s": args.max_gap, "max_jump_m": args.max_jump}
     cfg.bev = build_config(BevConfig, None, {**bev, **{k: v for k, v in flags.items() if v is not None}})
-    bus_cfg = bus_config_from_args(args)
-    if maybe_dump(cfg, args):
+    bus_cfg = resolve_bus(args)
+    if maybe_dump(cfg, args, bus_cfg):
         return 0
     from services.bev.node import run_bev  # zenoh and numba only when it runs
 
