@@ -37,3 +37,8 @@ services:
     <<: *hyloc
     command: ["mcl", "--map", "/data/ndt_map.npz", "--init", "gp"]
     profiles: [localisation]
+
+  bev:
+    <<: *hyloc
+    command: ["bev"]
+    profiles: [localisation]
