@@ -130,8 +130,7 @@ def report_localisation(recording: Path, png: Path) -> LocalisationReport:
     rep = localisation_report(est, gt)
     by_stamp = {e.source_stamp_ns: e for e in est}
     gxy = np.array([g.T_map_base.position[:2] for g in gt])
-    exy = np.array([by_stamp[t].T_map_base.position[:2] for t in rep.stamps_ns
-                    if by_stamp[t].T_map_base is not None])
+    exy = np.array([T.position[:2] for t in rep.stamps_ns if (T := by_stamp[t].T_map_base) is not None])
     fig, (a, b) = plt.subplots(1, 2, figsize=(13, 5.5))
     a.plot(gxy[:, 0], gxy[:, 1], "k-", lw=2, label="ground truth")
     if len(exy):

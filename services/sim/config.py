@@ -20,68 +20,69 @@ PresetName = Literal["tiny", "small", "campus"]
 class WorldConfig(ServiceConfig):
     """The campus: extent, path network, density of each kind of object."""
 
-    size_x_m: float = Field(250.0, gt=10, description="extent along x (North), metres")
-    size_y_m: float = Field(250.0, gt=10, description="extent along y, metres")
-    outskirts_m: float = Field(40.0, ge=0, description="band around the paths' extent still built on")
-    terrain_margin_m: float = Field(110.0, ge=0, description="terrain beyond the extent: low rays hit ground")
-    terrain_res_m: float = Field(2.0, gt=0.1, description="terrain mesh grid step")
-    terrain_relief_m: float = Field(3.0, ge=0, description="typical height of terrain bumps")
-    path_spacing_m: float = Field(60.0, gt=5, description="mean spacing of the path grid")
-    path_removal: float = Field(0.15, ge=0, lt=0.6, description="share of grid edges removed")
-    path_curviness: float = Field(0.12, ge=0, le=0.4, description="lateral bow of curved paths / length")
-    held_out_fraction: float = Field(0.12, ge=0, le=0.5, description="edges never driven in training")
-    building_coverage: float = Field(0.2, ge=0, le=0.5, description="target share of ground under buildings")
+    size_x_m: float = Field(default=250.0, gt=10, description="extent along x (North), metres")
+    size_y_m: float = Field(default=250.0, gt=10, description="extent along y, metres")
+    outskirts_m: float = Field(default=40.0, ge=0, description="band around the paths' extent still built on")
+    terrain_margin_m: float = Field(default=110.0, ge=0, description="terrain beyond the extent: low rays hit ground")
+    terrain_res_m: float = Field(default=2.0, gt=0.1, description="terrain mesh grid step")
+    terrain_relief_m: float = Field(default=3.0, ge=0, description="typical height of terrain bumps")
+    path_spacing_m: float = Field(default=60.0, gt=5, description="mean spacing of the path grid")
+    path_removal: float = Field(default=0.15, ge=0, lt=0.6, description="share of grid edges removed")
+    path_curviness: float = Field(default=0.12, ge=0, le=0.4, description="lateral bow of curved paths / length")
+    held_out_fraction: float = Field(default=0.12, ge=0, le=0.5, description="edges never driven in training")
+    building_coverage: float = Field(default=0.2, ge=0, le=0.5, description="target share of ground under buildings")
     building_size_m: tuple[float, float] = (8.0, 40.0)
     building_height_m: tuple[float, float] = (4.0, 24.0)
-    path_clearance_m: float = Field(5.0, ge=1, description="buildings keep this far from a path's edge")
-    tree_row_spacing_m: float = Field(10.0, gt=1, description="mean spacing of trees along paths")
-    tree_grove_density: float = Field(1.5, ge=0, description="extra trees per 1000 m² of open ground")
-    conifer_share: float = Field(0.2, ge=0, le=1)
-    pole_spacing_m: float = Field(28.0, gt=2, description="lamp posts along paths")
-    wall_probability: float = Field(0.35, ge=0, le=1, description="per edge: a wall/fence/hedge beside it")
-    parking_lots: int = Field(3, ge=0)
-    street_parking_probability: float = Field(0.2, ge=0, le=1, description="per edge: cars along it")
-    construction_sites: int = Field(2, ge=0)
+    path_clearance_m: float = Field(default=5.0, ge=1, description="buildings keep this far from a path's edge")
+    tree_row_spacing_m: float = Field(default=10.0, gt=1, description="mean spacing of trees along paths")
+    tree_grove_density: float = Field(default=1.5, ge=0, description="extra trees per 1000 m² of open ground")
+    conifer_share: float = Field(default=0.2, ge=0, le=1)
+    pole_spacing_m: float = Field(default=28.0, gt=2, description="lamp posts along paths")
+    wall_probability: float = Field(default=0.35, ge=0, le=1, description="per edge: a wall/fence/hedge beside it")
+    parking_lots: int = Field(default=3, ge=0)
+    street_parking_probability: float = Field(default=0.2, ge=0, le=1, description="per edge: cars along it")
+    construction_sites: int = Field(default=2, ge=0)
 
 
 class LidarConfig(ServiceConfig):
     """The HDL-32E model (elevations and mounting are fixed: NCLT_FORMAT.md)."""
 
-    azimuth_step_deg: float = Field(0.5, ge=0.05, le=10, description="real sensor: ~0.16")
-    max_range_m: float = Field(100.0, gt=1, le=127.0, description="returns beyond are lost")
-    min_range_m: float = Field(1.0, ge=0, description="returns nearer are dropped")
-    range_noise_m: float = Field(0.02, ge=0, description="1-sigma range noise")
-    dropout: float = Field(0.01, ge=0, lt=1, description="random loss of any return")
-    intensity_noise: float = Field(0.12, ge=0, description="log-normal sigma of intensity")
-    foliage_depth_m: float = Field(0.35, ge=0, description="mean extra range of returns inside crowns")
-    scan_rate_hz: float = Field(5.0, gt=0, le=20, description="velodyne_sync rate (NCLT: ~5 Hz)")
+    azimuth_step_deg: float = Field(default=0.5, ge=0.05, le=10, description="real sensor: ~0.16")
+    max_range_m: float = Field(default=100.0, gt=1, le=127.0, description="returns beyond are lost")
+    min_range_m: float = Field(default=1.0, ge=0, description="returns nearer are dropped")
+    range_noise_m: float = Field(default=0.02, ge=0, description="1-sigma range noise")
+    dropout: float = Field(default=0.01, ge=0, lt=1, description="random loss of any return")
+    intensity_noise: float = Field(default=0.12, ge=0, description="log-normal sigma of intensity")
+    foliage_depth_m: float = Field(default=0.35, ge=0, description="mean extra range of returns inside crowns")
+    scan_rate_hz: float = Field(default=5.0, gt=0, le=20, description="velodyne_sync rate (NCLT: ~5 Hz)")
 
 
 class RouteConfig(ServiceConfig):
     """Session length and how the robot drives."""
 
     scans_per_session: tuple[int, int] = (600, 800)
-    cruise_speed_mps: float = Field(1.35, gt=0.1, le=5)
-    lateral_accel_mps2: float = Field(0.35, gt=0)
-    accel_mps2: float = Field(0.5, gt=0)
-    stop_probability: float = Field(0.15, ge=0, le=1, description="per path node: a stop")
+    cruise_speed_mps: float = Field(default=1.35, gt=0.1, le=5)
+    lateral_accel_mps2: float = Field(default=0.35, gt=0)
+    accel_mps2: float = Field(default=0.5, gt=0)
+    stop_probability: float = Field(default=0.15, ge=0, le=1, description="per path node: a stop")
     stop_duration_s: tuple[float, float] = (1.0, 6.0)
-    lateral_offset_m: float = Field(0.7, ge=0, description="max offset of a session from path centre")
-    new_segments_from: str = Field("2012-06-01", description="test sessions from this date drive held-out edges")
-    body_height_m: float = Field(0.35, gt=0, description="body origin above ground (sensor ~0.96 m above)")
-    start_pause_s: float = Field(2.0, ge=0, description="standing still at the start of a session")
+    lateral_offset_m: float = Field(default=0.7, ge=0, description="max offset of a session from path centre")
+    new_segments_from: str = Field(default="2012-06-01",
+                                   description="test sessions from this date drive held-out edges")
+    body_height_m: float = Field(default=0.35, gt=0, description="body origin above ground (sensor ~0.96 m above)")
+    start_pause_s: float = Field(default=2.0, ge=0, description="standing still at the start of a session")
 
 
 class OdometryConfig(ServiceConfig):
     """Wheel odometry + gyro heading: bias and random walk give drift of a few % of distance."""
 
-    speed_scale_sigma: float = Field(0.01, ge=0, description="per-session wheel-radius scale error")
-    speed_noise: float = Field(0.02, ge=0, description="white speed noise as a share of speed")
-    yaw_rate_scale_sigma: float = Field(0.005, ge=0)
-    yaw_rate_bias_sigma: float = Field(1.5e-4, ge=0, description="rad/s, per-session initial bias")
-    yaw_rate_bias_walk: float = Field(3e-6, ge=0, description="rad/s/sqrt(s) bias random walk")
-    yaw_rate_noise: float = Field(2e-3, ge=0, description="rad/sqrt(s) white noise")
-    tilt_noise_deg: float = Field(0.15, ge=0, description="IMU roll/pitch error")
+    speed_scale_sigma: float = Field(default=0.01, ge=0, description="per-session wheel-radius scale error")
+    speed_noise: float = Field(default=0.02, ge=0, description="white speed noise as a share of speed")
+    yaw_rate_scale_sigma: float = Field(default=0.005, ge=0)
+    yaw_rate_bias_sigma: float = Field(default=1.5e-4, ge=0, description="rad/s, per-session initial bias")
+    yaw_rate_bias_walk: float = Field(default=3e-6, ge=0, description="rad/s/sqrt(s) bias random walk")
+    yaw_rate_noise: float = Field(default=2e-3, ge=0, description="rad/sqrt(s) white noise")
+    tilt_noise_deg: float = Field(default=0.15, ge=0, description="IMU roll/pitch error")
 
 
 class SimConfig(ServiceConfig):
@@ -89,9 +90,9 @@ class SimConfig(ServiceConfig):
 
     preset: PresetName = "small"
     seed: int = 0
-    out: str | None = Field(None, description="NCLT root to write (required to run)")
-    sessions: list[str] | None = Field(None, description="dates to write; default all 16 of the split")
-    batch_scans: int = Field(16, ge=1, le=256, description="scans ray-cast together")
+    out: str | None = Field(default=None, description="NCLT root to write (required to run)")
+    sessions: list[str] | None = Field(default=None, description="dates to write; default all 16 of the split")
+    batch_scans: int = Field(default=16, ge=1, le=256, description="scans ray-cast together")
     world: WorldConfig = WorldConfig()
     lidar: LidarConfig = LidarConfig()
     route: RouteConfig = RouteConfig()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import datetime
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -95,7 +96,8 @@ def _edge_distance(traj: Trajectory, n_edges: int) -> F64:
     step = np.diff(traj.distance)
     e = traj.edge[:-1]
     ok = e >= 0
-    return np.bincount(e[ok], weights=step[ok], minlength=n_edges)
+    # numpy's stubs type bincount as integer; with float weights it returns float64.
+    return cast(F64, np.bincount(e[ok], weights=step[ok], minlength=n_edges))
 
 
 def plan_session(world: World, cfg: SimConfig, spec: SessionSpec, allowed: NDArray[np.bool_],

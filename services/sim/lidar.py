@@ -84,6 +84,12 @@ def ray_pattern(azimuth_step_deg: float) -> RayPattern:
     return RayPattern(d, ids, 2 * np.pi / n_az)
 
 
+def _tensor(a: NDArray[np.generic]) -> o3d.core.Tensor:
+    """A copy of `a` as an open3d CPU tensor of the same dtype."""
+    # open3d's stubs mark dtype and device required; both default (from the array, CPU:0) at run time.
+    return o3d.core.Tensor(a)  # type: ignore[call-overload]
+
+
 def _rz(phase: F64) -> F64:
     c, s = np.cos(phase), np.sin(phase)
     R = np.zeros((len(phase), 3, 3))
@@ -116,8 +122,8 @@ class SimScene:
         self.ground_grid = ground_grid
         self.ground_reflect = ground_reflect
         self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
-                                  o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, np.uint32)))
+        self._scene.add_triangles(_tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
+                                  _tensor(np.ascontiguousarray(mesh.triangles, np.uint32)))
         self.rays_cast = 0
         empty_u8 = np.zeros((0, 0), np.uint8)
         self.arrays = SceneArrays(
@@ -132,7 +138,7 @@ class SimScene:
         """First hits of rays (R, 3) + (R, 3) unit: t (R,) (inf: miss), triangle (R,) (-1: miss),
         triangle normal (R, 3)."""
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32, copy=False)
-        ans = self._scene.cast_rays(o3d.core.Tensor(rays))
+        ans = self._scene.cast_rays(_tensor(rays))
         self.rays_cast += len(rays)
         t = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
@@ -172,11 +178,11 @@ def simulate_scans(scene: SimScene, T_map_base: F64, pattern: RayPattern, cfg: L
     origins = np.repeat(o_scan, K, axis=0)
     t, prim, normal = scene.cast(origins, dirs)
     # Semi-transparent surfaces: a ray passes with probability 1 - opacity and is cast on.
-    u_pass = u_pass.reshape(MAX_PASSES, -1)
+    u_pass_ray = u_pass.reshape(MAX_PASSES, -1)  # (MAX_PASSES, B*K)
     active = np.flatnonzero(prim >= 0)  # rays whose latest hit may still let them through
     for level in range(MAX_PASSES):
         op = scene.mesh.opacity[prim[active]]
-        idx = active[u_pass[level, active] * 255.0 >= op]
+        idx = active[u_pass_ray[level, active] * 255.0 >= op]
         if len(idx) == 0:
             break
         start = t[idx] + PASS_EPS

@@ -74,9 +74,11 @@ def plot_world(world: World, plans: dict[str, SessionPlan], path: str | Path, ti
                                                                        [[0.35, 0.65, 0.25, 0.55]]),
                                           edgecolor="none", zorder=4))
     if len(world.poles_xy):
-        ax.scatter(*_en(world.poles_xy).T, s=2, c="k", zorder=5, lw=0)
+        pe = _en(world.poles_xy)
+        ax.scatter(pe[:, 0], pe[:, 1], s=2, c="k", zorder=5, lw=0)
     if len(world.parking_xy):
-        ax.scatter(*_en(world.parking_xy).T, s=3, c="#6a6a9a", marker="s", zorder=2, lw=0)
+        ke = _en(world.parking_xy)
+        ax.scatter(ke[:, 0], ke[:, 1], s=3, c="#6a6a9a", marker="s", zorder=2, lw=0)
     # Routes.
     train = [d for d, p in plans.items() if p.spec.role == "train"]
     test = [d for d, p in plans.items() if p.spec.role == "test"]

@@ -21,6 +21,7 @@ import itertools
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -449,7 +450,7 @@ def make_trajectory(route: Route, height: Callable[[F64], F64], normal: Callable
     legs the robot stands and turns in place (a Segway can), peaking at `turn_rate` rad/s."""
     side = rng.uniform(-0.7, 0.7) * max_offset  # the side of the path this driver keeps to
     legs = route.legs()
-    pieces = []
+    pieces: list[dict[str, Any]] = []  # per leg: arrays, then its timeline (t0, s0, turn)
     for k, (a, b) in enumerate(legs):
         xy, s, edge = smooth_leg(route.points[a:b], route.edge_of_point[a:b], side, max_offset,
                                  taper_start=k > 0, taper_end=k < len(legs) - 1, rng=rng)

@@ -77,7 +77,9 @@ class Grid:
         return i, j
 
     def centres(self) -> tuple[F64, F64]:
-        return (self.x0 + (np.arange(self.nx) + 0.5) * self.res, self.y0 + (np.arange(self.ny) + 0.5) * self.res)
+        # float arange: the same values as the integer one, typed float64 for the checker
+        i, j = np.arange(self.nx, dtype=np.float64), np.arange(self.ny, dtype=np.float64)
+        return self.x0 + (i + 0.5) * self.res, self.y0 + (j + 0.5) * self.res
 
     def rect_pixels(self, centre: F64, yaw: float, half_l: float, half_w: float
                     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -442,7 +444,7 @@ def _place_buildings(cfg: WorldConfig, placer: _Placer, domain: tuple[float, flo
     meshes: list[Mesh] = []
     footprints: list[tuple[F64, float, F64, float]] = []
     attempts = 0
-    max_attempts = 400 + int(60 * target / max(np.mean(cfg.building_size_m) ** 2, 1.0))
+    max_attempts = 400 + int(60 * target / max(float(np.mean(cfg.building_size_m) ** 2), 1.0))
     while covered < target and attempts < max_attempts:
         attempts += 1
         c = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
@@ -568,10 +570,10 @@ def _construction_site(net: PathNetwork, placer: _Placer, terrain: Terrain, rng:
                              terrain.height(pc) - 0.1, Kind.CONSTRUCTION, 60)))
     if rng.random() < 0.7:
         p = at(rng.uniform(-0.5, 0.5) * hl, rng.uniform(-0.5, 0.5) * hd)
-        a = rng.uniform(-np.pi, np.pi)
+        cab_yaw = rng.uniform(-np.pi, np.pi)
         zz = z(p)
-        cab = boxes(p, a, [3.0, 2.5, 2.8], zz, Kind.CONSTRUCTION, 185)
-        tip = np.r_[p + 5.5 * np.array([np.cos(a), np.sin(a)]), zz + 0.5]
+        cab = boxes(p, cab_yaw, [3.0, 2.5, 2.8], zz, Kind.CONSTRUCTION, 185)
+        tip = np.r_[p + 5.5 * np.array([np.cos(cab_yaw), np.sin(cab_yaw)]), zz + 0.5]
         boom = oriented_prisms(np.r_[p, zz + 2.6][None], tip[None], 0.35, Kind.CONSTRUCTION, 185)
         site.parts.append((start + int(rng.uniform(0.1, 0.4) * dur), Mesh.concat([cab, boom])))
     # Barriers and cones along the fence side nearer the path.
@@ -603,13 +605,13 @@ def _along(net: PathNetwork, e: int, spacing: float, jitter: float, rng: np.rand
     pl = net.polylines[e]
     s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pl, axis=0).T))]
     L = s[-1]
-    q = []
+    at_s: list[float] = []
     pos = rng.uniform(0.3, 1.0) * spacing
     while pos < L - 2.0:
         if pos > 2.0:
-            q.append(pos)
+            at_s.append(pos)
         pos += spacing * rng.uniform(1 - jitter, 1 + jitter)
-    q = np.array(q)
+    q = np.array(at_s)
     if len(q) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     p = np.c_[np.interp(q, s, pl[:, 0]), np.interp(q, s, pl[:, 1])]
@@ -724,8 +726,8 @@ def generate_world(cfg: WorldConfig, seed: int) -> World:
         p, d = _along(net, e, cfg.pole_spacing_m, 0.2, r_small)
         if len(p) == 0:
             continue
-        side = np.where(np.arange(len(p)) % 2 == 0, 1.0, -1.0) * (1.0 if r_small.random() < 0.5 else -1.0)
-        nrm = np.c_[-d[:, 1], d[:, 0]] * side[:, None]
+        sides = np.where(np.arange(len(p)) % 2 == 0, 1.0, -1.0) * (1.0 if r_small.random() < 0.5 else -1.0)
+        nrm = np.c_[-d[:, 1], d[:, 0]] * sides[:, None]
         q = p + nrm * (net.half_width[e] + 0.7 + r_small.uniform(0, 0.3, len(p)))[:, None]
         ok = placer.point_free(q, 0.3, 0.5)
         lamps.append(q[ok])
@@ -782,9 +784,9 @@ def generate_world(cfg: WorldConfig, seed: int) -> World:
         if not placer.point_free(q[None], 0.5, 1.0)[0]:
             continue
         yaw = float(np.arctan2(d[1], d[0]))
-        bz = float(terrain.height(q[None])[0])
-        static.append(boxes(q, yaw, [1.8, 0.5, 0.45], bz, Kind.BENCH, 70))
-        static.append(boxes(q + nrm * 0.25, yaw, [1.8, 0.08, 0.9], bz, Kind.BENCH, 70))
+        bench_z = float(terrain.height(q[None])[0])
+        static.append(boxes(q, yaw, [1.8, 0.5, 0.45], bench_z, Kind.BENCH, 70))
+        static.append(boxes(q + nrm * 0.25, yaw, [1.8, 0.08, 0.9], bench_z, Kind.BENCH, 70))
         placer.mark_points(q[None], 1.0)
 
     trees = _place_trees(cfg, net, placer, terrain, dom, r_tree)
