@@ -39,7 +39,7 @@ from common.geometry import invert_transform  # noqa: E402
 from common.nclt import NcltSession  # noqa: E402
 from services.bev.config import BevConfig, Preset  # noqa: E402
 from services.bev.core import BevAccumulator, crop_scan, render_window  # noqa: E402
-from services.bev.render import Grid, _move_kernel, _render_slots_kernel, _splat  # noqa: E402
+from services.bev.render import Grid, move_kernel, render_slots_kernel, splat  # noqa: E402
 
 TARGET_MS = 5.0
 SESSION = "2012-02-12"
@@ -75,7 +75,7 @@ def _fused_from_scratch(points: np.ndarray, offsets: np.ndarray, T: np.ndarray, 
             px = np.float32(T[s, 0, 0] * x + T[s, 0, 1] * y + T[s, 0, 2] * z + T[s, 0, 3])
             py = np.float32(T[s, 1, 0] * x + T[s, 1, 1] * y + T[s, 1, 2] * z + T[s, 1, 3])
             pz = np.float32(T[s, 2, 0] * x + T[s, 2, 1] * y + T[s, 2, 2] * z + T[s, 2, 3])
-            _splat(np.float64(px), np.float64(py), np.float64(pz), half, inv, n, zmin, zmax, zscale, image)
+            splat(np.float64(px), np.float64(py), np.float64(pz), half, inv, n, zmin, zmax, zscale, image)
 
 
 def fused_from_scratch(cropped: list[np.ndarray], poses: list[np.ndarray], T_cur: np.ndarray,
@@ -102,7 +102,7 @@ def _fused_aos_kernel(buf: np.ndarray, counts: np.ndarray, R: np.ndarray, t: np.
             py = np.float32(R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1])
             pz = np.float32(R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2])
             pts[i, 0], pts[i, 1], pts[i, 2] = px, py, pz
-            _splat(np.float64(px), np.float64(py), np.float64(pz), half, inv, n, zmin, zmax, zscale, image)
+            splat(np.float64(px), np.float64(py), np.float64(pz), half, inv, n, zmin, zmax, zscale, image)
 
 
 def _best_cpu_ms(fn: Any, repeat: int = 9) -> float:
@@ -128,8 +128,8 @@ def bench_window_kernels(cropped: list[np.ndarray], cfg: BevConfig) -> dict[str,
     img = np.zeros((g.pixels, g.pixels), np.uint8)
     consts = (g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m, g.z_scale, img)
     out = {
-        "soa_move_ms": _best_cpu_ms(lambda: _move_kernel(soa[0], soa[1], soa[2], counts, -1, R, t)),
-        "soa_render_ms": _best_cpu_ms(lambda: _render_slots_kernel(soa[0], soa[1], soa[2], counts, *consts)),
+        "soa_move_ms": _best_cpu_ms(lambda: move_kernel(soa[0], soa[1], soa[2], counts, -1, R, t)),
+        "soa_render_ms": _best_cpu_ms(lambda: render_slots_kernel(soa[0], soa[1], soa[2], counts, *consts)),
         "fused_aos_one_pass_ms": _best_cpu_ms(lambda: _fused_aos_kernel(aos, counts, R, t, *consts)),
     }
     out["soa_two_passes_ms"] = out["soa_move_ms"] + out["soa_render_ms"]

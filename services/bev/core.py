@@ -23,12 +23,12 @@ from common.geometry import invert_transform
 from services.bev.config import BevConfig
 from services.bev.render import (
     Grid,
-    _check_points,
-    _crop_kernel,
-    _move_kernel,
-    _render_slots_kernel,
+    check_points,
+    crop_kernel,
     crop_scan,
+    move_kernel,
     render_bev,
+    render_slots_kernel,
     render_window,
 )
 
@@ -70,9 +70,9 @@ class BevAccumulator:
         g = self._grid
         rows = np.zeros((3, 1, 0), np.float32)
         counts = np.zeros(1, np.int64)
-        _crop_kernel(np.zeros((0, 3), np.float32), g.r2_min, g.r2_max, rows[0, 0], rows[1, 0], rows[2, 0])
-        _move_kernel(rows[0], rows[1], rows[2], counts, -1, np.eye(3), np.zeros(3))
-        _render_slots_kernel(rows[0], rows[1], rows[2], counts, g.half_m, g.inv_res, g.pixels, g.z_min_m,
+        crop_kernel(np.zeros((0, 3), np.float32), g.r2_min, g.r2_max, rows[0, 0], rows[1, 0], rows[2, 0])
+        move_kernel(rows[0], rows[1], rows[2], counts, -1, np.eye(3), np.zeros(3))
+        render_slots_kernel(rows[0], rows[1], rows[2], counts, g.half_m, g.inv_res, g.pixels, g.z_min_m,
                              g.z_max_m, g.z_scale, np.zeros((g.pixels, g.pixels), np.uint8))
 
     def clear(self) -> None:
@@ -119,7 +119,7 @@ class BevAccumulator:
     def update(self, stamp_ns: int, points_base: np.ndarray, T_odom_base: np.ndarray) -> BevResult:
         """Add one scan: points (N, 3) f4 in base_link at stamp_ns (int ns), T_odom_base (4, 4) at that
         stamp. Returns the image of the newest k scans in this scan's base_link."""
-        pts = _check_points(points_base, "BevAccumulator.update")
+        pts = check_points(points_base, "BevAccumulator.update")
         T = np.asarray(T_odom_base, np.float64)
         if T.shape != (4, 4):
             raise HylocError(f"BevAccumulator.update: expected T_odom_base of shape (4, 4), found {T.shape}")
@@ -135,14 +135,14 @@ class BevAccumulator:
         self._ensure_capacity(pts.shape[0])
         g = self._grid
         X, Y, Z = self._buf
-        self._counts[slot] = _crop_kernel(pts, g.r2_min, g.r2_max, X[slot], Y[slot], Z[slot])
+        self._counts[slot] = crop_kernel(pts, g.r2_min, g.r2_max, X[slot], Y[slot], Z[slot])
         self._used[slot] = True
         self._newest = slot
         if T_rel is not None:
-            _move_kernel(X, Y, Z, self._counts, slot, np.ascontiguousarray(T_rel[:3, :3]),
+            move_kernel(X, Y, Z, self._counts, slot, np.ascontiguousarray(T_rel[:3, :3]),
                          np.ascontiguousarray(T_rel[:3, 3]))
         image = np.zeros((g.pixels, g.pixels), np.uint8)
-        _render_slots_kernel(X, Y, Z, self._counts, g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m, g.z_scale,
+        render_slots_kernel(X, Y, Z, self._counts, g.half_m, g.inv_res, g.pixels, g.z_min_m, g.z_max_m, g.z_scale,
                              image)
         self._last_stamp_ns, self._last_T = stamp_ns, T
         return BevResult(image=image, n_scans=self.n_scans, source_stamp_ns=stamp_ns, window_reset=bool(reason),

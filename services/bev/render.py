@@ -50,7 +50,7 @@ class Grid:
 
 
 @nb.njit(cache=True, inline="always")
-def _splat(x: float, y: float, z: float, half: float, inv: float, n: int, zmin: float, zmax: float,
+def splat(x: float, y: float, z: float, half: float, inv: float, n: int, zmin: float, zmax: float,
            zscale: float, image: np.ndarray) -> None:  # pragma: no cover (numba)
     # comparisons written so that NaN fails them: a non-finite point is never drawn
     if not (z >= zmin and z <= zmax):
@@ -72,12 +72,12 @@ def _splat(x: float, y: float, z: float, half: float, inv: float, n: int, zmin: 
 def _render_kernel(points: np.ndarray, half: float, inv: float, n: int, zmin: float, zmax: float,
                    zscale: float, image: np.ndarray) -> None:  # pragma: no cover (numba)
     for i in range(points.shape[0]):
-        _splat(np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2]),
+        splat(np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2]),
                half, inv, n, zmin, zmax, zscale, image)
 
 
 @nb.njit(cache=True)
-def _crop_kernel(points: np.ndarray, r2_min: float, r2_max: float, xs: np.ndarray, ys: np.ndarray,
+def crop_kernel(points: np.ndarray, r2_min: float, r2_max: float, xs: np.ndarray, ys: np.ndarray,
                  zs: np.ndarray) -> int:  # pragma: no cover (numba)
     """Copy the kept points of an (N, 3) scan into the coordinate rows xs, ys, zs; returns how many."""
     m = 0
@@ -95,7 +95,7 @@ def _crop_kernel(points: np.ndarray, r2_min: float, r2_max: float, xs: np.ndarra
 
 
 @nb.njit(cache=True)
-def _move_kernel(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, counts: np.ndarray, keep_slot: int, R: np.ndarray,
+def move_kernel(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, counts: np.ndarray, keep_slot: int, R: np.ndarray,
                  t: np.ndarray) -> None:  # pragma: no cover (numba)
     """Re-express every slot but `keep_slot` by (R, t), in place: float64 arithmetic, stored as float32.
     Coordinates in separate rows (structure of arrays) and no branch in the inner loop, so it vectorises."""
@@ -117,16 +117,16 @@ def _move_kernel(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, counts: np.ndarray
 
 
 @nb.njit(cache=True)
-def _render_slots_kernel(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, counts: np.ndarray, half: float, inv: float,
+def render_slots_kernel(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, counts: np.ndarray, half: float, inv: float,
                          n: int, zmin: float, zmax: float, zscale: float,
                          image: np.ndarray) -> None:  # pragma: no cover (numba)
     for s in range(X.shape[0]):
         xs, ys, zs = X[s], Y[s], Z[s]
         for i in range(counts[s]):
-            _splat(np.float64(xs[i]), np.float64(ys[i]), np.float64(zs[i]), half, inv, n, zmin, zmax, zscale, image)
+            splat(np.float64(xs[i]), np.float64(ys[i]), np.float64(zs[i]), half, inv, n, zmin, zmax, zscale, image)
 
 
-def _check_points(points: np.ndarray, where: str) -> F32:
+def check_points(points: np.ndarray, where: str) -> F32:
     a = np.asarray(points)
     if a.ndim != 2 or a.shape[1] != 3:
         raise HylocError(f"{where}: expected points of shape (N, 3), found {a.shape}")
@@ -140,7 +140,7 @@ def render_bev(points_base: np.ndarray, cfg: BevConfig) -> U8:
     caller's (the accumulator crops each scan once, in its own frame)."""
     g = Grid.of(cfg)
     image = np.zeros((g.pixels, g.pixels), np.uint8)
-    _render_kernel(_check_points(points_base, "render_bev"), g.half_m, g.inv_res, g.pixels, g.z_min_m,
+    _render_kernel(check_points(points_base, "render_bev"), g.half_m, g.inv_res, g.pixels, g.z_min_m,
                    g.z_max_m, g.z_scale, image)
     return image
 
@@ -148,10 +148,10 @@ def render_bev(points_base: np.ndarray, cfg: BevConfig) -> U8:
 def crop_scan(points_base: np.ndarray, cfg: BevConfig) -> F32:
     """The points (N, 3) of one scan, in its own base_link, kept for the window: horizontal range in
     [min_range_m, max_range_m] and finite. Returns a new (M, 3) float32 array, order kept."""
-    pts = _check_points(points_base, "crop_scan")
+    pts = check_points(points_base, "crop_scan")
     g = Grid.of(cfg)
     out = np.empty((3, pts.shape[0]), np.float32)
-    m = _crop_kernel(pts, g.r2_min, g.r2_max, out[0], out[1], out[2])
+    m = crop_kernel(pts, g.r2_min, g.r2_max, out[0], out[1], out[2])
     return np.ascontiguousarray(out[:, :m].T)
 
 
@@ -166,6 +166,6 @@ def render_window(scans_base: list[np.ndarray], T_odom_base: list[np.ndarray], T
     moved = []
     for pts, T in zip(scans_base, T_odom_base, strict=True):
         T_rel = T_cur_inv @ np.asarray(T, np.float64)
-        p = _check_points(pts, "render_window").astype(np.float64)
+        p = check_points(pts, "render_window").astype(np.float64)
         moved.append((p @ T_rel[:3, :3].T + T_rel[:3, 3]).astype(np.float32))
     return render_bev(np.concatenate(moved) if moved else np.zeros((0, 3), np.float32), cfg)
