@@ -212,29 +212,36 @@ class PoseNet(nn.Module):
     def init_gp(self, feats: Tensor, noise: float = 0.01) -> None:
         """Start stage 2 from the stage-1 regressor, not from the prior (the GP is sensitive to its start).
 
-        feats (N, feature_dim): features of training frames; the M inducing points go to evenly spaced ones.
-        The RBF lengthscale is the median distance between them; the (whitened) variational mean is the
-        stage-1 head's prediction there, its covariance small (0.1^2 I): near the training features the GP
-        starts confident and as good as stage 1, far from them it reverts to the prior (unit variance in
-        normalised units: the spread of the training positions). `noise`: initial per-axis likelihood noise.
+        feats (N, feature_dim): features of training frames; the M inducing points go to evenly spaced
+        ones. The RBF lengthscale is the median distance of one to its nearest neighbour; the (whitened)
+        variational mean is the stage-1 head's prediction there, its covariance small (0.1^2 I): near
+        the training features the GP starts confident and as good as stage 1, far from them it reverts
+        to the prior (unit variance in normalised units: the spread of the training positions).
+        `noise`: initial per-axis likelihood noise.
         """
         base = self.gp.variational_strategy.base_variational_strategy
         m = base.inducing_points.shape[0]
         idx = torch.linspace(0, feats.shape[0] - 1, m).round().long()
         z = feats[idx].to(base.inducing_points)
         base.inducing_points.copy_(z)
-        d = torch.cdist(z, z)
-        ls = d[d > 0].median() if bool((d > 0).any()) else torch.tensor(1.0)
+        d = torch.cdist(z, z) + torch.diag(torch.full((m,), float("inf"), dtype=z.dtype, device=z.device))
+        nn_d = d.min(1).values
+        # the spacing of neighbouring inducing points: a local interpolator, uncertain between far-apart features
+        ls = nn_d[torch.isfinite(nn_d)].median() if m > 1 else torch.tensor(1.0)
         self.gp.covar_module.base_kernel.lengthscale = ls.clamp_min(1e-3)
         self.gp.covar_module.outputscale = torch.tensor(1.0)
         self.gp.mean_module.constant.zero_()
-        K = self.gp.covar_module(z).to_dense() + 1e-4 * torch.eye(m, dtype=z.dtype, device=z.device)
+        # jitter 1e-3: neighbouring frames give near-identical inducing points; keeps L^-1 tame
+        K = self.gp.covar_module(z).to_dense() + 1e-3 * torch.eye(m, dtype=z.dtype, device=z.device)
         L = torch.linalg.cholesky(K)
         target = self.pos_head(z).T  # (3, M) stage-1 predictions, normalised
         vd = base._variational_distribution
         vd.variational_mean.copy_(torch.linalg.solve_triangular(L, target[..., None], upper=False)[..., 0])
         vd.chol_variational_covar.copy_(0.1 * torch.eye(m, dtype=z.dtype, device=z.device).expand(3, m, m))
         self.likelihood.task_noises = torch.full((3,), noise, dtype=z.dtype, device=z.device)
+        # without this flag gpytorch re-initialises the variational distribution from the prior (plus
+        # random jitter) on the first call, discarding the start above and making loads non-reproducible
+        base.variational_params_initialized.fill_(1)
 
     @torch.no_grad()
     def predict(self, images: Tensor) -> Prediction:

@@ -99,7 +99,8 @@ def wrap(net: PoseNet, di: DistInfo) -> Any:
     if not di.distributed:
         return net
     ids = [di.device.index] if di.device.type == "cuda" else None
-    return DistributedDataParallel(net, device_ids=ids, broadcast_buffers=False)
+    # buffers (the position normalisation) are equal on every rank by construction: nothing to sync
+    return DistributedDataParallel(net, device_ids=ids)
 
 
 def train_step(model: Any, net: PoseNet, opt: torch.optim.Optimizer, batch: tuple[torch.Tensor, ...], stage: int,
