@@ -3,20 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections.abc import Sequence
 from typing import Any
 
-from tqdm import tqdm
+from pydantic import ValidationError
 
-from common.cli_support import add_common_arguments, maybe_dump, run_main
-from common.config import build_config, read_config_file
-from common.log import get_logger
-from services.sim.config import PRESETS, SimConfig, deep_merge, preset_data
+from common.cli_support import add_common_arguments, run_main
+from common.config import build_config, merge_overrides, read_config_file
+from common.errors import ConfigError
+from common.log import get_logger, setup_logging
+from common.progress import progress_bar
+from services.sim.config import PRESETS, SimConfig, SimRunConfig, deep_merge, preset_data
 from services.sim.sessions import select_dates, split_roles
 
 log = get_logger("sim")
+#: The config file's (and --dump-config's) section holding the SimRunConfig.
+RUN_SECTION = "run"
 
 DESCRIPTION = """\
 Simulate a campus and write sessions in the exact NCLT on-disk format.
@@ -43,30 +48,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="world and session seed (default 0)")
     p.add_argument("--sessions", nargs="+", metavar="D",
                    help="dates to write (default: all 16 of the split: " + " ".join(sorted(split_roles())) + ")")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
     add_common_arguments(p)
     return p
 
 
-def resolve(args: argparse.Namespace) -> SimConfig:
-    """Preset defaults <- --config FILE <- flags."""
+def resolve(args: argparse.Namespace) -> tuple[SimConfig, SimRunConfig]:
+    """Preset defaults <- --config FILE <- flags, for what is simulated and for how the run reports."""
     file_data: dict[str, Any] = read_config_file(args.config) if args.config else {}
+    run = resolve_run(args, file_data.pop(RUN_SECTION, {}))
     preset = args.preset or file_data.get("preset") or "small"
     data = deep_merge(preset_data(str(preset)), file_data)
     data = deep_merge(data, {"preset": args.preset, "seed": args.seed, "out": args.out, "sessions": args.sessions})
-    return build_config(SimConfig, None, data)
+    return build_config(SimConfig, None, data), run
+
+
+def resolve_run(args: argparse.Namespace, section: Any) -> SimRunConfig:
+    """The file's `run` section <- --no-progress, --log-level."""
+    if not isinstance(section, dict):
+        raise ConfigError(f"{args.config}: {RUN_SECTION}: expected an object, found {type(section).__name__}")
+    data = merge_overrides(section, {"progress": args.progress, "log_level": args.log_level})
+    try:
+        return SimRunConfig.model_validate(data)
+    except ValidationError as e:  # only the file can be wrong: argparse checked the flags
+        parts = [f"{RUN_SECTION}.{'.'.join(str(x) for x in err['loc'])}: {err['msg']} (found {err.get('input')!r})"
+                 for err in e.errors()]
+        raise ConfigError(f"{args.config}: invalid {SimRunConfig.__name__}: " + "; ".join(parts)) from e
+
+
+def config_json(cfg: SimConfig, run: SimRunConfig) -> str:
+    """--dump-config: the SimConfig with the SimRunConfig as its `run` section (a file --config reads back)."""
+    return json.dumps({**cfg.model_dump(mode="json"), RUN_SECTION: run.model_dump(mode="json")}, indent=2,
+                      sort_keys=True)
 
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = resolve(args)
-    if maybe_dump(cfg, args):
+    cfg, run = resolve(args)
+    if args.dump_config:
+        print(config_json(cfg, run))
         return 0
+    if run.log_level is not None:  # run_main applied a --log-level flag already; this also covers the file's
+        setup_logging(run.log_level)
     from services.sim.writer import simulate_to_disk  # heavy imports (open3d) only when running
 
     dates = select_dates(cfg.sessions)
     t0 = time.perf_counter()
-    bar = tqdm(total=0, unit="scan", disable=args.no_progress, dynamic_ncols=True, desc="sim", mininterval=1.0)
+    bar = progress_bar(total=0, unit="scan", disable=not run.progress, dynamic_ncols=True, desc="sim",
+                       mininterval=1.0)
 
     def on_total(n: int) -> None:
         bar.total = n

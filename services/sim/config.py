@@ -2,7 +2,9 @@
 
 A preset is a set of defaults (world size, path spacing, azimuth step, scans per session); a
 `--config FILE` and the command-line flags override it, key by key. The effective config is
-stored in `<out>/sim_world.json` so later tools know what they read.
+stored in `<out>/sim_world.json` so later tools know what they read. How a run reports (progress,
+log level) is a separate `SimRunConfig`, the `run` section of a config file: it changes no output
+byte, so it is not recorded.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from common.config import ServiceConfig
 from common.errors import ConfigError
 
 PresetName = Literal["tiny", "small", "campus"]
+LogLevel = Literal["debug", "info", "warning", "error"]
 
 
 class WorldConfig(ServiceConfig):
@@ -104,6 +107,13 @@ class SimConfig(ServiceConfig):
         if not 1 <= lo <= hi:
             raise ValueError(f"route.scans_per_session must be 1 <= min <= max, found {lo, hi}")
         return self
+
+
+class SimRunConfig(ServiceConfig):
+    """How `hyloc sim` reports while it runs (display only: not in sim_world.json, same bytes either way)."""
+
+    progress: bool = Field(default=True, description="a bar on a terminal, a line every 10 s in a log")
+    log_level: LogLevel | None = Field(default=None, description="default: info, or $HYLOC_LOG")
 
 
 #: preset -> overrides of the defaults above.
