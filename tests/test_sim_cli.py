@@ -111,3 +111,26 @@ def test_scans_hold_points_from_all_lasers_and_ground(full_tiny: Path) -> None:
     assert len(pts) > 2000
     assert set(np.unique(laser).tolist()) >= set(range(0, 32, 2))  # every downward laser
     assert np.min(pts[:, 2]) < -0.2  # ground below base_link
+
+
+def test_run_options_are_in_the_dump_but_not_in_the_world_manifest(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """--no-progress is config (the `run` section: --dump-config shows it, --config reads it back), and the
+    world manifest sim_world.json does not depend on it (display options are not the world)."""
+    assert main(["--preset", "tiny", "--out", str(tmp_path / "a"), "--no-progress", "--dump-config"]) == 0
+    dumped = capsys.readouterr().out
+    doc = json.loads(dumped)
+    assert doc["run"]["progress"] is False
+    cfg_file = tmp_path / "dumped.json"
+    cfg_file.write_text(dumped)
+    assert main(["--config", str(cfg_file), "--dump-config"]) == 0
+    assert json.loads(capsys.readouterr().out) == doc
+    for name, flags in (("a", ["--no-progress"]), ("b", [])):
+        assert main(["--preset", "tiny", "--out", str(tmp_path / name), "--sessions", TWO[0], *flags]) == 0
+    capsys.readouterr()
+    a, b = (json.loads((tmp_path / n / "sim_world.json").read_text()) for n in ("a", "b"))
+    assert "run" not in a and "progress" not in json.dumps(a)
+    for m in (a, b):  # where it was written is the only difference allowed
+        m.pop("out", None)
+        m.get("config", {}).pop("out", None)
+    assert a == b
