@@ -1,63 +1,136 @@
-"""Regression: the committed recording's inputs, replayed through a fresh `hyloc mcl`, give the
-recorded poses (DESIGN §6). Regenerate with `python -m tests.support.make_regression` after an
-intentional change of the filter."""
+"""Regression (DESIGN §6): each committed recording's inputs, replayed under --lockstep through a fresh
+`hyloc mcl` with the committed map, give the recorded poses: the same status for every scan, position within
+1 mm, rotation within 0.01°. And each recording covers what it claims (tests.support.make_regression:
+tiny_pose tracks; tiny_kidnap goes initialising -> converging -> localised -> lost -> localised). Only
+committed files are used: no simulator run. Regenerate with `python -m tests.support.make_regression`
+after an intentional change of the filter."""
 
 from __future__ import annotations
 
+import itertools
 import json
-import signal
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from common import topics
 from common.geometry import rotation_angle
-from common.messages import PoseEstimate
+from common.messages import Odometry, PointCloud, PoseSeed, PoseStamped
+from common.ndt_map import NdtMap
 from common.recording import read_recording
-from tests.mcl_fixtures import TinySim, make_tiny_sim
-from tests.support.make_regression import OUT, SIDECAR
-from tests.support.procs import free_port, hyloc, router
+from services.mcl.config import MclConfig
+from tests.support.make_regression import (
+    KIDNAP,
+    MAP,
+    REGRESSIONS,
+    REPLAYED_KEYS,
+    Regression,
+    covers_in_order,
+    recorded_poses,
+    run_through_mcl,
+    sha256_file,
+    status_runs,
+    write_node_config,
+)
 
 pytestmark = pytest.mark.integration
 
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory: pytest.TempPathFactory) -> TinySim:
-    return make_tiny_sim(tmp_path_factory.getbasetemp() / "mcl_tiny_sim")
+POSITION_TOL_M = 1e-3
+ROTATION_TOL_DEG = 0.01
 
 
-def test_replayed_recording_gives_the_recorded_poses(tiny: TinySim, tmp_path: Path) -> None:
-    meta = json.loads(SIDECAR.read_text())
-    recorded = [PoseEstimate.decode(m.payload) for m in read_recording(OUT) if m.key.endswith("/mcl/pose")]
-    n_scans = sum(1 for m in read_recording(OUT) if m.key.endswith("/lidar/points"))
-    assert len(recorded) == n_scans > 10
-    port = free_port()
-    r = router(port)
+def by_key(reg: Regression, suffix: str) -> list[bytes]:
+    return [m.payload for m in read_recording(reg.mcap) if m.key.endswith("/" + suffix)]
+
+
+def config_changes(meta: dict) -> dict[str, tuple[object, object]]:
+    """Filter config keys whose default differs from the one the recording was made with (a hint on failure)."""
+    now, then = MclConfig().model_dump(mode="json"), meta["filter_config"]
+
+    def flat(d: dict, pre: str = "") -> dict[str, object]:
+        out: dict[str, object] = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{pre}{k}.") if isinstance(v, dict) else {f"{pre}{k}": v})
+        return out
+
+    a, b = flat(then), flat(now)
+    return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
+def test_the_committed_map_is_the_one_the_recordings_were_made_with() -> None:
+    m = NdtMap.load(MAP)
+    for reg in REGRESSIONS:
+        meta = json.loads(reg.sidecar.read_text())
+        assert meta["map"]["sha256"] == sha256_file(MAP), f"{MAP} is not the map {reg.sidecar.name} names"
+        assert meta["map"]["world_id"] == m.world_id
+    assert MAP.stat().st_size < 1_500_000
+
+
+@pytest.mark.parametrize("reg", REGRESSIONS, ids=lambda r: r.name)
+def test_the_recording_covers_what_it_claims(reg: Regression) -> None:
+    poses = recorded_poses(reg.mcap)
+    n_scans = len(by_key(reg, topics.LIDAR_POINTS))
+    assert len(poses) == n_scans > 10  # one pose per scan
+    statuses = [p.status for p in poses]
+    assert covers_in_order(statuses, reg.covers), f"{reg.mcap.name}: {status_runs(statuses)}, claims {reg.covers}"
+    assert all((p.T_map_base is None) == (p.status == "initialising") for p in poses)
+
+
+def test_the_kidnap_recording_is_seeded_kidnapped_and_relocalised() -> None:
+    """The inputs are what the recording claims: seeds of the map's world on every scan's stamp but the first
+    few, a jump of the scans (ground truth) with continuous odometry; and `localised` means near the truth."""
+    meta = json.loads(KIDNAP.sidecar.read_text())
+    scans = [PointCloud.decode(b) for b in by_key(KIDNAP, topics.LIDAR_POINTS)]
+    stamps = [s.stamp_ns for s in scans]
+    assert stamps == sorted(set(stamps))  # monotonic
+    seeds = {s.source_stamp_ns: s for s in (PoseSeed.decode(b) for b in by_key(KIDNAP, topics.GP_SEED))}
+    n0 = meta["inputs"]["seedless_scans"]
+    assert sorted(seeds) == stamps[n0:] and n0 >= 1
+    assert {s.world_id for s in seeds.values()} == {meta["map"]["world_id"]}
+    gt = {m.stamp_ns: m.T_map_base.matrix() for m in (PoseStamped.decode(b) for b in by_key(KIDNAP, "ground_truth"))}
+    odom = {m.stamp_ns: m.T_odom_base.matrix() for m in (Odometry.decode(b) for b in by_key(KIDNAP, topics.ODOM))}
+    jump = meta["inputs"]["kidnap_after_scans"]
+    gt_steps = [np.linalg.norm(gt[b][:3, 3] - gt[a][:3, 3]) for a, b in itertools.pairwise(stamps)]
+    odom_steps = [np.linalg.norm(odom[b][:3, 3] - odom[a][:3, 3]) for a, b in itertools.pairwise(stamps)]
+    assert gt_steps[jump - 1] > 10.0 and max(gt_steps[: jump - 1] + gt_steps[jump:]) < 1.0
+    assert max(odom_steps) < 1.0  # nothing but the scans tells the filter
+    poses = recorded_poses(KIDNAP.mcap)
+    statuses = [p.status for p in poses]
+    assert statuses[:n0] == ["initialising"] * n0
+    assert "lost" not in statuses[:jump] and "lost" in statuses[jump:jump + 6], status_runs(statuses)
+    lost = statuses.index("lost")
+    relocalised = [i for i in range(lost, len(poses)) if statuses[i] == "localised"]
+    assert relocalised
+    for i, p in enumerate(poses):  # the kidnapped scans before `lost` are the detection delay
+        if statuses[i] == "localised" and (i < jump or i >= relocalised[0]):
+            assert p.T_map_base is not None
+            err = np.linalg.norm(p.T_map_base.matrix()[:3, 3] - gt[p.source_stamp_ns][:3, 3])
+            assert err < 0.75, f"scan {i}: localised {err:.2f} m from the truth"
+
+
+@pytest.mark.parametrize("reg", REGRESSIONS, ids=lambda r: r.name)
+def test_replayed_recording_gives_the_recorded_poses(reg: Regression, tmp_path: Path) -> None:
+    meta = json.loads(reg.sidecar.read_text())
+    recorded = recorded_poses(reg.mcap)
     out = tmp_path / "again.mcap"
-    rec = hyloc("record", "-o", str(out), "--keys", "hyloc/*/mcl/pose", port=port)
-    mcl = hyloc("mcl", "--map", str(tiny.map_path), "--init", "pose", "--seed", str(meta["rng_seed"]),
-                "--pose", ",".join(repr(v) for v in meta["pose"]), port=port)
-    try:
-        rec.wait_for("recorder: recording")
-        mcl.wait_for("mcl: init", timeout=120)
-        rep = hyloc("replay", "mcap", str(OUT), "--topics", "hyloc/*/lidar/points", "hyloc/*/odom",
-                    "--lockstep", "--no-progress", port=port)
-        assert rep.wait(300) == 0, rep.output()
-        time.sleep(0.3)
-        assert mcl.stop(signal.SIGINT) == 0
-        assert rec.stop(signal.SIGINT) == 0
-    finally:
-        mcl.kill()
-        rec.kill()
-        r.stop()
-    again = {p.source_stamp_ns: p for p in (PoseEstimate.decode(m.payload) for m in read_recording(out))}
+    run_through_mcl(["mcap", str(reg.mcap), "--topics", *REPLAYED_KEYS], out,
+                    ["--map", str(MAP), *meta["mcl_args"]], ["hyloc/*/mcl/pose"],
+                    write_node_config(tmp_path / "node.json"))
+    again = {p.source_stamp_ns: p for p in recorded_poses(out)}
     assert sorted(again) == sorted(p.source_stamp_ns for p in recorded)
-    for p in recorded:
+    hint = f" (filter defaults changed since the recording: {config_changes(meta)})"
+    got, want = [again[p.source_stamp_ns].status for p in recorded], [p.status for p in recorded]
+    if got != want:
+        i = next(i for i, (g, w) in enumerate(zip(got, want, strict=True)) if g != w)
+        pytest.fail(f"scan {i}: status {got[i]}, recorded {want[i]}; runs {status_runs(got)}, recorded "
+                    f"{status_runs(want)}{hint}")
+    for i, p in enumerate(recorded):
         q = again[p.source_stamp_ns]
-        assert q.status == p.status
         assert (p.T_map_base is None) == (q.T_map_base is None)
+        assert q.n_particles == p.n_particles, f"scan {i}: {q.n_particles} particles, recorded {p.n_particles}{hint}"
         if p.T_map_base is not None and q.T_map_base is not None:
             a, b = p.T_map_base.matrix(), q.T_map_base.matrix()
-            assert np.linalg.norm(a[:3, 3] - b[:3, 3]) < 1e-3
-            assert np.degrees(rotation_angle(a[:3, :3], b[:3, :3])) < 0.01
+            dp = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+            dr = float(np.degrees(rotation_angle(a[:3, :3], b[:3, :3])))
+            assert dp < POSITION_TOL_M and dr < ROTATION_TOL_DEG, f"scan {i} ({p.status}): {dp:.2e} m, {dr:.2e}°{hint}"
