@@ -28,7 +28,7 @@ class OdometryBuffer:
     def __init__(self, capacity: int = 4096) -> None:
         self._stamps: deque[int] = deque(maxlen=capacity)
         self._T: deque[F64] = deque(maxlen=capacity)
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self.out_of_order = 0
 
     def add(self, stamp_ns: int, T_odom_base: F64) -> bool:
@@ -42,6 +42,7 @@ class OdometryBuffer:
                 return True
             self._stamps.append(stamp_ns)
             self._T.append(np.asarray(T_odom_base, float))
+            self._lock.notify_all()
             return True
 
     def at(self, stamp_ns: int) -> F64 | None:
@@ -56,6 +57,13 @@ class OdometryBuffer:
                 return self._T[i].copy()
             T = np.stack([self._T[i - 1], self._T[i]])
         return interpolate_transforms(np.array([stamp_ns]), np.array(stamps[i - 1:i + 1]), T)[0]
+
+    def wait_at(self, stamp_ns: int, timeout_s: float) -> F64 | None:
+        """`at(stamp_ns)`, waiting up to timeout_s for odometry to reach stamp_ns (a scan may arrive before the
+        odometry sample sent ahead of it: Zenoh keeps order per key, not across keys)."""
+        with self._lock:
+            self._lock.wait_for(lambda: bool(self._stamps) and self._stamps[-1] >= stamp_ns, timeout_s)
+        return self.at(stamp_ns)
 
     def newest_stamp(self) -> int | None:
         with self._lock:

@@ -62,3 +62,16 @@ def test_seed_exact_newest_and_wait() -> None:
     assert s.wait_exact(50, 2.0) == "e"
     assert time.monotonic() - t0 < 1.5
     assert s.wait_exact(60, 0.05) is None
+
+
+def test_wait_at_returns_as_soon_as_the_odometry_arrives_or_none_after_the_timeout() -> None:
+    buf = OdometryBuffer()
+    buf.add(100, np.eye(4))
+    threading.Timer(0.05, buf.add, (300, T(2.0, 0.0))).start()
+    t0 = time.monotonic()
+    got = buf.wait_at(200, timeout_s=5.0)  # arrives after 0.05 s: interpolated between 100 and 300
+    assert got is not None and abs(got[0, 3] - 1.0) < 1e-9
+    assert time.monotonic() - t0 < 1.0
+    t0 = time.monotonic()
+    assert buf.wait_at(400, timeout_s=0.1) is None
+    assert 0.09 <= time.monotonic() - t0 < 1.0

@@ -14,7 +14,6 @@ import numpy as np
 
 from common import topics
 from common.bus import Bus, BusConfig, Received
-from common.errors import DecodeError
 from common.log import get_logger
 from common.messages import BevImage, Odometry, PointCloud
 from common.stamp_sync import OdometryBuffer
@@ -40,40 +39,19 @@ class BevNode:
         self.no_odometry = 0
         self.update_ms: list[float] = []
         # scans queue (never block Zenoh's thread); odometry goes straight into the buffer
-        self.scans = bus.subscribe(bus.key(topics.LIDAR_POINTS), capacity=64)
-        bus.subscribe(bus.key(topics.ODOM), capacity=0, on_sample=self._on_odom)
+        # scans queue, decoded off Zenoh's thread; odometry goes straight into the buffer (bad ones counted)
+        self.scans = bus.subscribe_typed(bus.key(topics.LIDAR_POINTS), PointCloud, capacity=64)
+        self.odom_sub = bus.subscribe_typed(bus.key(topics.ODOM), Odometry, self._on_odom)
         self.pub = bus.publisher(bus.key(topics.BEV), block=True)
 
-    def _bad(self, rec: Received, e: Exception) -> None:
-        self.bus.stats.count_bad()
-        log.warning("%s: dropped a bad message: %s", rec.key, e)
-
-    def _on_odom(self, rec: Received) -> None:
-        try:
-            m = Odometry.decode(rec.payload)
-        except DecodeError as e:
-            self._bad(rec, e)
-            return
+    def _on_odom(self, m: Odometry, rec: Received) -> None:
         if not self.odom.add(m.stamp_ns, m.T_odom_base.matrix()):
             log.debug("odometry out of order at %d", m.stamp_ns)
 
-    def _odometry_at(self, stamp_ns: int) -> np.ndarray | None:
-        deadline = time.monotonic() + self.cfg.odom_wait_s
-        while True:
-            T = self.odom.at(stamp_ns)
-            if T is not None or time.monotonic() >= deadline or self.bus.stop.is_set():
-                return T
-            time.sleep(0.002)
-
-    def process(self, rec: Received) -> BevResult | None:
+    def process(self, scan: PointCloud) -> BevResult | None:
         """One scan into the window and one BevImage out; None when the scan was dropped."""
-        try:
-            scan = PointCloud.decode(rec.payload)
-        except DecodeError as e:
-            self._bad(rec, e)
-            return None
         t = scan.stamp_ns
-        T_odom = self._odometry_at(t)
+        T_odom = self.odom.wait_at(t, self.cfg.odom_wait_s)
         if T_odom is None:
             self.no_odometry += 1
             log.warning("scan %d: no odometry at its stamp (newest %s); skipped", t, self.odom.newest_stamp())
@@ -89,9 +67,9 @@ class BevNode:
 
     def run(self) -> None:
         while not self.bus.stop.is_set():
-            rec = self.scans.get(timeout=0.1)
-            if rec is not None:
-                self.process(rec)
+            got = self.scans.get(timeout=0.1)
+            if got is not None:
+                self.process(got[0])
 
     def summary(self) -> str:
         t = self.bus.stats.totals()

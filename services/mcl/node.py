@@ -10,7 +10,6 @@ replayer always gets its answer.
 from __future__ import annotations
 
 import threading
-import time
 
 import msgpack
 import numpy as np
@@ -110,14 +109,6 @@ class MclNode:
             if seed is None and self.cfg.filter.init == "pose" and self.cfg.pose is not None:
                 self.core.initialise_pose(pose_matrix(self.cfg.pose))
 
-    def _odometry_at(self, stamp_ns: int) -> np.ndarray | None:
-        deadline = time.monotonic() + self.cfg.odom_wait_s
-        while True:
-            T = self.odom.at(stamp_ns)
-            if T is not None or time.monotonic() >= deadline or self.bus.stop.is_set():
-                return T
-            time.sleep(0.005)
-
     def _seed_for(self, stamp_ns: int) -> PosePrior | None:
         if self.cfg.filter.init not in ("gp", "fixed"):
             return None
@@ -131,7 +122,7 @@ class MclNode:
     def process(self, scan: PointCloud) -> Estimate | None:
         """One scan through the filter; returns the estimate (None when the scan was skipped)."""
         t = scan.stamp_ns
-        T_odom = self._odometry_at(t)
+        T_odom = self.odom.wait_at(t, self.cfg.odom_wait_s)
         if T_odom is None:
             self.no_odometry += 1
             log.warning("scan %d: no odometry at its stamp (newest %s); skipped", t, self.odom.newest_stamp())
