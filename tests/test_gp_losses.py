@@ -98,7 +98,7 @@ def test_each_stage_trains_its_parameters_and_no_others() -> None:
         net.zero_grad(set_to_none=True)
         loss_fn = stage1_loss if stage == 1 else stage2_loss
         extra = () if stage == 1 else (100,)
-        loss, _ = loss_fn(net, imgs, p, q, cfg, net, *extra)  # type: ignore[operator]
+        loss, _ = loss_fn(net, imgs, p, q, cfg, net, *extra)
         loss.backward()
         for name, t in named.items():
             if id(t) in trained:

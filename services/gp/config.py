@@ -82,7 +82,7 @@ class GpTrainConfig(ServiceConfig):
     #: every val_every-th training frame is held out for the per-epoch validation error
     val_every: int = Field(default=10, ge=2)
     #: only every frame_stride-th scan of a session becomes a training frame (consecutive scans overlap)
-    frame_stride: int = Field(default=1, ge=1)
+    frame_stride: int = Field(default=2, ge=1)
     batch_size: int = Field(default=32, ge=1)
     stage1: StageConfig = Field(default_factory=lambda: StageConfig.model_validate({"epochs": 30, "lr": 1e-3}))
     stage2: StageConfig = Field(default_factory=lambda: StageConfig.model_validate({"epochs": 10, "lr": 1e-2}))

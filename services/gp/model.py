@@ -173,7 +173,8 @@ class PoseNet(nn.Module):
         self.quat_branch = nn.Linear(c, 4)
         # placeholder inducing points; `init_gp` puts them at real features before stage 2
         self.gp = PositionSVGP(torch.randn(cfg.inducing_points, cfg.feature_dim))
-        self.likelihood = gpytorch.likelihoods.MultitaskGaussianLikelihood(num_tasks=3, rank=0)
+        # per-axis noise only: a global noise term on top would be one more variance nobody fits well
+        self.likelihood = gpytorch.likelihoods.MultitaskGaussianLikelihood(num_tasks=3, rank=0, has_global_noise=False)
         self.register_buffer("pos_mean", torch.zeros(3) if pos_mean is None else pos_mean.float().clone())
         self.register_buffer("pos_std", torch.ones(3) if pos_std is None else pos_std.float().clone())
         self.stage = 1
