@@ -102,22 +102,43 @@ def motion(rng: np.random.Generator, scale: float) -> np.ndarray:
                           rng.normal(0, [0.8 * scale, 0.2 * scale, 0.03 * scale]))
 
 
-def assert_close_images(got: np.ndarray, want: np.ndarray) -> None:
-    """The bound of the incremental window against a from-scratch render.
+def near_edge_pixels(points: np.ndarray, cfg: BevConfig, eps_m: float = 1e-4) -> set[tuple[int, int]]:
+    """Pixels (and their 8 neighbours) holding a point within eps_m of a place where rounding can change the
+    render: a pixel edge (the image border included), a height-level edge, or the z window's ends."""
+    half, res = 0.5 * cfg.size_m, cfg.resolution_m
+    fr, fc = (half - points[:, 0]) / res, (half - points[:, 1]) / res
+    zscale = 254.0 / (cfg.z_max_m - cfg.z_min_m)
+    fz = (points[:, 2] - cfg.z_min_m) * zscale
+    e = eps_m / res
+
+    def near(f: np.ndarray, tol: float) -> np.ndarray:
+        return np.abs(f - np.round(f)) < tol
+
+    hit = near(fr, e) | near(fc, e) | near(fz, eps_m * zscale)
+    hit |= (np.abs(points[:, 2] - cfg.z_min_m) < eps_m) | (np.abs(points[:, 2] - cfg.z_max_m) < eps_m)
+    out = set()
+    for r, c in zip(np.floor(fr[hit]).astype(int), np.floor(fc[hit]).astype(int), strict=True):
+        out.update((r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
+    return out
+
+
+def assert_close_images(got: np.ndarray, want: np.ndarray, window_points: np.ndarray, cfg: BevConfig) -> None:
+    """The incremental window against a from-scratch render of window_points (float64, current base_link).
 
     The window is moved step by step and stored as float32, so a point ends up within ~1e-5 m (float32
-    rounding at 60 m, over k steps) of where a single float64 transform puts it. A pixel differs only when
-    its highest point lies that close to a level edge (then by one level) or to a pixel edge (then the point
-    lands in a neighbour: the value is found in the other image's 3×3 neighbourhood). That is at most 1e-4
-    of the occupied pixels (random scenes give ~1e-5)."""
-    diff = got.astype(int) - want.astype(int)
-    bad = np.argwhere(diff != 0)
-    assert len(bad) <= max(2, 1e-4 * np.count_nonzero(want)), (len(bad), np.count_nonzero(want))
-    for r, c in bad:
-        if abs(diff[r, c]) == 1:
-            continue
-        win = (slice(max(r - 1, 0), r + 2), slice(max(c - 1, 0), c + 2))
-        assert got[r, c] <= want[win].max() and want[r, c] <= got[win].max(), (r, c, got[win], want[win])
+    rounding at 60 m, over k steps) of where one float64 transform puts it. So a pixel may differ only where
+    such a point lies within 1e-4 m of a pixel edge, a level edge or the z window's ends (near_edge_pixels);
+    everywhere else the images are identical."""
+    bad = {(int(r), int(c)) for r, c in np.argwhere(got != want)}
+    unexplained = bad - near_edge_pixels(window_points, cfg)
+    assert not unexplained, [(rc, int(got[rc]), int(want[rc])) for rc in sorted(unexplained)[:5]]
+
+
+def moved_points(scans: list[np.ndarray], poses: list[np.ndarray], T_cur: np.ndarray) -> np.ndarray:
+    """Every scan's points in the current base_link by one float64 transform each (the slow reference)."""
+    inv = np.linalg.inv(T_cur)
+    return np.concatenate([p.astype(np.float64) @ (inv @ T)[:3, :3].T + (inv @ T)[:3, 3]
+                           for p, T in zip(scans, poses, strict=True)])
 
 
 @settings(max_examples=12, deadline=None)
@@ -139,7 +160,8 @@ def test_incremental_window_equals_rendering_from_scratch(seed: int, k: int, n_s
         scans.append(crop_scan(pts, cfg))
         poses.append(T)
         assert not res.window_reset and res.n_scans == min(i + 1, k) and res.source_stamp_ns == 10**18 + i * STEP_NS
-        assert_close_images(res.image, render_window(scans[-k:], poses[-k:], T, cfg))
+        assert_close_images(res.image, render_window(scans[-k:], poses[-k:], T, cfg),
+                            moved_points(scans[-k:], poses[-k:], T), cfg)
     stored, _ = acc.window()
     assert len(stored) == min(n_scans, k)
 
