@@ -26,11 +26,12 @@ def world_points(seed: int = 0, size_m: float = 120.0) -> NDArray[np.float32]:
     """(N, 3) map-frame points: poles (columns of points) of random height and short walls."""
     rng = np.random.default_rng(seed)
     pts = []
-    for _ in range(260):
+    density = (size_m / 120.0) ** 2  # the same structures per square metre in any size of world
+    for _ in range(int(260 * density)):
         x, y = rng.uniform(0, size_m, 2)
         z = np.arange(0.0, rng.uniform(0.5, 6.5), 0.5)
         pts.append(np.column_stack([np.full_like(z, x), np.full_like(z, y), z]))
-    for _ in range(40):
+    for _ in range(int(40 * density)):
         x, y = rng.uniform(0, size_m, 2)
         a = rng.uniform(0, math.pi)
         length, h = rng.uniform(3, 10), rng.uniform(1, 4)

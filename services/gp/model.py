@@ -142,11 +142,15 @@ class PositionSVGP(gpytorch.models.ApproximateGP):
 
 @dataclass
 class Prediction:
-    """Per-frame prediction in `map`: position (N, 3) m, variance (N, 3) m^2 (None in stage 1), quat (N, 4) xyzw."""
+    """Per-frame prediction in `map`: position (N, 3) m, quaternion (N, 4) xyzw, and from the GP (None in
+    stage 1) the per-axis predictive variance (N, 3) m^2 (latent + likelihood noise: what a seed's covariance
+    is) and the latent variance alone (the GP's uncertainty about its mean: it grows away from the training
+    features, where the noise does not)."""
 
     position: Tensor
     variance: Tensor | None
     quaternion: Tensor
+    latent_variance: Tensor | None = None
 
 
 class PoseNet(nn.Module):
@@ -215,7 +219,7 @@ class PoseNet(nn.Module):
 
         feats (N, feature_dim): features of training frames; the M inducing points go to evenly spaced
         ones. The RBF lengthscale is the median distance of one to its nearest neighbour; the (whitened)
-        variational mean is the stage-1 head's prediction there, its covariance small (0.1^2 I): near
+        variational mean is the stage-1 head's prediction there, its covariance small (0.01^2 I): near
         the training features the GP starts confident and as good as stage 1, far from them it reverts
         to the prior (unit variance in normalised units: the spread of the training positions).
         `noise`: initial per-axis likelihood noise.
@@ -238,7 +242,7 @@ class PoseNet(nn.Module):
         target = self.pos_head(z).T  # (3, M) stage-1 predictions, normalised
         vd = base._variational_distribution
         vd.variational_mean.copy_(torch.linalg.solve_triangular(L, target[..., None], upper=False)[..., 0])
-        vd.chol_variational_covar.copy_(0.1 * torch.eye(m, dtype=z.dtype, device=z.device).expand(3, m, m))
+        vd.chol_variational_covar.copy_(0.01 * torch.eye(m, dtype=z.dtype, device=z.device).expand(3, m, m))
         self.likelihood.task_noises = torch.full((3,), noise, dtype=z.dtype, device=z.device)
         # without this flag gpytorch re-initialises the variational distribution from the prior (plus
         # random jitter) on the first call, discarding the start above and making loads non-reproducible
@@ -254,8 +258,9 @@ class PoseNet(nn.Module):
             if self.stage == 1:
                 return Prediction(self.to_metres(self.pos_head(f)), None, q)
             with gpytorch.settings.fast_pred_var():
-                out = self.likelihood(self.gp(f))
-            std = self.norm_stats()[1]
-            return Prediction(self.to_metres(out.mean), out.variance * std**2, q)
+                latent = self.gp(f)
+                out = self.likelihood(latent)
+            s2 = self.norm_stats()[1] ** 2
+            return Prediction(self.to_metres(out.mean), out.variance * s2, q, latent.variance * s2)
         finally:
             self.train(was_training)

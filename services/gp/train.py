@@ -130,9 +130,13 @@ def predict_frames(net: PoseNet, frames: FrameSet, idx: NDArray[np.int64], crop_
         outs.append(net.predict(imgs[:, None].to(dev)))
     if not outs:
         return Prediction(torch.zeros(0, 3), None, torch.zeros(0, 4))
-    var = None if outs[0].variance is None else torch.cat([o.variance for o in outs if o.variance is not None])
-    return Prediction(torch.cat([o.position for o in outs]).cpu(), None if var is None else var.cpu(),
-                      torch.cat([o.quaternion for o in outs]).cpu())
+
+    def cat(name: str) -> torch.Tensor | None:
+        parts = [getattr(o, name) for o in outs]
+        return None if parts[0] is None else torch.cat(parts).cpu()
+
+    return Prediction(torch.cat([o.position for o in outs]).cpu(), cat("variance"),
+                      torch.cat([o.quaternion for o in outs]).cpu(), cat("latent_variance"))
 
 
 def pose_errors(pred: Prediction, T_map_base: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
