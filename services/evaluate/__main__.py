@@ -1,0 +1,129 @@
+"""`hyloc evaluate system1|...`: the paper's evaluation protocol (DESIGN §7 evaluate, §8 output files)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
+from common.errors import ConfigError, ModelError
+from common.log import get_logger
+from services.evaluate.config import System1EvalConfig
+
+log = get_logger("evaluate")
+
+DESCRIPTION = """\
+The paper's evaluation protocol.
+
+  hyloc evaluate system1 --data DIR [--split SPLIT] --model MODEL -o OUTDIR [--stride N]
+
+`system1` scores System 1 alone on every test session of the split: the model predicts a pose from the BEV of
+each scan (the same renderer and crop as in training), and OUTDIR gets Table I (per session and overall:
+median and mean translation and rotation error, share within 5 m, frames) and Fig. 4 (share of predictions and
+mean / median error per bin of the predicted uncertainty ‖σ²x, σ²y, σ²z‖₂) as table1.json (DESIGN §8) and
+table1.md, an error CDF per session (system1_error_cdf.png) and the error against the predicted uncertainty
+(system1_uncertainty.png). A model of another world (dataset root or training dates) is refused.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hyloc evaluate", description=DESCRIPTION,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    s = sub.add_parser("system1", help="System 1 alone: Table I and Fig. 4", description=DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("--data", metavar="DIR", help="NCLT root (real or simulated)")
+    s.add_argument("--split", metavar="SPLIT", help="split file (default: the shipped paper split)")
+    s.add_argument("--model", metavar="MODEL", help="trained model (hyloc gp train)")
+    s.add_argument("-o", "--out", metavar="OUTDIR", help="output folder")
+    s.add_argument("--stride", type=int, metavar="N", help="every N-th scan of each test session (default 1)")
+    s.add_argument("--cache", metavar="DIR", help="BEV frame cache (default: bev_cache/ beside the model)")
+    s.add_argument("--batch", type=int, metavar="B", help="frames per forward pass (default 64)")
+    s.add_argument("--threads", type=int, metavar="T", help="torch CPU threads (default 1)")
+    s.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress")
+    add_common_arguments(s)
+    return p
+
+
+def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
+    """Table I / Fig. 4 of a model on the split's test sessions; writes cfg.out and returns table1.json."""
+    import torch
+
+    from common.splits import load_split, world_id
+    from services.bev.config import BevConfig
+    from services.evaluate.plots import error_cdf_png, error_vs_uncertainty_png
+    from services.evaluate.system1 import PAPER_TABLE1_OVERALL, frame_errors, table1, table1_markdown
+    from services.gp.dataset import build_frames
+    from services.gp.train import load_model, predict_frames
+
+    assert cfg.data and cfg.model and cfg.out
+    torch.set_num_threads(cfg.threads)
+    split = load_split(cfg.split)
+    world = world_id(cfg.data, split)
+    net, meta = load_model(cfg.model)
+    if meta.get("world_id") != world:
+        raise ModelError(f"{cfg.model}: model of world {meta.get('world_id')!r}, but {cfg.data} with this split is "
+                         f"world {world!r} (trained on another dataset or split)")
+    try:
+        bev = BevConfig.model_validate(meta["bev_config"])
+        crop_px = int(meta["config"]["crop_px"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelError(f"{cfg.model}: metadata lacks the BEV config or crop size the model was trained with: "
+                         f"{e}") from e
+    cache = Path(cfg.cache) if cfg.cache else Path(cfg.model).parent / "bev_cache"
+    t0 = time.perf_counter()
+    frames = build_frames(cfg.data, split.test, bev, world, cfg.stride, cache, progress=cfg.progress)
+    t_frames = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pred = predict_frames(net, frames, np.arange(len(frames)), crop_px, batch=cfg.batch)
+    t_pred = time.perf_counter() - t0
+    sessions = np.array([frames.dates[i] for i in frames.session])
+    pos, quat = pred.position.double().numpy(), pred.quaternion.double().numpy()
+    var = None if pred.variance is None else pred.variance.double().numpy()
+    doc = table1(pos, quat, frames.T_map_base, sessions.tolist(), var)
+    doc["config"] = {"evaluate": cfg.model_dump(mode="json"), "world_id": world, "model_stage": int(meta["stage"]),
+                     "model_epoch": meta.get("epoch"), "bev_config": meta["bev_config"], "crop_px": crop_px,
+                     "seconds": {"bev_frames": round(t_frames, 2), "prediction": round(t_pred, 2)},
+                     "prediction_ms_per_frame": 1e3 * t_pred / max(len(frames), 1)}
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table1.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (out / "table1.md").write_text(table1_markdown(doc, paper=PAPER_TABLE1_OVERALL))
+    trans, _ = frame_errors(pos, quat, frames.T_map_base)
+    error_cdf_png(trans, sessions, out / "system1_error_cdf.png", f"System 1 on {Path(cfg.data).name}: error CDF")
+    if var is not None:
+        error_vs_uncertainty_png(trans, var, out / "system1_uncertainty.png",
+                                 "System 1: error against predicted uncertainty")
+    return doc
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    overrides = {k: getattr(args, k) for k in ("data", "split", "model", "out", "stride", "cache", "batch",
+                                                "threads", "progress")}
+    cfg = resolve_config(System1EvalConfig, args, overrides)
+    if maybe_dump(cfg, args):
+        return 0
+    if not (cfg.data and cfg.model and cfg.out):
+        raise ConfigError("hyloc evaluate system1: --data DIR, --model MODEL and -o OUTDIR are required")
+    doc = evaluate_system1(cfg)
+    o = doc["overall"]
+    print(f"evaluate system1: {o['frames']} frames: median {o['median_trans_m']:.2f} m / {o['median_rot_deg']:.2f} "
+          f"deg, mean {o['mean_trans_m']:.2f} m / {o['mean_rot_deg']:.2f} deg, within 5 m "
+          f"{100 * o['within_5m']:.1f} %  -> {Path(cfg.out) / 'table1.json'}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
