@@ -10,7 +10,7 @@ Sections:
   state). Single thread (numba threads 1). Target: <= 5 ms per scan. Also the window kernels alone on a
   full window: the accumulator's two passes over coordinate rows (move, vectorised; render) against one
   fused pass over (N, 3) points (move and render together: what the accumulator was first).
-- gp: System 1 inference (to come with services/gp).
+- gp: System 1 inference per frame, batch 1, one thread, against the backbone alone (bench_gp_inference).
 
     .venv/bin/python bench/gp.py [--data DIR] [--updates 60] [--json] [--png bench/bev_examples.png]
 """
@@ -236,12 +236,70 @@ def bev_examples_png(scans: list[np.ndarray], poses: list[np.ndarray], stamps: l
     plt.close(fig)
 
 
+def bench_gp_inference(model_path: str | None, frames: int = 100) -> dict[str, Any]:
+    """System 1 inference per frame: batch 1, one torch thread, the `small` preset's centre crop (uint8).
+
+    Full = backbone + context stack + MLP + both branches + the SVGP's predictive mean/variance
+    (eval, fast_pred_var); baseline in the same run = the backbone alone on the same crop. With no
+    --model, a fresh `small` network whose GP starts from random features (inference cost does not depend
+    on the weights' values). Thread CPU time and wall clock, median / p90 over `frames` calls.
+    """
+    import torch
+
+    from services.gp.config import preset
+    from services.gp.model import PoseNet
+    from services.gp.train import load_model
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    if model_path:
+        net, meta = load_model(model_path)
+        crop = int(meta["config"]["crop_px"])
+    else:
+        cfg = preset("small")
+        net, crop = PoseNet(cfg.model), cfg.crop_px
+        with torch.no_grad():
+            net.init_gp(net.features(torch.randint(0, 255, (cfg.model.inducing_points, 1, crop, crop),
+                                                    dtype=torch.uint8))[0])
+        net.stage = 2
+    net.eval()
+    img = torch.randint(0, 255, (1, 1, crop, crop), dtype=torch.uint8)
+    img[img < 200] = 0  # BEVs are mostly empty
+
+    def timed(fn: Any) -> dict[str, float]:
+        for _ in range(5):
+            fn()
+        cpu, wall = [], []
+        for _ in range(frames):
+            c0, w0 = time.thread_time(), time.perf_counter()
+            fn()
+            cpu.append((time.thread_time() - c0) * 1e3)
+            wall.append((time.perf_counter() - w0) * 1e3)
+        return {"cpu_median_ms": float(np.median(cpu)), "cpu_p90_ms": float(np.percentile(cpu, 90)),
+                "wall_median_ms": float(np.median(wall)), "wall_p90_ms": float(np.percentile(wall, 90))}
+
+    x = img.float() / 255.0
+    with torch.no_grad():
+        full = timed(lambda: net.predict(img))
+        backbone = timed(lambda: net.backbone(x))
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        net.features(img)
+    return {"model": model_path or "fresh small preset", "crop_px": crop, "torch_threads": 1,
+            "inducing_points": int(net.cfg.inducing_points), "mflop_network": fc.get_total_flops() / 1e6,
+            "parameters": int(sum(p.numel() for p in net.parameters())), "full": full, "backbone_only": backbone,
+            "full_over_backbone": full["cpu_median_ms"] / max(backbone["cpu_median_ms"], 1e-9),
+            "target_ms": 10.0, "target_met": full["cpu_median_ms"] <= 10.0}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="/tmp/hyloc_bench_gp", help="cache folder for the simulated session")
     ap.add_argument("--updates", type=int, default=60, help="timed updates per preset (after k to fill the window)")
     ap.add_argument("--png", metavar="FILE", help="also save example BEVs to FILE (e.g. bench/bev_examples.png)")
     ap.add_argument("--json", action="store_true", help="print the figures as one JSON object last")
+    ap.add_argument("--model", help="GP model for the inference section (default: a fresh small network)")
+    ap.add_argument("--gp-frames", type=int, default=100, help="timed GP inference calls")
     args = ap.parse_args()
     nb.set_num_threads(1)
     figures: dict[str, Any] = {"machine": machine("numpy", "numba"), "target_ms": TARGET_MS, "numba_threads": 1}
@@ -263,6 +321,11 @@ def main() -> int:
               f"vs one fused pass over (N, 3) {w['fused_aos_one_pass_ms']:.2f} ms "
               f"({w['speedup_two_passes_vs_fused']:.2f}x)")
     figures["bev"] = bev
+    g = figures["gp"] = bench_gp_inference(args.model, args.gp_frames)
+    print(f"gp inference, batch 1, 1 thread ({g['mflop_network']:.0f} MFLOP, {g['crop_px']} px): "
+          f"{g['full']['cpu_median_ms']:.2f} ms CPU median (p90 {g['full']['cpu_p90_ms']:.2f}, wall "
+          f"{g['full']['wall_median_ms']:.2f}), backbone alone {g['backbone_only']['cpu_median_ms']:.2f} ms "
+          f"({g['full_over_backbone']:.2f}x); target 10 ms {'met' if g['target_met'] else 'NOT met'}")
     if args.png:
         bev_examples_png(scans, poses, stamps, Path(args.png))
         print(f"wrote {args.png}")

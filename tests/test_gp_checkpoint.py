@@ -138,3 +138,21 @@ def test_not_a_gp_checkpoint(tmp_path: Path) -> None:
     with pytest.raises(ModelError, match=r"other\.pt: expected checkpoint format hyloc\.gp\.checkpoint/1"):
         load_checkpoint(tmp_path / "other.pt")
     assert np.isfinite(0.0)
+
+
+def test_fast_inference_equals_gpytorch(tmp_path: Path) -> None:
+    """`predict` (cached whitened-SVGP algebra) agrees with gpytorch's own predictive path."""
+    net, _ = _stage2_model(tmp_path)
+    net.eval()
+    images = torch.randint(0, 255, (9, 1, 32, 32), dtype=torch.uint8)
+    a, b = net.predict(images, exact=True), net.predict(images)
+    assert a.variance is not None and b.variance is not None
+    assert a.latent_variance is not None and b.latent_variance is not None
+    assert float((a.position - b.position).abs().max()) < 1e-4
+    assert float(((a.variance - b.variance) / a.variance).abs().max()) < 1e-3
+    assert float(((a.latent_variance - b.latent_variance) / a.latent_variance).abs().max()) < 1e-3
+    with torch.no_grad():  # a changed parameter invalidates the cache
+        net.gp.variational_strategy.base_variational_strategy._variational_distribution.variational_mean.add_(0.5)
+    c, d = net.predict(images, exact=True), net.predict(images)
+    assert float((c.position - a.position).abs().max()) > 1e-2
+    assert float((c.position - d.position).abs().max()) < 1e-4

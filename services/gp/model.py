@@ -248,19 +248,71 @@ class PoseNet(nn.Module):
         # random jitter) on the first call, discarding the start above and making loads non-reproducible
         base.variational_params_initialized.fill_(1)
 
+    _gp_cache_key: tuple[tuple[int, int], ...] | None = None
+    _gp_cache_val: dict[str, Tensor]
+
+    def _gp_cache(self) -> dict[str, Tensor]:
+        """Inference constants of the SVGP, recomputed only when a GP parameter changed (tensor versions)."""
+        base = self.gp.variational_strategy.base_variational_strategy
+        vd = base._variational_distribution
+        kern = self.gp.covar_module
+        params = [base.inducing_points, vd.variational_mean, vd.chol_variational_covar, kern.raw_outputscale,
+                  kern.base_kernel.raw_lengthscale, self.gp.mean_module.raw_constant]
+        key = tuple((id(t), t._version) for t in params)
+        if self._gp_cache_key != key:
+            z = base.inducing_points.double()
+            ls = kern.base_kernel.lengthscale.double().reshape(())
+            os_ = kern.outputscale.double().reshape(())
+            m = z.shape[0]
+            zs = z / ls
+            K = os_ * torch.exp(-0.5 * torch.cdist(zs, zs).square())
+            # as gpytorch: float32 jitter of the variational strategy, Cholesky in float64
+            K = K + base.jitter_val * torch.eye(m, dtype=K.dtype, device=K.device)
+            L = torch.linalg.cholesky(K)
+            C = vd.chol_variational_covar.double().tril()
+            self._gp_cache_val = {"zs": zs, "ls": ls, "os": os_, "L": L, "m": vd.variational_mean.double().T,
+                                  "C": C, "const": self.gp.mean_module.constant.double().reshape(3)}
+            self._gp_cache_key = key
+        return self._gp_cache_val
+
+    def gp_fast(self, f: Tensor) -> tuple[Tensor, Tensor]:
+        """The SVGP's latent mean and variance (N, 3) in normalised units at features f (N, D), eval mode.
+
+        The same algebra as gpytorch's whitened VariationalStrategy (W = L^-1 k_zx; mean W^T m + c;
+        variance k_xx - |W|^2 + |C^T W|^2 with S = C C^T) on cached L, m and C, without the
+        linear-operator machinery that costs ~7 ms per frame at batch 1 (bench/gp.py).
+        """
+        c = self._gp_cache()
+        kzx = c["os"] * torch.exp(-0.5 * torch.cdist(c["zs"], f.double() / c["ls"]).square())  # (M, N)
+        W = torch.linalg.solve_triangular(c["L"], kzx, upper=False)  # (M, N)
+        mean = W.T @ c["m"] + c["const"]  # (N, 3)
+        CtW = c["C"].mT @ W  # (3, M, N)
+        var = c["os"] - W.square().sum(0) + CtW.square().sum(1)  # (3, N)
+        return mean.to(f.dtype), var.T.clamp_min(0).to(f.dtype)
+
     @torch.no_grad()
-    def predict(self, images: Tensor) -> Prediction:
-        """Inference (eval mode, fast_pred_var): position and per-axis predictive variance in metres."""
+    def predict(self, images: Tensor, exact: bool = False) -> Prediction:
+        """Inference (eval mode): position and per-axis predictive variance in metres.
+
+        exact=True runs gpytorch's own predictive path (fast_pred_var) instead of `gp_fast`; the tests
+        pin the two to each other."""
+        # toggle modes only when needed: gpytorch drops its cached K_zz Cholesky on every train()/eval()
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
             f, q = self.features(images)
             if self.stage == 1:
                 return Prediction(self.to_metres(self.pos_head(f)), None, q)
-            with gpytorch.settings.fast_pred_var():
-                latent = self.gp(f)
-                out = self.likelihood(latent)
             s2 = self.norm_stats()[1] ** 2
-            return Prediction(self.to_metres(out.mean), out.variance * s2, q, latent.variance * s2)
+            if exact:
+                with gpytorch.settings.fast_pred_var():
+                    latent = self.gp(f)
+                    out = self.likelihood(latent)
+                return Prediction(self.to_metres(out.mean), out.variance * s2, q, latent.variance * s2)
+            mean, var = self.gp_fast(f)
+            noise = self.likelihood.task_noises.reshape(1, 3)
+            return Prediction(self.to_metres(mean), (var + noise) * s2, q, var * s2)
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
