@@ -1,4 +1,5 @@
-"""`hyloc gp train ...`: train System 1 (also under `torchrun --nproc-per-node N -m services.gp train ...`)."""
+"""`hyloc gp train ...`: train System 1 (also under `torchrun --nproc-per-node N -m services.gp train ...`);
+`hyloc gp serve --model MODEL [--map MAP]`: System 1 on the bus (bev in, gp/seed out)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from common.cli_support import add_common_arguments, run_main
+from common.bus import add_bus_arguments
+from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
 from common.config import dump_config, read_config_file
 from common.errors import ConfigError
 from common.log import get_logger
@@ -39,6 +41,19 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=int, help="torch CPU threads per process")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common_arguments(t)
+    s = sub.add_parser("serve", help="serve System 1 on the bus: bev in, gp/seed out",
+                       description="Subscribes bev; for every BevImage publishes one PoseSeed on gp/seed "
+                                   "(source_stamp_ns = the BEV's, position_cov = diag of the GP's per-axis "
+                                   "variances, orientation_cov = the configured roll/pitch/yaw variances, "
+                                   "latency_ms = compute time). A BEV of another geometry than the model's is "
+                                   "refused and counted. Refuses at start a corrupt model, a stage-1 model, or "
+                                   "one of another world than --map's.")
+    s.add_argument("--model", help="GP model checkpoint (hyloc gp train -o MODEL)")
+    s.add_argument("--map", help="NDT map whose world the model must be of (hyloc map build -o MAP)")
+    s.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default 1)")
+    s.add_argument("--queue", type=int, metavar="N", help="BEV images queued while predicting (default 64)")
+    add_bus_arguments(s)
+    add_common_arguments(s)
     return p
 
 
@@ -108,10 +123,27 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    from services.gp.serve import GpServeConfig  # torch only for the command that needs it
+
+    cfg = resolve_config(GpServeConfig, args, {"model": args.model, "map": args.map, "threads": args.threads,
+                                               "queue": args.queue})
+    bus_cfg = resolve_bus(args)
+    if maybe_dump(cfg, args, bus_cfg):
+        return 0
+    if not cfg.model:
+        raise ConfigError("hyloc gp serve: --model MODEL is required (train one with `hyloc gp train`)")
+    from services.gp.node import run_gp_serve
+
+    return run_gp_serve(cfg, bus_cfg)
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if args.cmd == "train":
         return _train(args)
+    if args.cmd == "serve":
+        return _serve(args)
     raise ConfigError(f"hyloc gp: unknown subcommand {args.cmd!r}")
 
 

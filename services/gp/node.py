@@ -1,0 +1,103 @@
+"""GP node (`hyloc gp serve`): bev in, gp/seed out (DESIGN §4, §6, §7 gp).
+
+One PoseSeed per BevImage, with source_stamp_ns = the BEV's (the scan it was computed from), so mcl
+pairs seeds with scans by stamp. latency_ms is the compute time of the prediction (crop + network +
+GP, batch 1) on this process's torch threads (1 by default: the evaluation's CPU-time figure).
+A payload that does not decode is counted by the typed subscription; a BEV of another geometry than
+the model's is refused, logged (rate-limited) and counted; either way the node goes on.
+The model is loaded and checked (corrupt file, stage, world of --map) before the bus opens.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from common import topics
+from common.bus import Bus, BusConfig
+from common.errors import ModelError
+from common.log import get_logger
+from common.messages import BevImage
+from common.ndt_map import NdtMap
+from services.gp.serve import GpServeConfig, SeedPredictor
+from services.gp.train import load_model
+
+log = get_logger("gp")
+#: log a refused BEV the first time and then every this many
+REFUSED_LOG_EVERY = 100
+
+
+def load_predictor(cfg: GpServeConfig) -> SeedPredictor:
+    """The model of cfg.model as a SeedPredictor, checked against cfg.map's world (ModelError/MapError)."""
+    net, meta = load_model(cfg.model)
+    pred = SeedPredictor(net, meta, cfg.model, cfg.orientation_var_rad2)
+    if cfg.map:
+        pred.require_world(NdtMap.load(cfg.map).world_id, f"map {cfg.map}")
+    return pred
+
+
+class GpNode:
+    def __init__(self, bus: Bus, cfg: GpServeConfig, predictor: SeedPredictor) -> None:
+        self.bus, self.cfg, self.predictor = bus, cfg, predictor
+        self.seeds = 0
+        self.refused = 0
+        self.latency_ms: list[float] = []
+        self.bevs = bus.subscribe_typed(bus.key(topics.BEV), BevImage, capacity=cfg.queue)
+        self.pub = bus.publisher(bus.key(topics.GP_SEED))
+
+    def process(self, bev: BevImage) -> bool:
+        """One BEV -> one published seed; False (counted, logged) when the model refuses the BEV."""
+        t0 = time.perf_counter()
+        try:
+            fields = self.predictor.predict_bev(bev)
+        except ModelError as e:
+            self.refused += 1
+            self.bus.stats.count_bad()
+            if self.refused % REFUSED_LOG_EVERY == 1:
+                log.error("%s (%d refused so far)", e, self.refused)
+            return False
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.latency_ms.append(ms)
+        self.pub.publish(fields.message(ms))
+        self.seeds += 1
+        return True
+
+    def run(self) -> None:
+        while not self.bus.stop.is_set():
+            got = self.bevs.get(timeout=0.1)
+            if got is not None:
+                self.process(got[0])
+
+    def summary(self) -> str:
+        t = self.bus.stats.totals()
+        ms = f", latency median {np.median(self.latency_ms):.2f} ms" if self.latency_ms else ""
+        return (f"gp serve: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
+                f"{self.seeds} seeds, {self.refused} BEVs refused{ms}")
+
+
+def warm_up(predictor: SeedPredictor) -> None:
+    """One prediction on an empty BEV, so the first real one is not slowed by first-call setup."""
+    g = predictor.geometry
+    predictor.predict(np.zeros((g.pixels, g.pixels), np.uint8), resolution_m=g.resolution_m, size_m=g.size_m,
+                      z_min_m=g.z_min_m, z_max_m=g.z_max_m, source_stamp_ns=0)
+
+
+def run_gp_serve(cfg: GpServeConfig, bus_cfg: BusConfig) -> int:
+    torch.set_num_threads(cfg.threads)
+    predictor = load_predictor(cfg)  # refuse a bad model before joining the bus
+    if not predictor.complete:
+        log.warning("%s: the checkpoint's training did not complete (serving it anyway)", cfg.model)
+    warm_up(predictor)
+    with Bus("gp", bus_cfg) as bus:
+        node = GpNode(bus, cfg, predictor)
+        print(f"gp serve: model {cfg.model} (world {predictor.world_id}, crop {predictor.crop_px} px of "
+              f"{predictor.geometry.describe()}), {cfg.threads} thread(s)"
+              f"{f', map {cfg.map} checked' if cfg.map else ''}; in {bus.key(topics.BEV)}; "
+              f"out {bus.key(topics.GP_SEED)} ({bus.endpoints()})", flush=True)
+        try:
+            node.run()
+        finally:
+            print(node.summary(), flush=True)
+    return 0

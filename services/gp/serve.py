@@ -1,0 +1,168 @@
+"""Serving System 1 (DESIGN §4 gp/seed, §7 gp): one BEV image in, the fields of one PoseSeed out.
+
+Pure: no Zenoh, no files, no clock. The node loads the model (services.gp.train.load_model), sets the
+torch threads, times each call and publishes; this module only turns an image into a seed.
+
+- Preprocessing is the evaluation's: the centre crop of services.gp.dataset.centre_crop at the
+  checkpoint's crop_px, as a (N, 1, crop, crop) uint8 tensor (`model_input`), then PoseNet.predict
+  (eval mode, fast_pred_var; the network scales uint8 to [0, 1] itself).
+- A BEV is served only when its geometry (pixels, resolution, size, z window) is the one the model was
+  trained on (the checkpoint's `bev_config`): anything else is a different image and gives a
+  confident wrong answer, so it is refused with ModelError.
+- position_cov = diag of the GP's per-axis predictive variance (m²). The model predicts no rotation
+  variance, so orientation_cov = diag of the configured roll/pitch/yaw σ² (default DESIGN §7's
+  0.0225, 0.0225, 0.25 rad²).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from pydantic import Field
+
+from common.config import ServiceConfig
+from common.errors import ModelError
+from common.messages import BevImage, PoseSeed
+from services.gp.dataset import centre_crop
+from services.gp.model import PoseNet
+
+#: DESIGN §7: the paper's orientation σ² for seeds, roll = pitch = 0.0225, yaw = 0.25 (rad²)
+ORIENTATION_VAR_RAD2 = (0.0225, 0.0225, 0.25)
+
+
+class GpServeConfig(ServiceConfig):
+    """`hyloc gp serve`: which model, which map to check it against, and how the node runs it."""
+
+    model: str = Field("", description="GP model checkpoint (hyloc gp train -o MODEL)")
+    map: str = Field("", description="NDT map whose world_id the model must have (empty: no check)")
+    threads: int = Field(1, ge=1, description="torch CPU threads (1: the evaluation's single-thread figure)")
+    queue: int = Field(64, ge=1, description="BEV images queued while a prediction runs (more are dropped, counted)")
+    orientation_var_rad2: list[float] = Field(
+        default_factory=lambda: list(ORIENTATION_VAR_RAD2), min_length=3, max_length=3,
+        description="roll, pitch, yaw variance of every seed (rad²): the model predicts no rotation variance")
+
+
+@dataclass(frozen=True)
+class BevGeometry:
+    """What makes two BEV images comparable: side in pixels, m/px, window side (m), z window (m)."""
+
+    pixels: int
+    resolution_m: float
+    size_m: float
+    z_min_m: float
+    z_max_m: float
+
+    @classmethod
+    def of_model(cls, meta: dict[str, Any], name: str) -> BevGeometry:
+        """The geometry in a checkpoint's `bev_config` (ModelError naming the model when absent)."""
+        bev: Any = meta.get("bev_config")
+        try:
+            res, size = float(bev["resolution_m"]), float(bev["size_m"])
+            return cls(round(size / res), res, size, float(bev["z_min_m"]), float(bev["z_max_m"]))
+        except (TypeError, KeyError, ValueError, ZeroDivisionError) as e:
+            raise ModelError(f"{name}: expected a bev_config with resolution_m, size_m, z_min_m, z_max_m in the "
+                             f"model's metadata, found {bev!r}") from e
+
+    def describe(self) -> str:
+        return (f"{self.pixels}x{self.pixels} px at {self.resolution_m:g} m/px ({self.size_m:g} m), "
+                f"z {self.z_min_m:g}..{self.z_max_m:g} m")
+
+
+def model_input(images: NDArray[np.uint8], crop_px: int) -> torch.Tensor:
+    """(N, S, S) u8 BEVs -> (N, 1, crop_px, crop_px) u8 tensor: the centre crop the evaluation predicts on
+    (services.gp.train.predict_frames does the same two steps inline)."""
+    return torch.from_numpy(np.ascontiguousarray(centre_crop(images, crop_px)))[:, None]
+
+
+@dataclass(frozen=True)
+class SeedFields:
+    """One seed in `map`: position (3,) m, position_cov (3, 3) m², quaternion (4,) xyzw, orientation_cov
+    (3, 3) rad² over roll/pitch/yaw, the model's world_id, and the scan the BEV was computed from."""
+
+    source_stamp_ns: int
+    position: NDArray[np.float64]
+    position_cov: NDArray[np.float64]
+    quaternion: NDArray[np.float64]
+    orientation_cov: NDArray[np.float64]
+    world_id: str
+
+    def message(self, latency_ms: float) -> PoseSeed:
+        """The PoseSeed (stamped with the scan's stamp: message stamps are sensor time)."""
+        return PoseSeed(stamp_ns=self.source_stamp_ns, source_stamp_ns=self.source_stamp_ns, position=self.position,
+                        position_cov=self.position_cov, quaternion=self.quaternion,
+                        orientation_cov=self.orientation_cov, world_id=self.world_id, latency_ms=float(latency_ms))
+
+
+class SeedPredictor:
+    """A loaded stage-2 PoseNet and its checkpoint metadata -> seeds for BEVs of the model's geometry.
+
+    `name` (the model file) only labels errors. Batch 1 per call; torch threads are the caller's.
+    """
+
+    def __init__(self, net: PoseNet, meta: dict[str, Any], name: str = "GP model",
+                 orientation_var_rad2: tuple[float, ...] | list[float] = ORIENTATION_VAR_RAD2) -> None:
+        if net.stage != 2:
+            raise ModelError(f"{name}: expected a stage-2 model (the SVGP gives the seed's covariance), found a "
+                             f"stage-{net.stage} checkpoint: finish `hyloc gp train` first")
+        world = meta.get("world_id")
+        if not isinstance(world, str) or not world:
+            raise ModelError(f"{name}: expected a world_id string in the model's metadata, found {world!r}")
+        var = np.asarray(orientation_var_rad2, np.float64)
+        if var.shape != (3,) or not np.all(np.isfinite(var)) or np.any(var <= 0):
+            raise ModelError(f"{name}: orientation variances must be 3 positive numbers (roll, pitch, yaw rad²), "
+                             f"found {list(orientation_var_rad2)}")
+        self.net, self.meta, self.name = net.eval(), meta, name
+        self.world_id: str = world
+        self.geometry = BevGeometry.of_model(meta, name)
+        try:
+            self.crop_px = int(meta["config"]["crop_px"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModelError(f"{name}: expected config.crop_px in the model's metadata") from e
+        if self.crop_px > self.geometry.pixels or (self.geometry.pixels - self.crop_px) % 2:
+            raise ModelError(f"{name}: crop_px {self.crop_px} does not fit centred in its own "
+                             f"{self.geometry.pixels} px BEV")
+        self.orientation_cov = np.diag(var)
+        self.complete = bool(meta.get("complete", False))
+
+    def require_world(self, world_id: str, what: str) -> None:
+        """ModelError unless the model is of `world_id` (`what` names the artifact it came from)."""
+        if world_id != self.world_id:
+            raise ModelError(f"{self.name}: model of world {self.world_id!r}, but {what} is of world {world_id!r} "
+                             "(expected the same world: train the model on the map's dataset and split)")
+
+    def check_geometry(self, shape: tuple[int, ...], resolution_m: float, size_m: float, z_min_m: float,
+                       z_max_m: float, where: str = "BEV") -> None:
+        """ModelError unless a BEV of this shape and geometry is what the model was trained on."""
+        g = self.geometry
+        found = BevGeometry(shape[-1] if len(shape) == 2 else -1, resolution_m, size_m, z_min_m, z_max_m)
+        same = (tuple(shape) == (g.pixels, g.pixels)
+                and all(math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9) for a, b in
+                        ((resolution_m, g.resolution_m), (size_m, g.size_m), (z_min_m, g.z_min_m),
+                         (z_max_m, g.z_max_m))))
+        if not same:
+            raise ModelError(f"{where}: expected the model's BEV geometry {g.describe()} ({self.name}), found "
+                             f"shape {tuple(shape)}, {found.resolution_m:g} m/px ({found.size_m:g} m), "
+                             f"z {found.z_min_m:g}..{found.z_max_m:g} m")
+
+    def predict(self, image: NDArray[np.uint8], *, resolution_m: float, size_m: float, z_min_m: float,
+                z_max_m: float, source_stamp_ns: int) -> SeedFields:
+        """One BEV (H, W) u8 -> its seed (ModelError when its geometry is not the model's)."""
+        self.check_geometry(image.shape, resolution_m, size_m, z_min_m, z_max_m, f"BEV of scan {source_stamp_ns}")
+        pred = self.net.predict(model_input(np.asarray(image, np.uint8)[None], self.crop_px))
+        if pred.variance is None:  # a stage-2 net always has one; this guards a net changed after __init__
+            raise ModelError(f"{self.name}: the model gave no GP variance (expected a stage-2 model)")
+        q = pred.quaternion[0].double().numpy()
+        return SeedFields(source_stamp_ns=int(source_stamp_ns), position=pred.position[0].double().numpy(),
+                          position_cov=np.diag(pred.variance[0].double().numpy()),
+                          quaternion=q / np.linalg.norm(q), orientation_cov=self.orientation_cov.copy(),
+                          world_id=self.world_id)
+
+    def predict_bev(self, msg: BevImage) -> SeedFields:
+        """The seed of a BevImage message (its source_stamp_ns carried over)."""
+        return self.predict(msg.image, resolution_m=msg.resolution_m, size_m=msg.size_m, z_min_m=msg.z_min_m,
+                            z_max_m=msg.z_max_m, source_stamp_ns=msg.source_stamp_ns)
