@@ -38,10 +38,10 @@ ORIENTATION_VAR_RAD2 = (0.0225, 0.0225, 0.25)
 class GpServeConfig(ServiceConfig):
     """`hyloc gp serve`: which model, which map to check it against, and how the node runs it."""
 
-    model: str = Field("", description="GP model checkpoint (hyloc gp train -o MODEL)")
-    map: str = Field("", description="NDT map whose world_id the model must have (empty: no check)")
-    threads: int = Field(1, ge=1, description="torch CPU threads (1: the evaluation's single-thread figure)")
-    queue: int = Field(64, ge=1, description="BEV images queued while a prediction runs (more are dropped, counted)")
+    model: str = Field(default="", description="GP model checkpoint (hyloc gp train -o MODEL)")
+    map: str = Field(default="", description="NDT map whose world_id the model must have (empty: no check)")
+    threads: int = Field(default=1, ge=1, description="torch CPU threads (1: the evaluation's single-thread figure)")
+    queue: int = Field(default=64, ge=1, description="BEVs queued while a prediction runs (more: dropped, counted)")
     orientation_var_rad2: list[float] = Field(
         default_factory=lambda: list(ORIENTATION_VAR_RAD2), min_length=3, max_length=3,
         description="roll, pitch, yaw variance of every seed (rad²): the model predicts no rotation variance")
