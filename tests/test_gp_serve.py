@@ -120,7 +120,7 @@ def test_a_bev_of_another_geometry_is_refused(trained: tuple[PoseNet, dict[str, 
     sp.predict(frames.images[0], source_stamp_ns=7, **geo)  # the model's own geometry is served
 
 
-def _map_of(world_id: str, path: Path) -> Path:
+def map_of_world(world_id: str, path: Path) -> Path:
     rng = np.random.default_rng(0)
     b = NdtMapBuilder(NdtMapConfig(resolutions=[2.0], min_range=0.0, min_travel_m=0.0))
     b.add_scan((rng.normal(size=(3000, 3)) * [10, 10, 1]).astype(np.float32), np.eye(4))
@@ -132,11 +132,11 @@ def _map_of(world_id: str, path: Path) -> Path:
 def test_a_model_of_another_world_is_refused(trained: tuple[PoseNet, dict[str, Any], FrameSet, Path],
                                              tmp_path: Path) -> None:
     _, _, _, path = trained
-    other = _map_of("campus:0123456789abcdef", tmp_path / "other.npz")
+    other = map_of_world("campus:0123456789abcdef", tmp_path / "other.npz")
     with pytest.raises(ModelError, match=rf"tiny\.pt: model of world 'synth:serve', but map {other} is of world "
                                          r"'campus:0123456789abcdef'"):
         load_predictor(GpServeConfig(model=str(path), map=str(other)))
-    same = _map_of(WORLD, tmp_path / "same.npz")
+    same = map_of_world(WORLD, tmp_path / "same.npz")
     assert load_predictor(GpServeConfig(model=str(path), map=str(same))).world_id == NdtMap.load(same).world_id
 
 
@@ -144,7 +144,7 @@ def test_the_command_refuses_at_start_with_one_line(trained: tuple[PoseNet, dict
                                                     tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Another world, a corrupt file, a stage-1 model: exit 1 and one line naming the file, before any bus."""
     _, _, _, path = trained
-    other = _map_of("campus:0123456789abcdef", tmp_path / "other.npz")
+    other = map_of_world("campus:0123456789abcdef", tmp_path / "other.npz")
     broken = tmp_path / "broken.pt"
     broken.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     cfg = tiny_config()
