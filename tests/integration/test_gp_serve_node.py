@@ -2,7 +2,8 @@
 `hyloc bev` -> `hyloc gp serve` -> `hyloc mcl --init gp` on a loopback bus. One gp/seed per scan, each
 equal (1e-5 m) to the in-process prediction: BevAccumulator on the same scans and odometry, then
 SeedPredictor with the same model; mcl takes every seed (same world) and answers every scan, so
-lockstep never times out. The model is a tiny untrained one made here, for the bev node's geometry
+lockstep never times out. A garbage payload and a BEV of another geometry are counted, and the node
+goes on. The model is a tiny untrained one made here, for the bev node's geometry
 (the same BevConfig goes to both)."""
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import pytest
 import torch
 
 from common import topics
-from common.bus import Bus, BusConfig
+from common.bus import Bus, BusConfig, wait_for_subscribers
 from common.geometry import Pose
-from common.messages import PoseSeed
+from common.messages import BevImage, PoseSeed
 from common.nclt import NcltSession
 from common.splits import load_split, world_id
 from services.bev.core import BevAccumulator
@@ -63,6 +64,13 @@ def test_replay_bev_gp_serve_mcl_one_seed_per_scan_equal_to_in_process(tmp_path:
         conn = BusConfig.model_validate({"connect": [f"tcp/127.0.0.1:{port}"]})
         with Bus("tester", conn, token=False, handle_signals=False) as bus:
             out = bus.subscribe(bus.key(topics.GP_SEED), capacity=1024)
+            # bad input before the replay: a payload that does not decode and a BEV of another geometry;
+            # both are counted and the node goes on
+            pub = bus.publisher(bus.key(topics.BEV), block=True)
+            assert wait_for_subscribers(bus, pub.key, 20)
+            pub.put_raw(b"\x93garbage", "application/msgpack;BevImage/1")
+            pub.publish(BevImage(stamp_ns=1, image=np.zeros((20, 20), np.uint8), resolution_m=2.0, size_m=40.0,
+                                 z_min_m=BEV.z_min_m, z_max_m=BEV.z_max_m, n_scans=1, source_stamp_ns=1))
             time.sleep(0.5)  # the subscription reaches the router before the first seed
             rep = hyloc("replay", "nclt", "--data", str(root), "--session", DATE, "--lockstep",
                         "--lockstep-timeout", "20", "--no-progress", port=port)
@@ -79,7 +87,8 @@ def test_replay_bev_gp_serve_mcl_one_seed_per_scan_equal_to_in_process(tmp_path:
 
     assert "lockstep timeouts 0" in rep.output(), rep.output()
     assert [s.source_stamp_ns for s in seeds] == [t for t, _ in bevs], gp.output()[-3000:]
-    assert f"{N_SCANS} seeds, 0 BEVs refused" in gp.output() and "bad 0" in gp.output(), gp.output()[-3000:]
+    assert f"{N_SCANS} seeds, 1 BEVs refused" in gp.output() and "bad 2" in gp.output(), gp.output()[-3000:]
+    assert "BEV of scan 1: expected the model's BEV geometry 40x40 px" in gp.output(), gp.output()[-3000:]
     assert " 0 seeds of another world" in mcl.output(), mcl.output()[-3000:]
     assert f"{N_SCANS} updates" in mcl.output(), mcl.output()[-3000:]
     torch.set_num_threads(1)
