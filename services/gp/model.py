@@ -131,13 +131,39 @@ class PositionSVGP(gpytorch.models.ApproximateGP):
     def __init__(self, inducing: Tensor) -> None:
         m = inducing.shape[0]
         vd = gpytorch.variational.CholeskyVariationalDistribution(m, batch_shape=torch.Size([3]))
-        base = gpytorch.variational.VariationalStrategy(self, inducing, vd, learn_inducing_locations=True)
+        # jitter 1e-3 (gpytorch: 1e-4 in float32): neighbouring frames give nearly equal inducing points
+        base = gpytorch.variational.VariationalStrategy(self, inducing, vd, learn_inducing_locations=True,
+                                                        jitter_val=1e-3)
         super().__init__(gpytorch.variational.IndependentMultitaskVariationalStrategy(base, num_tasks=3))
         self.mean_module = gpytorch.means.ConstantMean(batch_shape=torch.Size([3]))
         self.covar_module = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel())
 
     def forward(self, x: Tensor) -> gpytorch.distributions.MultivariateNormal:
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+def farthest_points(feats: Tensor, m: int) -> Tensor:
+    """m rows of feats (N, D) spread by greedy farthest-point sampling, from row 0 (deterministic).
+
+    With fewer than m distinct rows, the rest are copies moved by a seeded offset of 1e-2 of the median
+    spacing, so K_zz stays well conditioned."""
+    n = feats.shape[0]
+    chosen = [0]
+    d = torch.cdist(feats, feats[:1]).squeeze(1)
+    while len(chosen) < min(m, n):
+        i = int(torch.argmax(d))
+        if float(d[i]) <= 0.0:
+            break  # only duplicates left
+        chosen.append(i)
+        d = torch.minimum(d, torch.cdist(feats, feats[i:i + 1]).squeeze(1))
+    z = feats[chosen]
+    if len(chosen) < m:
+        g = torch.Generator(device="cpu").manual_seed(0)
+        nn_d = torch.cdist(z, z) + torch.diag(torch.full((len(chosen),), float("inf")))
+        scale = float(nn_d.min(1).values.median()) if len(chosen) > 1 else 1.0
+        extra = z[torch.arange(m - len(chosen)) % len(chosen)]
+        z = torch.cat([z, extra + 1e-2 * scale * torch.randn(extra.shape, generator=g).to(z)])
+    return z
 
 
 @dataclass
@@ -217,8 +243,9 @@ class PoseNet(nn.Module):
     def init_gp(self, feats: Tensor, noise: float = 0.01) -> None:
         """Start stage 2 from the stage-1 regressor, not from the prior (the GP is sensitive to its start).
 
-        feats (N, feature_dim): features of training frames; the M inducing points go to evenly spaced
-        ones. The RBF lengthscale is the median distance of one to its nearest neighbour; the (whitened)
+        feats (N, feature_dim): features of training frames; the M inducing points are M of them spread
+        by farthest-point sampling (no duplicates: a robot standing still gives identical frames). The
+        RBF lengthscale is the median distance of one to its nearest neighbour; the (whitened)
         variational mean is the stage-1 head's prediction there, its covariance small (0.01^2 I): near
         the training features the GP starts confident and as good as stage 1, far from them it reverts
         to the prior (unit variance in normalised units: the spread of the training positions).
@@ -226,8 +253,7 @@ class PoseNet(nn.Module):
         """
         base = self.gp.variational_strategy.base_variational_strategy
         m = base.inducing_points.shape[0]
-        idx = torch.linspace(0, feats.shape[0] - 1, m).round().long()
-        z = feats[idx].to(base.inducing_points)
+        z = farthest_points(feats.to(base.inducing_points), m)
         base.inducing_points.copy_(z)
         d = torch.cdist(z, z) + torch.diag(torch.full((m,), float("inf"), dtype=z.dtype, device=z.device))
         nn_d = d.min(1).values
@@ -236,8 +262,7 @@ class PoseNet(nn.Module):
         self.gp.covar_module.base_kernel.lengthscale = ls.clamp_min(1e-3)
         self.gp.covar_module.outputscale = torch.tensor(1.0)
         self.gp.mean_module.constant.zero_()
-        # jitter 1e-3: neighbouring frames give near-identical inducing points; keeps L^-1 tame
-        K = self.gp.covar_module(z).to_dense() + 1e-3 * torch.eye(m, dtype=z.dtype, device=z.device)
+        K = self.gp.covar_module(z).to_dense() + base.jitter_val * torch.eye(m, dtype=z.dtype, device=z.device)
         L = torch.linalg.cholesky(K)
         target = self.pos_head(z).T  # (3, M) stage-1 predictions, normalised
         vd = base._variational_distribution
@@ -266,12 +291,13 @@ class PoseNet(nn.Module):
             m = z.shape[0]
             zs = z / ls
             K = os_ * torch.exp(-0.5 * torch.cdist(zs, zs).square())
-            # as gpytorch: float32 jitter of the variational strategy, Cholesky in float64
+            # as gpytorch: the variational strategy's jitter, Cholesky in float64
             K = K + base.jitter_val * torch.eye(m, dtype=K.dtype, device=K.device)
             L = torch.linalg.cholesky(K)
             C = vd.chol_variational_covar.double().tril()
             self._gp_cache_val = {"zs": zs, "ls": ls, "os": os_, "L": L, "m": vd.variational_mean.double().T,
-                                  "C": C, "const": self.gp.mean_module.constant.double().reshape(3)}
+                                  "C": C, "const": self.gp.mean_module.constant.double().reshape(3),
+                                  "jitter": torch.tensor(base.jitter_val, dtype=torch.float64)}
             self._gp_cache_key = key
         return self._gp_cache_val
 
@@ -287,7 +313,7 @@ class PoseNet(nn.Module):
         W = torch.linalg.solve_triangular(c["L"], kzx, upper=False)  # (M, N)
         mean = W.T @ c["m"] + c["const"]  # (N, 3)
         CtW = c["C"].mT @ W  # (3, M, N)
-        var = c["os"] - W.square().sum(0) + CtW.square().sum(1)  # (3, N)
+        var = c["os"] + c["jitter"] - W.square().sum(0) + CtW.square().sum(1)  # (3, N); gpytorch jitters K_xx too
         return mean.to(f.dtype), var.T.clamp_min(0).to(f.dtype)
 
     @torch.no_grad()

@@ -152,9 +152,10 @@ def pose_errors(pred: Prediction, T_map_base: NDArray[np.float64]) -> tuple[NDAr
 @torch.no_grad()
 def init_inducing_points(net: PoseNet, frames: FrameSet, train_idx: NDArray[np.int64], crop_px: int,
                          device: torch.device) -> None:
-    """Stage 2 starts with the inducing points at the features of evenly spaced training frames."""
-    m = net.cfg.inducing_points
-    pick = train_idx[np.linspace(0, len(train_idx) - 1, m).round().astype(np.int64)]
+    """Stage 2 starts with the inducing points at features of training frames (candidates: up to 4 M evenly
+    spaced ones; `PoseNet.init_gp` spreads M of them by farthest-point sampling)."""
+    n = min(len(train_idx), 4 * net.cfg.inducing_points)
+    pick = train_idx[np.linspace(0, len(train_idx) - 1, n).round().astype(np.int64)]
     feats = []
     net.eval()
     for a in range(0, len(pick), 64):
