@@ -198,7 +198,8 @@ def test_map_build_cli_on_tiny_sim(tiny: TinySim, tmp_path: Path, capsys: pytest
     assert map_main(["info", str(tiny.map_path)]) == 0
     assert json.loads(capsys.readouterr().out)["world_id"] == m.world_id
     assert map_main(["build", "--dump-config", "--resolution", "0.5", "2"]) == 0
-    assert json.loads(capsys.readouterr().out)["resolutions"] == [0.5, 2.0]
+    dumped = json.loads(capsys.readouterr().out)  # every flag, the map's own config nested under "map"
+    assert dumped["map"]["resolutions"] == [0.5, 2.0] and dumped["progress"] is True and dumped["png"] is True
     rc = map_main(["build", "--data", str(tmp_path / "nowhere"), "--split", str(tiny.split), "-o",
                    str(tmp_path / "x.npz"), "--no-progress"])
     assert rc == 1 and "hyloc: error:" in capsys.readouterr().err
