@@ -11,6 +11,9 @@ Sections:
   full window: the accumulator's two passes over coordinate rows (move, vectorised; render) against one
   fused pass over (N, 3) points (move and render together: what the accumulator was first).
 - gp: System 1 inference per frame, batch 1, one thread, against the backbone alone (bench_gp_inference).
+- gp_serve: what `hyloc gp serve` computes per BEV (SeedPredictor.predict on a full `small` BEV: centre crop,
+  network + GP, the seed's float64 fields; then also the PoseSeed encoded) against PoseNet.predict on the
+  crop alone, same network, same run (bench_seed_serving).
 
     .venv/bin/python bench/gp.py [--data DIR] [--updates 60] [--json] [--png bench/bev_examples.png]
 """
@@ -292,6 +295,63 @@ def bench_gp_inference(model_path: str | None, frames: int = 100) -> dict[str, A
             "target_ms": 10.0, "target_met": full["cpu_median_ms"] <= 10.0}
 
 
+def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
+    """The serve node's per-BEV compute (its latency_ms) against the bare model call, one torch thread.
+
+    A fresh `small` network (stage 2, GP at random features) wrapped in services.gp.serve.SeedPredictor
+    with the checkpoint metadata training writes; input a 200 x 200 BEV of the `small` preset, ~20 %
+    occupied. Thread CPU median / p90 over `frames` calls each (the three interleaved), after 5 warm-up rounds.
+    """
+    import torch
+
+    from common.messages import PoseSeed
+    from services.gp.config import preset
+    from services.gp.model import PoseNet
+    from services.gp.serve import SeedPredictor, model_input
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    cfg = preset("small")
+    bev_cfg = BevConfig.from_preset("small")
+    net = PoseNet(cfg.model)
+    with torch.no_grad():
+        net.init_gp(net.features(torch.randint(0, 255, (cfg.model.inducing_points, 1, cfg.crop_px, cfg.crop_px),
+                                                dtype=torch.uint8))[0])
+    net.stage = 2
+    meta = {"world_id": "bench:0", "config": cfg.model_dump(mode="json"),
+            "bev_config": json.loads(bev_cfg.model_dump_json()), "complete": True}
+    sp = SeedPredictor(net, meta, "fresh small preset")
+    rng = np.random.default_rng(0)
+    image = np.where(rng.random((bev_cfg.pixels, bev_cfg.pixels)) < 0.2,
+                     rng.integers(1, 256, (bev_cfg.pixels, bev_cfg.pixels)), 0).astype(np.uint8)
+    geo = {"resolution_m": bev_cfg.resolution_m, "size_m": bev_cfg.size_m, "z_min_m": bev_cfg.z_min_m,
+           "z_max_m": bev_cfg.z_max_m}
+    crop = model_input(image[None], sp.crop_px)
+
+    def seed_and_encode() -> bytes:
+        return sp.predict(image, source_stamp_ns=1, **geo).message(1.0).encode()
+
+    def seed() -> object:
+        return sp.predict(image, source_stamp_ns=1, **geo)
+
+    calls = {"model_predict": lambda: net.predict(crop), "seed_predictor": seed,
+             "seed_predictor_and_encode": seed_and_encode}
+    cpu: dict[str, list[float]] = {k: [] for k in calls}
+    for i in range(frames + 5):  # interleaved, so load changes on the shared machine hit all three alike
+        for k, fn in calls.items():
+            c0 = time.thread_time()
+            fn()
+            if i >= 5:
+                cpu[k].append((time.thread_time() - c0) * 1e3)
+    st = {k: {"cpu_median_ms": float(np.median(v)), "cpu_p90_ms": float(np.percentile(v, 90))} for k, v in cpu.items()}
+    model_only, serve, serve_encode = st["model_predict"], st["seed_predictor"], st["seed_predictor_and_encode"]
+    assert PoseSeed.decode(seed_and_encode()).world_id == "bench:0"
+    return {"bev_px": bev_cfg.pixels, "crop_px": sp.crop_px, "torch_threads": 1, "model_predict": model_only,
+            "seed_predictor": serve, "seed_predictor_and_encode": serve_encode,
+            "overhead_ms": serve["cpu_median_ms"] - model_only["cpu_median_ms"],
+            "target_ms": 10.0, "target_met": serve["cpu_median_ms"] <= 10.0}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="/tmp/hyloc_bench_gp", help="cache folder for the simulated session")
@@ -326,6 +386,11 @@ def main() -> int:
           f"{g['full']['cpu_median_ms']:.2f} ms CPU median (p90 {g['full']['cpu_p90_ms']:.2f}, wall "
           f"{g['full']['wall_median_ms']:.2f}), backbone alone {g['backbone_only']['cpu_median_ms']:.2f} ms "
           f"({g['full_over_backbone']:.2f}x); target 10 ms {'met' if g['target_met'] else 'NOT met'}")
+    sv = figures["gp_serve"] = bench_seed_serving(args.gp_frames)
+    print(f"gp serve per BEV ({sv['bev_px']} px -> {sv['crop_px']} px crop): SeedPredictor "
+          f"{sv['seed_predictor']['cpu_median_ms']:.2f} ms CPU median (p90 {sv['seed_predictor']['cpu_p90_ms']:.2f}), "
+          f"+ PoseSeed encode {sv['seed_predictor_and_encode']['cpu_median_ms']:.2f} ms, model.predict alone "
+          f"{sv['model_predict']['cpu_median_ms']:.2f} ms (overhead {sv['overhead_ms']:.3f} ms)")
     if args.png:
         bev_examples_png(scans, poses, stamps, Path(args.png))
         print(f"wrote {args.png}")
