@@ -55,9 +55,10 @@ def test_bounded_error_on_held_out_route_frames(trained: tuple[PoseNet, FrameSet
 
 
 def test_variance_is_larger_far_from_training_poses(trained: tuple[PoseNet, FrameSet, Any, Path]) -> None:
-    """The GP's latent variance (its uncertainty about the mean) is about twice as large on frames >= 60 m
-    from the route as on held-out route frames (measured: median 2.3 vs 4.1 m^2); the predictive variance
-    (latent + the learned per-axis noise, ~19 m^2 here: the seed's covariance) is larger there too."""
+    """The GP's latent variance (its uncertainty about the mean) is larger on frames >= 60 m from the route
+    than on held-out route frames (measured: median 2.3 vs 3.8 m^2, 1.6x; the far minimum 2.6 is under the
+    near p90 2.8, so the bound is on medians); the predictive variance (latent + the learned per-axis noise,
+    ~13 m^2 here: the seed's covariance) is larger there too (15.5 vs 16.9 m^2)."""
     net, frames, world, _ = trained
     cfg = tiny_config()
     _, val_idx = split_train_val(frames, cfg.val_every)
@@ -83,7 +84,7 @@ def test_variance_is_larger_far_from_training_poses(trained: tuple[PoseNet, Fram
 
 
 def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
-    """2 epochs straight == 1 epoch, interrupted, then --resume for the rest (bit-identical parameters)."""
+    """2 epochs straight == 1 epoch, interrupted, then resume for the rest (bit-identical parameters)."""
     world = world_points(3, 120.0)
     frames = frames_at(world, route_poses(80))
     cfg = tiny_config(stage1={"epochs": 1, "lr": 3e-3}, stage2={"epochs": 1, "lr": 1e-2}, batch_size=8)
