@@ -8,8 +8,15 @@ from collections.abc import Sequence
 
 from common.bus import add_bus_arguments
 from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
-from services.replayer.config import ReplayConfig
+from services.replayer.config import ReplayConfig, parse_kidnap
 from services.replayer.core import parse_rate
+
+
+def _kidnap_arg(text: str) -> tuple[float, float]:
+    try:
+        return parse_kidnap(text)
+    except ValueError as e:  # argparse shows an ArgumentTypeError's own message
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _add_timing(p: argparse.ArgumentParser) -> None:
@@ -53,6 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--data", metavar="DIR", help="NCLT root (any layout of NCLT_FORMAT.md; required)")
     n.add_argument("--session", metavar="D", help="session date, e.g. 2012-02-12 (required)")
     n.add_argument("--topics", nargs="+", metavar="K", help="key expressions to replay (default: all)")
+    k = n.add_argument_group("kidnapping (DESIGN §6: stamps stay monotonic, odometry continuous; each jump is "
+                             "announced only in replay/status events)")
+    k.add_argument("--kidnap", type=_kidnap_arg, nargs="+", action="extend", metavar="AT_S:TO_S",
+                   help="at AT_S seconds after the first scan, jump to the scan at TO_S (repeatable)")
+    k.add_argument("--kidnap-every", type=float, metavar="S",
+                   help="also jump every S seconds of play since the previous jump, to a target drawn "
+                        "uniformly later in the session")
+    k.add_argument("--kidnap-seed", type=int, metavar="N", help="seed of the --kidnap-every targets (default 0)")
+    k.add_argument("--kidnap-min-jump", type=float, metavar="S",
+                   help="a --kidnap-every jump skips at least S seconds (default 10)")
     _add_timing(n)
     add_bus_arguments(n)
     add_common_arguments(n)
@@ -65,7 +82,9 @@ def _main(argv: Sequence[str] | None) -> int:
         "source": args.source, "file": getattr(args, "file", None), "data": getattr(args, "data", None),
         "session": getattr(args, "session", None), "rate": args.rate, "start_s": args.start, "end_s": args.end,
         "loop": args.loop, "topics": args.topics, "wait_subscribers_s": args.wait_subscribers,
-        "lockstep": args.lockstep, "lockstep_timeout_s": args.lockstep_timeout, "progress": args.progress})
+        "lockstep": args.lockstep, "lockstep_timeout_s": args.lockstep_timeout, "progress": args.progress,
+        "kidnap": getattr(args, "kidnap", None), "kidnap_every_s": getattr(args, "kidnap_every", None),
+        "kidnap_seed": getattr(args, "kidnap_seed", None), "kidnap_min_jump_s": getattr(args, "kidnap_min_jump", None)})
     bus_cfg = resolve_bus(args)
     if maybe_dump(cfg, args, bus_cfg):
         return 0
@@ -80,7 +99,14 @@ def _main(argv: Sequence[str] | None) -> int:
         from common.nclt import NcltSession
         from services.replayer.nclt_source import NcltSource
         assert cfg.data is not None and cfg.session is not None
-        source = NcltSource(NcltSession.open(cfg.data, cfg.session), bus_cfg.robot)
+        session = NcltSession.open(cfg.data, cfg.session)
+        plan = None
+        if cfg.kidnaps:  # planned before the bus: a jump beyond the session fails without touching it
+            from services.replayer.kidnap import kidnapped_sequence
+            plan = kidnapped_sequence(session.stamps_ns, session.T_odom_base, session.T_map_base,
+                                      at_to_s=cfg.kidnap, every_s=cfg.kidnap_every_s,
+                                      min_jump_s=cfg.kidnap_min_jump_s, seed=cfg.kidnap_seed)
+        source = NcltSource(session, bus_cfg.robot, plan)
     return run_replay(cfg, bus_cfg, source)
 
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
+import math
 from typing import Any, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from services.replayer.core import ReplayTimingConfig
 
@@ -21,6 +23,37 @@ class ReplayConfig(ReplayTimingConfig):
                                               "(as fast as the slowest service: rate is then max)")
     lockstep_timeout_s: float = Field(10.0, gt=0, description="under lockstep, go on after this long without a pose")
     progress: bool = Field(True, description="show a progress bar")
+    kidnap: list[tuple[float, float]] = Field(
+        default_factory=list, description="nclt: kidnap jumps [AT_S, TO_S] (--kidnap AT_S:TO_S), seconds from the "
+                                          "session's first scan: at AT_S the replay jumps to the scan at TO_S")
+    kidnap_every_s: float | None = Field(None, gt=0, description="nclt: also kidnap every S seconds of play since "
+                                                                 "the previous jump (--kidnap-every)")
+    kidnap_seed: int = Field(0, ge=0, description="nclt: seed of the --kidnap-every targets (--kidnap-seed)")
+    kidnap_min_jump_s: float = Field(10.0, ge=0, description="nclt: a --kidnap-every jump skips at least this many "
+                                                             "seconds (--kidnap-min-jump)")
+
+    @field_validator("kidnap", mode="before")
+    @classmethod
+    def _kidnap_pairs(cls, v: Any) -> Any:
+        # "AT:TO" strings as on the command line, or [AT, TO] pairs as --dump-config writes them
+        if isinstance(v, list):
+            return [parse_kidnap(e) if isinstance(e, str) else e for e in v]
+        return v
+
+    @field_validator("kidnap")
+    @classmethod
+    def _kidnap_plan(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        for at, to in v:
+            if not (math.isfinite(at) and math.isfinite(to)) or at <= 0:
+                raise ValueError(f"--kidnap {at:g}:{to:g}: the jump must be a finite time after the first scan (> 0 s)")
+            if to <= at:
+                raise ValueError(f"--kidnap {at:g}:{to:g}: the target ({to:g} s) must be after the jump ({at:g} s)")
+        pairs = sorted(v)
+        for (a0, t0), (a1, t1) in itertools.pairwise(pairs):
+            if a1 <= t0:
+                raise ValueError(f"--kidnap {a0:g}:{t0:g} and {a1:g}:{t1:g} overlap: a jump must come after the "
+                                 f"previous target")
+        return pairs
 
     @model_validator(mode="before")
     @classmethod
@@ -36,4 +69,21 @@ class ReplayConfig(ReplayTimingConfig):
         missing = [k for k in need if not getattr(self, k)]
         if missing:
             raise ValueError(f"replay {self.source} needs {' and '.join(missing)}")
+        if self.source == "mcap" and (self.kidnap or self.kidnap_every_s is not None):
+            raise ValueError("--kidnap/--kidnap-every: only replay nclt kidnaps (a recording replays as recorded)")
         return self
+
+    @property
+    def kidnaps(self) -> bool:
+        return bool(self.kidnap) or self.kidnap_every_s is not None
+
+
+def parse_kidnap(text: str) -> tuple[float, float]:
+    """`AT_S:TO_S` (seconds from the session's first scan) -> (at_s, to_s); ValueError otherwise."""
+    a, sep, b = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return float(a), float(b)
+    except ValueError:
+        raise ValueError(f"--kidnap: expected AT_S:TO_S (e.g. 20:65), found {text!r}") from None

@@ -23,7 +23,8 @@ from common.topics import key_matches
 class ReplayItem:
     """One message to publish: its sensor time t_ns (the clock of the timeline), the full key, and
     either payload bytes (MCAP: byte-identical) or a factory `build(shift_ns, pass_index)` that makes
-    the message with stamps shifted by `shift_ns` (NCLT looping)."""
+    the message with stamps shifted by `shift_ns` (NCLT looping). `event`: a replay/status event this
+    item starts (a kidnap jump: its `stamp_ns` unshifted), announced once however many items carry it."""
 
     t_ns: int
     key: str
@@ -31,6 +32,7 @@ class ReplayItem:
     encoding: str = ""
     build: Callable[[int, int], Any] | None = field(default=None, compare=False)
     is_scan: bool = False
+    event: dict[str, Any] | None = field(default=None, compare=False)
 
 
 class ReplayTimingConfig(ServiceConfig):

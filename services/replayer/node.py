@@ -156,6 +156,9 @@ def summary_line(node: ReplayNode) -> str:
             f"bad {t['bad']}; skipped {len(node.skipped)} corrupt, replay/status {t['out'] - node.published}")
     if node._poses is not None:
         line += f", lockstep timeouts {node.lockstep_timeouts}"
+    kidnaps = sum(e.get("type") == "kidnap" for e in node.events)
+    if kidnaps:
+        line += f", kidnaps {kidnaps}"
     if node.total is not None and not node.finished:
         line += f"; stopped early after {node.published} of {node.total}"
     return line
@@ -186,11 +189,18 @@ def run_replay(cfg: ReplayConfig, bus_cfg: BusConfig, source: ReplaySource) -> i
         pace = "in lockstep" if cfg.lockstep else f"at rate {cfg.rate or 'max'}"
         print(f"replayer: {source.describe()}; {total} messages {pace} ({bus.endpoints()})", flush=True)
         last_pass = [0]
+        announced: set[tuple[int, int]] = set()  # (pass, stamp) of the item events already in replay/status
 
         def on_published(s: Scheduled) -> None:
             if s.pass_index != last_pass[0]:
                 last_pass[0] = s.pass_index
                 node.events.append({"type": "loop", "pass": s.pass_index, "stamp_ns": s.item.t_ns + s.shift_ns})
+            ev = s.item.event
+            if ev is not None and (s.pass_index, ev["stamp_ns"]) not in announced:
+                # a kidnap: in replay/status at once (evaluation pairs it with the scan by stamp_ns)
+                announced.add((s.pass_index, ev["stamp_ns"]))
+                node.events.append({**ev, "stamp_ns": ev["stamp_ns"] + s.shift_ns, "pass": s.pass_index})
+                node.status("playing")
 
         try:
             return node.run(Timeline(source, cfg), wait_key=source.wait_key(cfg), wait_s=cfg.wait_subscribers_s,
