@@ -70,8 +70,10 @@ class GpTrainConfig(ServiceConfig):
     bev_scans: int = Field(default=10, ge=1)
     #: side of the square training crop and of the centre crop at inference, pixels
     crop_px: int = Field(default=150, ge=8)
-    #: rotation augmentation about the robot: uniform in +-max_rotation_deg, with the matching yaw shift
-    max_rotation_deg: float = Field(default=180.0, ge=0, le=180)
+    #: rotation augmentation about the robot: uniform in +-max_rotation_deg, with the matching yaw shift.
+    #: Off by default (the paper crops only): on the small world +-30 deg slowed learning on 2 cores
+    #: (bench/RESULTS.md, System 1); worth it where test sessions drive streets the other way round.
+    max_rotation_deg: float = Field(default=0.0, ge=0, le=180)
     #: weight of the angular loss 1 - <q^, q>^2 against the position error in metres. Not given in the
     #: paper. 1 - <q^,q>^2 = sin^2(theta/2): 10 makes 3 deg weigh like ~7 mm; small, but its gradient
     #: reaches the separate quaternion branch untouched by the position term.
@@ -82,9 +84,11 @@ class GpTrainConfig(ServiceConfig):
     #: every val_every-th training frame is held out for the per-epoch validation error
     val_every: int = Field(default=10, ge=2)
     #: only every frame_stride-th scan of a session becomes a training frame (consecutive scans overlap)
-    frame_stride: int = Field(default=2, ge=1)
-    batch_size: int = Field(default=32, ge=1)
-    stage1: StageConfig = Field(default_factory=lambda: StageConfig.model_validate({"epochs": 30, "lr": 1e-3}))
+    #: (4 = about 1 m of driving between frames on the simulated campus)
+    frame_stride: int = Field(default=4, ge=1)
+    #: the GLOBAL batch (pairs), split over DDP processes
+    batch_size: int = Field(default=16, ge=1)
+    stage1: StageConfig = Field(default_factory=lambda: StageConfig.model_validate({"epochs": 60, "lr": 3e-3}))
     stage2: StageConfig = Field(default_factory=lambda: StageConfig.model_validate({"epochs": 10, "lr": 1e-2}))
     stage2_fc_lr_scale: float = Field(default=0.1, gt=0)
     stage2_context_lr_scale: float = Field(default=0.01, gt=0)
@@ -101,7 +105,7 @@ PAPER: dict[str, object] = {
                            "widths": [256, 512, 1024, 2048], "blocks": [3, 4, 6, 3], "norm_groups": 32},
               "context_layers": 6, "context_width": 128, "pool": 10, "mlp": [4096, 4096, 128], "feature_dim": 128,
               "inducing_points": 350},
-    "bev_preset": "paper", "crop_px": 300, "batch_size": 16,
+    "bev_preset": "paper", "crop_px": 300, "batch_size": 16, "frame_stride": 1,
     "stage1": {"epochs": 200, "lr": 1e-4, "lr_decay": 0.95, "lr_floor": 1e-7, "grad_clip": 5.0},
     "stage2": {"epochs": 100, "lr": 1e-3, "lr_decay": 0.95, "lr_floor": 1e-7, "grad_clip": 5.0},
     "stage2_fc_lr_scale": 0.1, "stage2_context_lr_scale": 0.01,
