@@ -15,10 +15,10 @@ import pytest
 from common.config import build_config
 from common.errors import ConfigError
 from common.geometry import invert_transform
-from common.messages import Odometry, PointCloud, PoseStamped
+from common.messages import Message, Odometry, PointCloud, PoseStamped
 from common.nclt import NcltSession
 from services.replayer.config import ReplayConfig, parse_kidnap
-from services.replayer.core import ReplayTimingConfig, Timeline
+from services.replayer.core import ReplayTimingConfig, Scheduled, Timeline
 from services.replayer.kidnap import Jump, kidnapped_sequence, plan_jumps, play_sequence, resolve_jump
 from services.replayer.nclt_source import NcltSource
 from tests.support.handmade_nclt import write_session
@@ -29,6 +29,11 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> NcltSession:
     """60 scans at 5 Hz (11.8 s), 1 m/s north with a yaw wobble, odometry with 2 % scale drift."""
     root = write_session(tmp_path_factory.mktemp("kidnap") / "nclt", n_scans=60)
     return NcltSession.open(root, "2012-02-12")
+
+
+def build(x: Scheduled) -> Message:
+    assert x.item.build is not None
+    return x.item.build(x.shift_ns, x.pass_index)
 
 
 def rel(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
@@ -195,7 +200,7 @@ def test_config_dump_reads_back(tmp_path: Path) -> None:
 def test_nclt_source_plays_the_plan_with_its_event(session: NcltSession) -> None:
     s = session
     p = kidnapped_sequence(s.stamps_ns, s.T_odom_base, s.T_map_base, at_to_s=[(2.1, 5.0)])
-    out = [(x, x.item.build(x.shift_ns, x.pass_index)) for x in Timeline(NcltSource(s, plan=p),
+    out = [(x, build(x)) for x in Timeline(NcltSource(s, plan=p),
                                                                          ReplayTimingConfig(rate=None))]
     msgs = [m for _, m in out]
     assert [m.stamp_ns for m in msgs] == sorted(m.stamp_ns for m in msgs)
@@ -211,7 +216,7 @@ def test_nclt_source_plays_the_plan_with_its_event(session: NcltSession) -> None
     assert {k.rsplit("/", 1)[-1] for k, _ in carriers} == {"odom", "ground_truth", "points"}
     # looped, the kidnapped pass stays monotonic with continuous odometry at the wrap
     src = NcltSource(s, plan=p)
-    looped = [x.item.build(x.shift_ns, x.pass_index) for x, _ in zip(
+    looped = [build(x) for x, _ in zip(
         Timeline(src, ReplayTimingConfig(rate=None, loop=True)), range(2 * len(src.stamps)), strict=False)]
     assert all(a.stamp_ns <= b.stamp_ns for a, b in itertools.pairwise(looped))
     so = [m.T_odom_base.matrix() for m in looped if isinstance(m, Odometry) and m.covariance is None]

@@ -14,23 +14,28 @@ from services.replayer.core import ReplayTimingConfig
 class ReplayConfig(ReplayTimingConfig):
     """Every flag of `hyloc replay`, so --dump-config shows it and --config FILE sets it."""
 
-    source: Literal["nclt", "mcap"] = Field("nclt", description="what to replay")
-    file: str | None = Field(None, description="mcap: the recording")
-    data: str | None = Field(None, description="nclt: the NCLT root (any layout of NCLT_FORMAT.md)")
-    session: str | None = Field(None, description="nclt: the session date, e.g. 2012-02-12")
-    wait_subscribers_s: float = Field(5.0, ge=0, description="wait this long for a subscriber before starting")
-    lockstep: bool = Field(False, description="publish the next scan only after the mcl/pose of the previous one "
-                                              "(as fast as the slowest service: rate is then max)")
-    lockstep_timeout_s: float = Field(10.0, gt=0, description="under lockstep, go on after this long without a pose")
-    progress: bool = Field(True, description="show a progress bar")
+    source: Literal["nclt", "mcap"] = Field(default="nclt", description="what to replay")
+    file: str | None = Field(default=None, description="mcap: the recording")
+    data: str | None = Field(default=None, description="nclt: the NCLT root (any layout of NCLT_FORMAT.md)")
+    session: str | None = Field(default=None, description="nclt: the session date, e.g. 2012-02-12")
+    wait_subscribers_s: float = Field(default=5.0, ge=0,
+                                      description="wait this long for a subscriber before starting")
+    lockstep: bool = Field(default=False,
+                           description="publish the next scan only after the mcl/pose of the previous one "
+                                       "(as fast as the slowest service: rate is then max)")
+    lockstep_timeout_s: float = Field(default=10.0, gt=0,
+                                      description="under lockstep, go on after this long without a pose")
+    progress: bool = Field(default=True, description="show a progress bar")
     kidnap: list[tuple[float, float]] = Field(
         default_factory=list, description="nclt: kidnap jumps [AT_S, TO_S] (--kidnap AT_S:TO_S), seconds from the "
                                           "session's first scan: at AT_S the replay jumps to the scan at TO_S")
-    kidnap_every_s: float | None = Field(None, gt=0, description="nclt: also kidnap every S seconds of play since "
-                                                                 "the previous jump (--kidnap-every)")
-    kidnap_seed: int = Field(0, ge=0, description="nclt: seed of the --kidnap-every targets (--kidnap-seed)")
-    kidnap_min_jump_s: float = Field(10.0, ge=0, description="nclt: a --kidnap-every jump skips at least this many "
-                                                             "seconds (--kidnap-min-jump)")
+    kidnap_every_s: float | None = Field(default=None, gt=0,
+                                         description="nclt: also kidnap every S seconds of play since the previous "
+                                                     "jump (--kidnap-every)")
+    kidnap_seed: int = Field(default=0, ge=0, description="nclt: seed of the --kidnap-every targets (--kidnap-seed)")
+    kidnap_min_jump_s: float = Field(default=10.0, ge=0,
+                                     description="nclt: a --kidnap-every jump skips at least this many seconds "
+                                                 "(--kidnap-min-jump)")
 
     @field_validator("kidnap", mode="before")
     @classmethod

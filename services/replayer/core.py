@@ -38,11 +38,11 @@ class ReplayItem:
 class ReplayTimingConfig(ServiceConfig):
     """--rate R|max, --start/--end (seconds from the first item), --loop, --topics."""
 
-    rate: float | None = Field(1.0, description="1.0 = real time; null = as fast as possible (--rate max)")
-    start_s: float = Field(0.0, ge=0)
-    end_s: float | None = Field(None, gt=0)
+    rate: float | None = Field(default=1.0, description="1.0 = real time; null = as fast as possible (--rate max)")
+    start_s: float = Field(default=0.0, ge=0)
+    end_s: float | None = Field(default=None, gt=0)
     loop: bool = False
-    topics: list[str] | None = Field(None, description="key expressions to replay (default: all)")
+    topics: list[str] | None = Field(default=None, description="key expressions to replay (default: all)")
 
     @field_validator("rate", mode="before")
     @classmethod
