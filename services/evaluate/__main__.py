@@ -15,7 +15,7 @@ import numpy as np
 from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
 from common.errors import ConfigError, ModelError
 from common.log import get_logger
-from services.evaluate.config import System1EvalConfig
+from services.evaluate.config import LocalisationEvalConfig, System1EvalConfig
 
 log = get_logger("evaluate")
 
@@ -30,6 +30,19 @@ median and mean translation and rotation error, share within 5 m, frames) and Fi
 mean / median error per bin of the predicted uncertainty ‖σ²x, σ²y, σ²z‖₂) as table1.json (DESIGN §8) and
 table1.md, an error CDF per session (system1_error_cdf.png) and the error against the predicted uncertainty
 (system1_uncertainty.png). A model of another world (dataset root or training dates) is refused.
+
+  hyloc evaluate localisation --data DIR [--split SPLIT] --map MAP --model MODEL --methods gp,fixed,uniform,sc
+                              --attempts N -o OUTDIR [--workers W] [--seed S] [--max-updates 140] [--kidnaps N]
+
+`localisation` is the paper's Table II: attempts start at frames drawn uniformly over the test sessions (the
+BEV window before the start is available), the same for every method; each runs up to --max-updates updates of
+BEV + seed + NDT-MCL and succeeds when the estimate comes within 0.75 m (held: it stays there 10 more updates).
+Methods: gp (System 1's seeds), fixed (their mean with the fixed covariance), uniform (the paper's baseline,
+optionally on the first --uniform-attempts), sc (fixed mode seeded by Scan Context, bench/scancontext.py).
+Times are CPU seconds on one thread per worker; results do not depend on --workers. OUTDIR gets table2.json
+(DESIGN §8), table2.md (the paper's rows beside), attempts.jsonl and PNGs (time per session, time CDF with
+failures censored). --kidnaps N adds N attempts that jump within the session after --kidnap-after updates.
+A map or model of another world is refused.
 """
 
 
@@ -49,7 +62,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, metavar="T", help="torch CPU threads (default 1)")
     s.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress")
     add_common_arguments(s)
+    loc = sub.add_parser("localisation", help="System 1 + System 2: Table II", description=DESCRIPTION,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    loc.add_argument("--data", metavar="DIR", help="NCLT root (real or simulated)")
+    loc.add_argument("--split", metavar="SPLIT", help="split file (default: the shipped paper split)")
+    loc.add_argument("--map", metavar="MAP", help="NDT map of the same world (hyloc map build)")
+    loc.add_argument("--model", metavar="MODEL", help="trained System 1 model (needed by gp and fixed)")
+    loc.add_argument("--methods", type=_methods, metavar="M,M", help="comma-separated of gp, fixed, uniform, sc "
+                     "(default gp,fixed,uniform)")
+    loc.add_argument("--attempts", type=int, metavar="N", help="attempts, the same for every method (default 100)")
+    loc.add_argument("--uniform-attempts", type=int, metavar="N", help="uniform on the first N attempts only")
+    loc.add_argument("-o", "--out", metavar="OUTDIR", help="output folder")
+    loc.add_argument("--workers", type=int, metavar="W", help="worker processes (default 1)")
+    loc.add_argument("--seed", type=int, metavar="S", help="base seed (default 0)")
+    loc.add_argument("--max-updates", type=int, metavar="U", help="updates per attempt (default 140)")
+    loc.add_argument("--kidnaps", type=int, metavar="N", help="extra attempts with a kidnap (default 0)")
+    loc.add_argument("--kidnap-after", type=int, metavar="U", help="updates before the kidnap's jump (default 70)")
+    loc.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress")
+    add_common_arguments(loc)
     return p
+
+
+def _methods(text: str) -> list[str]:
+    return [m.strip() for m in text.split(",") if m.strip()]
 
 
 def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
@@ -104,8 +139,31 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
     return doc
 
 
+def _localisation(args: argparse.Namespace) -> int:
+    from services.evaluate.localisation import METHOD_LABEL, evaluate_localisation
+
+    overrides = {k: getattr(args, k) for k in ("data", "split", "map", "model", "methods", "attempts",
+                                                "uniform_attempts", "out", "workers", "seed", "max_updates",
+                                                "kidnaps", "kidnap_after", "progress")}
+    cfg = resolve_config(LocalisationEvalConfig, args, overrides)
+    if maybe_dump(cfg, args):
+        return 0
+    if not (cfg.data and cfg.map and cfg.out):
+        raise ConfigError("hyloc evaluate localisation: --data DIR, --map MAP and -o OUTDIR are required")
+    doc = evaluate_localisation(cfg)
+    for m, f in doc["methods"].items():
+        med = "-" if f["median_time_s"] is None else f"{f['median_time_s']:.3f}"
+        print(f"evaluate localisation: {METHOD_LABEL.get(m, m)}: {f['attempts']} attempts, success "
+              f"{100 * (f['success_rate'] or 0):.1f} %, held {100 * (f['held_success_rate'] or 0):.1f} %, median "
+              f"{med} s, false localised {100 * (f['false_localised_rate'] or 0):.1f} %")
+    print(f"evaluate localisation: -> {Path(cfg.out) / 'table2.json'}")
+    return 0
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
+    if args.what == "localisation":
+        return _localisation(args)
     overrides = {k: getattr(args, k) for k in ("data", "split", "model", "out", "stride", "cache", "batch",
                                                 "threads", "progress")}
     cfg = resolve_config(System1EvalConfig, args, overrides)

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Any, Literal
+
 from pydantic import Field
 
 from common.config import ServiceConfig
+from services.mcl.config import MclConfig
+
+Method = Literal["gp", "fixed", "uniform", "sc"]
+DEFAULT_METHODS: tuple[Method, ...] = ("gp", "fixed", "uniform")
 
 
 class System1EvalConfig(ServiceConfig):
@@ -18,4 +24,31 @@ class System1EvalConfig(ServiceConfig):
     cache: str | None = Field(None, description="BEV frame cache folder (null: bev_cache/ beside the model)")
     batch: int = Field(64, ge=1, description="frames per forward pass")
     threads: int = Field(1, ge=1, description="torch CPU threads")
+    progress: bool = Field(True, description="show progress")
+
+
+class LocalisationEvalConfig(ServiceConfig):
+    """`hyloc evaluate localisation`: the paper's Table II protocol (DESIGN §7 evaluate) on the test sessions."""
+
+    data: str | None = Field(None, description="NCLT root (real or simulated)")
+    split: str | None = Field(None, description="split file (null: the shipped paper split)")
+    map: str | None = Field(None, description="NDT map of the same world (hyloc map build)")
+    model: str | None = Field(None, description="trained System 1 model (hyloc gp train); gp and fixed seed from it")
+    out: str | None = Field(None, description="output folder: table2.json, table2.md, attempts.jsonl, PNGs")
+    methods: list[Method] = Field(
+        default_factory=lambda: list(DEFAULT_METHODS), min_length=1,
+        description="gp, fixed (System 1's mean, fixed covariance), uniform (the paper's baseline), sc (the "
+                    "filter in fixed mode seeded by Scan Context, bench/scancontext.py)")
+    attempts: int = Field(100, ge=1, description="attempts, the same starts for every method")
+    uniform_attempts: int | None = Field(None, ge=1,
+                                         description="uniform runs only the first N attempts (null: all of them)")
+    max_updates: int = Field(140, ge=1, description="updates per attempt: success within these (the paper's 140)")
+    kidnaps: int = Field(0, ge=0, description="extra attempts with a kidnap (every method but uniform)")
+    kidnap_after: int = Field(70, ge=1, description="updates before the kidnap's jump")
+    kidnap_min_jump_m: float = Field(20.0, ge=0, description="the jump lands at least this far from where it left")
+    workers: int = Field(1, ge=1, description="worker processes (spawned; results do not depend on the count)")
+    seed: int = Field(0, description="base seed: start frames, kidnaps and each attempt's filter generator")
+    filter: MclConfig = Field(default_factory=MclConfig, description="the filter (init is set per method)")
+    sc: dict[str, Any] = Field(default_factory=dict,
+                               description="ScanContextConfig overrides for method sc (bench/scancontext.py)")
     progress: bool = Field(True, description="show progress")

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from services.evaluate.system1 import BIN_EDGES, WITHIN_M
+
+if TYPE_CHECKING:  # the attempt module loads torch; the figures only read its results
+    from services.evaluate.attempt import Outcome
 
 
 def error_cdf_png(trans_m: NDArray[np.float64], sessions: NDArray[np.str_], path: Path, title: str) -> Path:
@@ -62,6 +67,70 @@ def error_vs_uncertainty_png(trans_m: NDArray[np.float64], variance: NDArray[np.
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def time_per_session_png(outcomes: Sequence[Outcome], methods: Sequence[str], dates: Sequence[str], path: Path,
+                         title: str) -> Path:
+    """Table II's time to localise (CPU s, log y) per test session and method: each success a dot, the
+    session's median a bar; the success share under each group (failures have no time)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(7.5, 1.2 * len(dates) * max(len(methods), 1) / 2), 5))
+    width = 0.8 / max(len(methods), 1)
+    jitter = np.random.default_rng(0)  # fixed: the same figure for the same results
+    for mi, m in enumerate(methods):
+        for di, d in enumerate(dates):
+            rows = [o for o in outcomes if o.method == m and o.session == d]
+            t = np.asarray([o.time_s for o in rows if o.success and o.time_s is not None], np.float64)
+            x = di + (mi - (len(methods) - 1) / 2) * width
+            if len(t):
+                ax.scatter(x + jitter.uniform(-0.3, 0.3, len(t)) * width, np.maximum(t, 1e-4), s=6, alpha=0.4,
+                           color=f"C{mi}", label=m if di == 0 else None)
+                ax.hlines(float(np.median(t)), x - 0.4 * width, x + 0.4 * width, color=f"C{mi}", lw=2.5)
+            if rows:
+                ax.annotate(f"{100 * len(t) / len(rows):.0f}%", (x, 0.02), xycoords=("data", "axes fraction"),
+                            ha="center", fontsize=7, color=f"C{mi}")
+    ax.set_xticks(range(len(dates)), list(dates), rotation=30)
+    ax.set_yscale("log")
+    ax.set_ylabel("CPU time to localise (s)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def time_cdf_png(outcomes: Sequence[Outcome], methods: Sequence[str], path: Path, title: str) -> Path:
+    """CDF of the time to localise per method over all its attempts (log x): failures are censored (they never
+    arrive, so each curve ends at the method's success rate)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    for mi, m in enumerate(methods):
+        rows = [o for o in outcomes if o.method == m]
+        t = np.sort(np.asarray([o.time_s for o in rows if o.success and o.time_s is not None], np.float64))
+        if rows and len(t):
+            ax.step(np.maximum(np.r_[t[0], t], 1e-4), np.r_[0, np.arange(1, len(t) + 1)] / len(rows), where="post",
+                    color=f"C{mi}", label=f"{m} ({len(t)}/{len(rows)} localised)")
+    ax.set_xscale("log")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("CPU time to localise (s)")
+    ax.set_ylabel("share of attempts")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,0 +1,208 @@
+"""Table II's pieces against slow references: the kidnap re-basing of the inputs, one attempt's figures
+(services.evaluate.attempt.outcome), the aggregation (per-session rates, times of the successes only,
+Wilson intervals) and the plan (starts with room, kidnap jumps far enough, drawn from the seed alone)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.geometry import euler_to_matrix, invert_transform, make_transform
+from services.evaluate.attempt import (
+    HELD_UPDATES,
+    SUCCESS_M,
+    AttemptRows,
+    AttemptSpec,
+    Kidnap,
+    Outcome,
+    continuous_inputs,
+    outcome,
+    update_frames,
+)
+from services.evaluate.localisation import method_figures, plan_attempts, tasks_of, wilson
+
+STATUSES = ("initialising", "converging", "localised", "lost")
+
+
+def random_odometry(n: int, rng: np.random.Generator) -> np.ndarray:
+    T = [np.eye(4)]
+    for _ in range(n - 1):
+        T.append(T[-1] @ make_transform(euler_to_matrix(0, 0, rng.normal(0, 0.05)), rng.normal([0.3, 0, 0], 0.02)))
+    return np.stack(T)
+
+
+def test_a_kidnap_keeps_stamps_monotonic_and_odometry_continuous() -> None:
+    rng = np.random.default_rng(0)
+    n = 200
+    stamps = 1_000_000_000 + np.cumsum(rng.integers(90_000_000, 110_000_000, n)).astype(np.int64)
+    odom = random_odometry(n, rng)
+    frames = update_frames(20, 60, Kidnap(after=25, to_frame=130))
+    assert frames[:25].tolist() == list(range(20, 45)) and frames[25:].tolist() == list(range(130, 165))
+    s, T = continuous_inputs(frames, stamps, odom)
+    for m in range(1, len(frames)):
+        a, b = int(frames[m - 1]), int(frames[m])
+        rel = invert_transform(T[m - 1]) @ T[m]
+        if b == a + 1:  # the session's own step, in stamps and odometry
+            assert s[m] - s[m - 1] == stamps[b] - stamps[a]
+            np.testing.assert_allclose(rel, invert_transform(odom[a]) @ odom[b], atol=1e-9)
+        else:  # the jump: the next step in time, no motion
+            assert s[m] - s[m - 1] == stamps[a + 1] - stamps[a]
+            np.testing.assert_allclose(rel, np.eye(4), atol=1e-9)
+    # without a jump the inputs are the session's
+    s0, T0 = continuous_inputs(update_frames(5, 30, None), stamps, odom)
+    assert np.array_equal(s0, stamps[5:35]) and np.array_equal(T0, odom[5:35])
+
+
+def slow_outcome(spec: AttemptSpec, err: list[float], status: list[str], cpu: list[float], max_updates: int
+                 ) -> dict[str, object]:
+    """The figures, update by update, as the protocol states them."""
+    kid = spec.kidnap
+    end = min(kid.after if kid else max_updates, max_updates)
+    first = next((n for n in range(end) if err[n] < SUCCESS_M), None)
+    held = False
+    if first is not None:
+        stop = min(first + HELD_UPDATES + 1, end if kid else len(err))
+        held = all(err[n] < SUCCESS_M for n in range(first, stop))
+    decl = next((n for n in range(end) if status[n] == "localised"), None)
+    excluded: set[int] = set()
+    lost = None
+    if kid:
+        lost = next((n for n in range(kid.after, max_updates) if status[n] == "lost"), None)
+        excluded = set(range(kid.after, lost if lost is not None else max_updates))
+    bad = [n for n in range(max_updates) if status[n] == "localised" and not err[n] < SUCCESS_M and n not in excluded]
+    track = [err[n] for n in range(first + 1, max_updates) if status[n] == "localised" and n not in excluded] \
+        if first is not None else []
+    out: dict[str, object] = {
+        "success": first is not None, "held": held, "updates_to_success": None if first is None else first + 1,
+        "time_s": None if first is None else sum(cpu[: first + 1]), "localised": decl is not None,
+        "localised_correct": decl is not None and err[decl] < SUCCESS_M,
+        "time_to_localised_s": None if decl is None else sum(cpu[: decl + 1]),
+        "false_localised": bool(bad), "false_localised_updates": len(bad),
+        "tracking_error_m": float(np.median(track)) if track else None, "cpu_s": sum(cpu)}
+    if kid:
+        rel = next((n for n in range(kid.after, max_updates) if err[n] < SUCCESS_M), None)
+        back = None if lost is None else next(
+            (n for n in range(lost, max_updates) if status[n] == "localised" and err[n] < SUCCESS_M), None)
+        out.update({"localised_at_kidnap": status[kid.after - 1] == "localised", "detected": lost is not None,
+                    "updates_to_detect": None if lost is None else lost - kid.after + 1,
+                    "updates_to_relocalise": None if rel is None else rel - kid.after + 1,
+                    "updates_to_relocalised_declared": None if back is None else back - kid.after + 1})
+    return out
+
+
+@pytest.mark.parametrize("case", range(60))
+def test_attempt_figures_equal_a_slow_reference(case: int) -> None:
+    rng = np.random.default_rng(case)
+    max_updates = int(rng.integers(15, 40))
+    kid = Kidnap(int(rng.integers(3, max_updates - 3)), 500) if case % 3 == 0 else None
+    n = max_updates + (int(rng.integers(0, HELD_UPDATES + 1)) if kid is None else 0)
+    # runs of converging then low errors, so successes, held runs and wrong declarations all occur
+    err = np.where(rng.random(n) < 0.6, rng.exponential(0.4, n), rng.exponential(5.0, n))
+    err[: int(rng.integers(0, 5))] = np.inf  # initialising: no estimate
+    status = [STATUSES[int(i)] for i in rng.choice(4, n, p=[0.05, 0.35, 0.45, 0.15])]
+    cpu = rng.exponential(0.05, n)
+    spec = AttemptSpec(case, "2012-02-12", 40, "fixed", (0, case), kid)
+    o = outcome(AttemptRows(spec, err, tuple(status), cpu, np.arange(n), max_updates))
+    want = slow_outcome(spec, err.tolist(), status, cpu.tolist(), max_updates)
+    for k, v in want.items():
+        got = getattr(o, k)
+        if isinstance(v, float):
+            assert got == pytest.approx(v, rel=1e-12), k
+        else:
+            assert got == v, k
+    assert o.kidnapped == (kid is not None) and o.updates == n
+
+
+def fake_outcome(rng: np.random.Generator, i: int, method: str, session: str, kidnapped: bool = False) -> Outcome:
+    ok = bool(rng.random() < 0.7)
+    loc = bool(rng.random() < 0.6)
+    kw = {}
+    if kidnapped:
+        det = bool(rng.random() < 0.8)
+        kw = {"kidnapped": True, "localised_at_kidnap": bool(rng.random() < 0.9), "detected": det,
+              "updates_to_detect": int(rng.integers(1, 6)) if det else None,
+              "updates_to_relocalise": int(rng.integers(1, 30)) if rng.random() < 0.7 else None,
+              "updates_to_relocalised_declared": int(rng.integers(3, 40)) if rng.random() < 0.6 else None}
+    return Outcome(index=i, session=session, method=method, start=10, updates=140, cpu_s=float(rng.uniform(1, 9)),
+                   success=ok, held=ok and bool(rng.random() < 0.8),
+                   updates_to_success=int(rng.integers(1, 140)) if ok else None,
+                   time_s=float(rng.exponential(0.5)) if ok else None, localised=loc,
+                   localised_correct=loc and bool(rng.random() < 0.9),
+                   updates_to_localised=int(rng.integers(3, 140)) if loc else None,
+                   time_to_localised_s=float(rng.exponential(1.0)) if loc else None,
+                   false_localised=bool(rng.random() < 0.1), false_localised_updates=0,
+                   tracking_error_m=float(rng.exponential(0.1)) if ok else None, **kw)  # type: ignore[arg-type]
+
+
+def test_aggregation_equals_a_slow_reference() -> None:
+    rng = np.random.default_rng(3)
+    dates = ["2012-02-12", "2012-04-29", "2012-05-11"]
+    outs = [fake_outcome(rng, i, "gp", dates[int(rng.integers(0, 3))]) for i in range(300)]
+    outs += [fake_outcome(rng, 300 + i, "gp", dates[0], kidnapped=True) for i in range(40)]
+    f = method_figures(outs, dates)
+    main = [o for o in outs if not o.kidnapped]
+    assert f["attempts"] == 300
+    assert f["success_rate"] == pytest.approx(sum(1 for o in main if o.success) / 300)
+    assert f["held_success_rate"] == pytest.approx(sum(1 for o in main if o.held) / 300)
+    # times: of the successes only (a failure has no time: it is censored, not zero, not 140 updates' worth)
+    t = [o.time_s for o in main if o.success]
+    assert f["mean_time_s"] == pytest.approx(sum(t) / len(t))  # type: ignore[arg-type]
+    mean = sum(t) / len(t)  # type: ignore[arg-type]
+    assert f["std_time_s"] == pytest.approx(math.sqrt(sum((x - mean) ** 2 for x in t) / (len(t) - 1)))  # type: ignore
+    assert f["median_time_s"] == pytest.approx(float(np.median(t)))
+    for d in dates:
+        rows = [o for o in main if o.session == d]
+        ps = f["per_session"][d]
+        assert ps["attempts"] == len(rows)
+        assert ps["success_rate"] == pytest.approx(sum(o.success for o in rows) / len(rows))
+        assert ps["held_success_rate"] == pytest.approx(sum(o.held for o in rows) / len(rows))
+    assert sum(p["attempts"] for p in f["per_session"].values()) == 300
+    loc = [o for o in main if o.localised]
+    assert f["localised_within_share"] == pytest.approx(len(loc) / 300)
+    assert f["median_time_to_localised_s"] == pytest.approx(float(np.median([o.time_to_localised_s for o in loc])))
+    assert f["false_localised_rate"] == pytest.approx(sum(o.false_localised for o in main) / 300)
+    lo, hi = f["success_rate_ci95"]
+    assert lo < f["success_rate"] < hi
+    k = f["kidnap"]
+    kid = [o for o in outs if o.kidnapped]
+    before = [o for o in kid if o.localised_at_kidnap]
+    assert k["attempts"] == 40 and k["localised_at_kidnap"] == len(before)
+    assert k["detected_share"] == pytest.approx(sum(bool(o.detected) for o in before) / len(before))
+    assert k["median_updates_to_detect"] == pytest.approx(
+        float(np.median([o.updates_to_detect for o in before if o.detected])))
+
+
+def test_wilson_interval_known_values() -> None:
+    z = 1.959963984540054
+    assert wilson(0, 10) == pytest.approx([0.0, z * z / (10 + z * z)])  # the closed form at k = 0
+    lo, hi = wilson(93, 100)  # type: ignore[misc]
+    assert lo == pytest.approx(0.8626, abs=1e-4) and hi == pytest.approx(0.9657, abs=1e-4)
+    assert wilson(5, 0) is None
+
+
+def test_the_plan_has_room_and_depends_on_the_seed_only() -> None:
+    lengths = {"2012-02-12": 400, "2012-04-29": 1200, "2012-05-11": 100}  # the last has no room
+    rng = np.random.default_rng(0)
+    positions = {d: np.cumsum(rng.normal(0, 0.3, (n, 3)), axis=0) * [1, 1, 0] for d, n in lengths.items()}
+    before, after = 9, 150
+    plan = plan_attempts(lengths, positions, 2000, 50, before, after, 70, 5.0, seed=7)
+    assert plan == plan_attempts(lengths, positions, 2000, 50, before, after, 70, 5.0, seed=7)
+    assert plan != plan_attempts(lengths, positions, 2000, 50, before, after, 70, 5.0, seed=8)
+    assert [p.index for p in plan] == list(range(2050))
+    for p in plan:
+        assert before <= p.start <= lengths[p.session] - after
+    normal = plan[:2000]
+    assert all(p.kidnap is None for p in normal) and all(p.kidnap is not None for p in plan[2000:])
+    # uniform over frames: sessions in proportion to their room (242 and 1042 start frames)
+    share = sum(p.session == "2012-04-29" for p in normal) / 2000
+    assert share == pytest.approx(1042 / 1284, abs=0.03)
+    for p in plan[2000:]:
+        assert p.kidnap is not None and p.kidnap.after == 70
+        g, left = p.kidnap.to_frame, p.start + 69
+        assert 0 <= g and g + after - 70 <= lengths[p.session]
+        assert np.linalg.norm(positions[p.session][g] - positions[p.session][left]) >= 5.0
+    tasks = tasks_of(plan, ["gp", "uniform"], 2000, 10, seed=7)
+    assert sum(t.method == "uniform" for t in tasks) == 10 and sum(t.method == "gp" for t in tasks) == 2050
+    assert all(t.seed == (7, t.index) for t in tasks)
