@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--session", metavar="D", help="session date, e.g. 2012-02-12 (required)")
     n.add_argument("--topics", nargs="+", metavar="K", help="key expressions to replay (default: all)")
     k = n.add_argument_group("kidnapping (DESIGN §6: stamps stay monotonic, odometry continuous; each jump is "
-                             "announced only in replay/status events)")
+                             "announced only in replay/status events; --start/--end then count on the played clock)")
     k.add_argument("--kidnap", type=_kidnap_arg, nargs="+", action="extend", metavar="AT_S:TO_S",
                    help="at AT_S seconds after the first scan, jump to the scan at TO_S (repeatable)")
     k.add_argument("--kidnap-every", type=float, metavar="S",
