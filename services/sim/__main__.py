@@ -1,4 +1,4 @@
-"""`hyloc sim`: write simulated NCLT-format sessions of a synthetic campus."""
+"""`hyloc sim`: write simulated NCLT-format sessions of a synthetic campus or container yard."""
 
 from __future__ import annotations
 
@@ -34,7 +34,11 @@ surface; far returns beyond 63.8 m kept). The robot drives a path network; groun
 split (8 training, 8 test) and differ as a campus does over a year: foliage, snow, parked cars,
 construction, and later test sessions driving path segments no training session drove.
 
-Presets: tiny (tests: seconds), small (the demo: ~250 x 250 m), campus (~0.5 km², benchmarks).
+Presets: tiny (tests: seconds), small (the demo: ~250 x 250 m), campus (~0.5 km², benchmarks),
+yard (~250 x 250 m of open paving, hard for global localisation: blocks of identical shipping
+containers on a regular grid, some moved, removed or added every session, identical high-mast
+lights at every aisle crossing, buildings only beyond the perimeter fence; routes along and
+across the rows in both directions), yard_tiny (the yard for tests: seconds).
 The same --seed gives the same bytes. Writes <out>/<date>/..., <out>/ground_truth/...,
 <out>/sim_world.json (what was simulated) and <out>/sim_map.png (the world and every route).
 """

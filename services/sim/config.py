@@ -1,4 +1,4 @@
-"""Configuration of `hyloc sim`: one validated model, three presets.
+"""Configuration of `hyloc sim`: one validated model, five presets.
 
 A preset is a set of defaults (world size, path spacing, azimuth step, scans per session); a
 `--config FILE` and the command-line flags override it, key by key. The effective config is
@@ -11,17 +11,50 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SerializerFunctionWrapHandler, model_serializer, model_validator
 
 from common.config import ServiceConfig
 from common.errors import ConfigError
 
-PresetName = Literal["tiny", "small", "campus"]
+PresetName = Literal["tiny", "small", "campus", "yard", "yard_tiny"]
 LogLevel = Literal["debug", "info", "warning", "error"]
 
 
+class YardConfig(ServiceConfig):
+    """An open container yard (services/sim/yard.py): aisles on a regular grid, blocks of identical
+    containers between them, identical high-mast lights, buildings only beyond the perimeter fence.
+    The world's path_spacing_m is the spacing of the cross aisles (along x)."""
+
+    row_aisle_spacing_m: float = Field(default=21.0, gt=8, description="spacing of the aisles along the rows (in y)")
+    row_aisle_half_width_m: float = Field(default=2.5, gt=0.5, description="aisles along the rows (x)")
+    cross_aisle_half_width_m: float = Field(default=4.0, gt=0.5, description="aisles across the rows (y)")
+    block_clearance_m: float = Field(default=1.0, ge=0.3, description="containers keep this far from an aisle")
+    container_lengths_m: tuple[float, float] = (12.19, 6.06)
+    long_container_share: float = Field(default=0.7, ge=0, le=1, description="blocks of 40 ft (else 20 ft) boxes")
+    container_width_m: float = Field(default=2.44, gt=1)
+    container_height_m: float = Field(default=2.59, gt=1)
+    bay_gap_m: float = Field(default=0.4, ge=0.05, description="between containers end to end")
+    row_gap_m: float = Field(default=0.35, ge=0.05, description="between rows side by side")
+    tier_probabilities: tuple[float, ...] = Field(default=(0.12, 0.3, 0.36, 0.22),
+                                                  description="P(stack of 0, 1, 2, ... containers)")
+    empty_block_share: float = Field(default=0.12, ge=0, le=0.9, description="cells left as open ground")
+    moved_share: float = Field(default=0.08, ge=0, le=0.5, description="containers moved per session")
+    net_change_share: float = Field(default=0.03, ge=0, le=0.3, description="max containers added/removed net")
+    mast_height_m: float = Field(default=22.0, gt=2, description="high-mast lights at every aisle crossing")
+    fence_margin_m: float = Field(default=6.0, ge=1, description="perimeter fence beyond the outer aisles")
+
+    @model_validator(mode="after")
+    def _tiers(self) -> YardConfig:
+        p = self.tier_probabilities
+        if len(p) < 2 or min(p) < 0 or abs(sum(p) - 1.0) > 1e-6:
+            raise ValueError(f"yard.tier_probabilities must be >= 2 non-negative values summing to 1, found {p}")
+        return self
+
+
 class WorldConfig(ServiceConfig):
-    """The campus: extent, path network, density of each kind of object."""
+    """The campus: extent, path network, density of each kind of object; with `yard`, a container
+    yard instead (the campus's building, terrain and path keys still apply; trees, walls, parking and
+    construction do not)."""
 
     size_x_m: float = Field(default=250.0, gt=10, description="extent along x (North), metres")
     size_y_m: float = Field(default=250.0, gt=10, description="extent along y, metres")
@@ -45,6 +78,15 @@ class WorldConfig(ServiceConfig):
     parking_lots: int = Field(default=3, ge=0)
     street_parking_probability: float = Field(default=0.2, ge=0, le=1, description="per edge: cars along it")
     construction_sites: int = Field(default=2, ge=0)
+    yard: YardConfig | None = Field(default=None, description="a container yard instead of a campus")
+
+    @model_serializer(mode="wrap")
+    def _drop_no_yard(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # A campus dumps without the key: its sim_world.json (and config identity) keep their bytes.
+        d: dict[str, Any] = handler(self)
+        if d.get("yard", 0) is None:
+            del d["yard"]
+        return d
 
 
 class LidarConfig(ServiceConfig):
@@ -138,6 +180,27 @@ PRESETS: dict[str, dict[str, Any]] = {
                   "construction_sites": 5, "terrain_relief_m": 4.0},
         "lidar": {"azimuth_step_deg": 0.3},
         "route": {"scans_per_session": (1500, 2500)},
+    },
+    # Hard for global localisation: ~250 x 250 m of open paving, blocks of identical containers on a
+    # regular grid (some moved every session), identical masts, buildings only beyond the fence.
+    "yard": {
+        "world": {"path_spacing_m": 76.0, "path_removal": 0.0, "path_curviness": 0.0, "terrain_relief_m": 0.4,
+                  "building_coverage": 0.08, "building_size_m": (12.0, 45.0), "building_height_m": (5.0, 14.0),
+                  "path_clearance_m": 8.0,
+                  # Never an empty dict: merging flags over the preset drops empty sections (a campus).
+                  "yard": {"row_aisle_spacing_m": 21.0}},
+        "route": {"scans_per_session": (600, 800), "cruise_speed_mps": 2.0, "lateral_offset_m": 1.2},
+    },
+    # Tests: the yard in seconds.
+    "yard_tiny": {
+        "world": {"size_x_m": 80.0, "size_y_m": 80.0, "outskirts_m": 18.0, "terrain_margin_m": 60.0,
+                  "path_spacing_m": 34.0, "path_removal": 0.0, "path_curviness": 0.0, "terrain_relief_m": 0.3,
+                  "building_coverage": 0.1, "building_size_m": (6.0, 14.0), "building_height_m": (4.0, 10.0),
+                  "path_clearance_m": 6.0, "held_out_fraction": 0.1,
+                  "yard": {"row_aisle_spacing_m": 17.0, "mast_height_m": 14.0, "empty_block_share": 0.0}},
+        "lidar": {"azimuth_step_deg": 1.5},
+        "route": {"scans_per_session": (20, 40), "start_pause_s": 0.6, "cruise_speed_mps": 2.0,
+                  "lateral_offset_m": 1.0},
     },
 }
 

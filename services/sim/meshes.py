@@ -36,6 +36,7 @@ class Kind(IntEnum):
     CAR = 11
     CONSTRUCTION = 12
     BENCH = 13
+    CONTAINER = 14
 
 
 @dataclass

@@ -33,6 +33,18 @@ def _rect(c: np.ndarray, yaw: float, length: float, width: float) -> np.ndarray:
     return _en(np.array([c + [cy * a - sy * b, sy * a + cy * b] for a, b in pts]))
 
 
+def _plot_containers(ax: plt.Axes, world: World) -> None:
+    """Container slots of a yard, shaded by how many containers the base layout stacks there."""
+    st = world.containers
+    assert st is not None
+    polys = [Polygon(_rect(c, yaw, length, st.width), closed=True)
+             for c, yaw, length in zip(st.xy, st.yaw, st.length, strict=True)]
+    pc = PatchCollection(polys, cmap="Oranges", zorder=3, edgecolor="#7a4a1a", linewidth=0.2)
+    pc.set_array(st.base / max(st.max_tiers, 1))
+    pc.set_clim(0, 1)
+    ax.add_collection(pc)
+
+
 def plot_world(world: World, plans: dict[str, SessionPlan], path: str | Path, title: str = "") -> None:
     """Write the map PNG to `path`."""
     x0, x1, y0, y1 = world.extent
@@ -63,6 +75,8 @@ def plot_world(world: World, plans: dict[str, SessionPlan], path: str | Path, ti
         pc.set_array(0.3 + 0.6 * heights / hmax)
         pc.set_clim(0, 1)
         ax.add_collection(pc)
+    if world.containers is not None and len(world.containers.xy):
+        _plot_containers(ax, world)
     if world.walls:
         colours = {int(Kind.WALL): "#8b5a2b", int(Kind.FENCE): "#7f7f7f", int(Kind.HEDGE): "#3d7a2f"}
         segs = [_en(np.array([a, b])) for a, b, _ in world.walls]
@@ -102,9 +116,12 @@ def plot_world(world: World, plans: dict[str, SessionPlan], path: str | Path, ti
     ax.set_ylabel("North (m)")
     ax.set_title(title or "simulated campus")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
-    ax.text(1.01, 0.0, "paths: grey; purple dashes = held out of training\nbuildings: darker = taller\n"
-            "green: trees (dark: conifers); dots: poles\nbrown/grey/green lines: walls/fences/hedges\n"
-            "grey boxes: parking lots; orange: construction", transform=ax.transAxes, fontsize=7, va="bottom")
+    legend = ("paths: grey; purple dashes = held out of training\nbuildings: darker = taller\n"
+              "green: trees (dark: conifers); dots: poles\nbrown/grey/green lines: walls/fences/hedges\n"
+              "grey boxes: parking lots; orange: construction")
+    if world.containers is not None:
+        legend += "\ncontainers (base layout): darker = higher stack,\nwhite = empty slot; some move every session"
+    ax.text(1.01, 0.0, legend, transform=ax.transAxes, fontsize=7, va="bottom")
     fig.tight_layout()
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)

@@ -94,16 +94,19 @@ def _bowed_polyline(a: F64, b: F64, bow: float, step: float = 1.0) -> F64:
 
 def generate_network(x_range: tuple[float, float], y_range: tuple[float, float], spacing: float,
                      removal: float, curviness: float, held_out_fraction: float,
-                     rng: np.random.Generator) -> PathNetwork:
-    """A jittered-grid path network inside the rectangle x_range x y_range (metres)."""
+                     rng: np.random.Generator, jitter: float = 0.18, spacing_y: float | None = None
+                     ) -> PathNetwork:
+    """A jittered-grid path network inside the rectangle x_range x y_range (metres): nodes every
+    ~`spacing` along x and `spacing_y` (default: the same) along y, moved by up to `jitter` x the
+    cell size (0: a regular grid, as a container yard's aisles)."""
     nx = max(round((x_range[1] - x_range[0]) / spacing) + 1, 2)
-    ny = max(round((y_range[1] - y_range[0]) / spacing) + 1, 2)
+    ny = max(round((y_range[1] - y_range[0]) / (spacing if spacing_y is None else spacing_y)) + 1, 2)
     gx = np.linspace(x_range[0], x_range[1], nx)
     gy = np.linspace(y_range[0], y_range[1], ny)
     sx, sy = gx[1] - gx[0], gy[1] - gy[0]
     nodes = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
-    jitter = rng.uniform(-0.18, 0.18, nodes.shape) * [sx, sy]
-    nodes = nodes + jitter
+    # Drawn even when jitter is 0: the stream stays aligned with the jittered presets.
+    nodes = nodes + rng.uniform(-jitter, jitter, nodes.shape) * [sx, sy]
     idx = np.arange(nx * ny).reshape(nx, ny)
     edges = [(int(idx[i, j]), int(idx[i + 1, j])) for i in range(nx - 1) for j in range(ny)]
     edges += [(int(idx[i, j]), int(idx[i, j + 1])) for i in range(nx) for j in range(ny - 1)]

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import distance_transform_edt, gaussian_filter
 
 from services.sim.config import WorldConfig
+from services.sim.containers import ContainerStacks
 from services.sim.meshes import (
     Kind,
     Mesh,
@@ -223,6 +224,7 @@ class World:
     buildings: list[tuple[F64, float, F64, float]]  # (centre, yaw, (length, width), height) boxes
     walls: list[tuple[F64, F64, int]]  # (p0, p1, Kind)
     poles_xy: F64
+    containers: ContainerStacks | None = None  # a container yard's stacks (services/sim/yard.py)
 
     # ------------------------------------------------------------------ per session
 
@@ -243,11 +245,14 @@ class World:
         return np.clip(np.rint(r), 1, 255).astype(np.uint8)
 
     def session_mesh(self, spec: SessionSpec, rng: np.random.Generator) -> Mesh:
-        """What changes: crowns by foliage, parked cars (drawn from rng), active construction."""
+        """What changes: crowns by foliage, parked cars (drawn from rng), active construction, moved
+        containers (their own stream, keyed on the date)."""
         parts = [self._crowns(spec.foliage), self._cars(spec.car_occupancy, rng)]
         for site in self.sites:
             if site.active(spec.ordinal):
                 parts += [m for appear, m in site.parts if appear <= spec.ordinal]
+        if self.containers is not None:
+            parts.append(self.containers.session_mesh(spec.date_key))
         return Mesh.concat(parts)
 
     def _crowns(self, foliage: float) -> Mesh:
@@ -622,7 +627,12 @@ def _along(net: PathNetwork, e: int, spacing: float, jitter: float, rng: np.rand
 
 
 def generate_world(cfg: WorldConfig, seed: int) -> World:
-    """The campus for `seed` (deterministic: the same config and seed give the same world)."""
+    """The campus (or with `cfg.yard`, the container yard) for `seed` (deterministic: the same config
+    and seed give the same world)."""
+    if cfg.yard is not None:
+        from services.sim.yard import generate_yard  # yard.py builds on this module's pieces
+
+        return generate_yard(cfg, cfg.yard, seed)
     ss = np.random.SeedSequence([seed, 0xC0FFEE])
     r_net, r_ter, r_lots, r_bld, r_small, r_tree, r_tex = (np.random.default_rng(s) for s in ss.spawn(7))
     hx, hy = cfg.size_x_m / 2, cfg.size_y_m / 2
@@ -791,14 +801,19 @@ def generate_world(cfg: WorldConfig, seed: int) -> World:
 
     trees = _place_trees(cfg, net, placer, terrain, dom, r_tree)
     static += _static_tree_meshes(trees)
-    tex = gaussian_filter(r_tex.normal(size=(grid.nx, grid.ny)), 1.5)
-    tex = np.clip(tex / max(float(np.std(tex)), 1e-9) * 50, -127, 127).astype(np.int8)
+    tex = ground_texture(grid, r_tex)
     return World(config=cfg, seed=seed, extent=(-hx, hx, -hy, hy), grid=grid, terrain=terrain, network=net,
                  clear=clear, ground_class=cls, ground_texture=tex, static_mesh=Mesh.concat(static), trees=trees,
                  parking_xy=parking_xy, parking_yaw=parking_yaw,
                  parking_z=terrain.height(parking_xy) if len(parking_xy) else np.zeros(0),
                  lots=lots, sites=sites, buildings=footprints, walls=walls,
                  poles_xy=np.concatenate(poles) if poles else np.zeros((0, 2)))
+
+
+def ground_texture(grid: Grid, rng: np.random.Generator) -> NDArray[np.int8]:
+    """(nx, ny) int8 smooth noise: the ground's reflectivity texture around its class mean."""
+    tex = gaussian_filter(rng.normal(size=(grid.nx, grid.ny)), 1.5)
+    return np.clip(tex / max(float(np.std(tex)), 1e-9) * 50, -127, 127).astype(np.int8)
 
 
 def _place_trees(cfg: WorldConfig, net: PathNetwork, placer: _Placer, terrain: Terrain,

@@ -84,7 +84,7 @@ def write_session_files(root: Path, plan: SessionPlan, seed: int) -> None:
 def world_summary(world: World) -> dict[str, Any]:
     t = world.trees
     x0, x1, y0, y1 = world.extent
-    return {
+    out: dict[str, Any] = {
         "extent_map_m": {"x_min": x0, "x_max": x1, "y_min": y0, "y_max": y1},
         "extent_ned_m": {"north_min": x0, "north_max": x1, "east_min": -y1, "east_max": -y0},
         "buildings": len(world.buildings),
@@ -102,6 +102,13 @@ def world_summary(world: World) -> dict[str, Any]:
              "centre_ned_m": [float(s.centre[0]), float(-s.centre[1])], "size_m": [float(v) for v in s.size]}
             for s in world.sites],
     }
+    st = world.containers
+    if st is not None:  # a yard (a campus's summary keeps its bytes)
+        out["containers"] = {"slots": len(st.xy), "blocks": int(st.block.max()) + 1 if len(st.block) else 0,
+                             "base_layout": int(st.base.sum()), "max_tiers": st.max_tiers,
+                             "lengths_m": sorted({float(v) for v in st.length}),
+                             "moved_share_per_session": st.moved_share}
+    return out
 
 
 def _iso(ordinal: int) -> str:
