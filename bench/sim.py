@@ -7,7 +7,10 @@ wrapping the scene's cast, so `rest` = pipeline - cast. Baseline in the same run
 same rays once with open3d alone (no passes, no sensor model): `pipeline / baseline` says what
 the sensor model and writing cost on top of bare ray casting.
 
-    .venv/bin/python bench/sim.py [--presets tiny small] [--scans 200] [--json]
+With `--full P [P ...]` it also writes all 16 sessions of each preset P to a temporary NCLT root
+through `simulate_to_disk` (what `hyloc sim --preset P` runs): wall time and size on disk.
+
+    .venv/bin/python bench/sim.py [--presets tiny small] [--scans 200] [--full yard] [--json]
 """
 
 from __future__ import annotations
@@ -28,7 +31,9 @@ from common.nclt import encode_velodyne_records
 from services.sim.config import config_for
 from services.sim.core import iter_scans, plan_sessions, session_scene
 from services.sim.lidar import T_BASE_SENSOR, ray_pattern
+from services.sim.sessions import select_dates
 from services.sim.world import generate_world
+from services.sim.writer import simulate_to_disk
 
 
 def bench_preset(preset: str, n_scans: int, date: str) -> dict[str, float]:
@@ -102,14 +107,30 @@ def bench_preset(preset: str, n_scans: int, date: str) -> dict[str, float]:
     }
 
 
+def bench_full(preset: str) -> dict[str, float]:
+    """All 16 sessions of a preset written to disk (world, plans, ray casting, files, PNG)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = config_for(preset, out=tmp)
+        t0 = time.perf_counter()
+        m = simulate_to_disk(cfg, select_dates(None))
+        wall = time.perf_counter() - t0
+        files = [f for f in Path(tmp).rglob("*") if f.is_file()]
+        size = sum(f.stat().st_size for f in files)
+        scans = sum(s["scans"] for s in m["sessions"])
+        return {"wall_s": wall, "plan_s": m["timing_s"]["plan_s"], "scans": float(scans),
+                "scans_per_s": scans / wall, "files": float(len(files)), "bytes": float(size),
+                "distance_m": float(sum(s["distance_m"] for s in m["sessions"]))}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["tiny", "small"])
     ap.add_argument("--scans", type=int, default=200, help="scans per preset (capped by the session)")
     ap.add_argument("--date", default="2012-08-20", help="session to cast (summer: dense foliage)")
+    ap.add_argument("--full", nargs="*", default=[], metavar="P", help="presets to write in full (time, size)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    results = {}
+    results: dict[str, dict[str, float]] = {}
     print(f"machine: {os.cpu_count()} CPUs; numpy {np.__version__}")
     for preset in args.presets:
         r = bench_preset(preset, args.scans, args.date)
@@ -125,6 +146,12 @@ def main() -> int:
         print(f"[{preset}] baseline (open3d first hits only): {r['baseline_cast_only_scans_per_s']:.1f} scans/s; "
               f"pipeline / baseline = {r['pipeline_over_baseline']:.2f}x; all 16 sessions "
               f"({r['scans_total_16_sessions']:.0f} scans) ~ {r['scans_total_16_sessions'] / r['scans_per_s']:.0f} s")
+    for preset in args.full:
+        f = bench_full(preset)
+        results[f"{preset}_full"] = f
+        print(f"[{preset} full] 16 sessions, {f['scans']:.0f} scans, {f['distance_m']:.0f} m driven: "
+              f"{f['wall_s']:.1f} s ({f['scans_per_s']:.1f} scans/s, world + plans {f['plan_s']:.1f} s), "
+              f"{f['bytes'] / 1e6:.0f} MB in {f['files']:.0f} files")
     if args.json:
         print(json.dumps(results))
     return 0
