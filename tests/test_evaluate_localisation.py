@@ -147,10 +147,11 @@ def test_aggregation_equals_a_slow_reference() -> None:
     assert f["success_rate"] == pytest.approx(sum(1 for o in main if o.success) / 300)
     assert f["held_success_rate"] == pytest.approx(sum(1 for o in main if o.held) / 300)
     # times: of the successes only (a failure has no time: it is censored, not zero, not 140 updates' worth)
-    t = [o.time_s for o in main if o.success]
-    assert f["mean_time_s"] == pytest.approx(sum(t) / len(t))  # type: ignore[arg-type]
-    mean = sum(t) / len(t)  # type: ignore[arg-type]
-    assert f["std_time_s"] == pytest.approx(math.sqrt(sum((x - mean) ** 2 for x in t) / (len(t) - 1)))  # type: ignore
+    t = [float(o.time_s) for o in main if o.success and o.time_s is not None]
+    assert len(t) == sum(o.success for o in main)
+    mean = sum(t) / len(t)
+    assert f["mean_time_s"] == pytest.approx(mean)
+    assert f["std_time_s"] == pytest.approx(math.sqrt(sum((x - mean) ** 2 for x in t) / (len(t) - 1)))
     assert f["median_time_s"] == pytest.approx(float(np.median(t)))
     for d in dates:
         rows = [o for o in main if o.session == d]
@@ -201,7 +202,7 @@ def test_the_plan_has_room_and_depends_on_the_seed_only() -> None:
     for p in plan[2000:]:
         assert p.kidnap is not None and p.kidnap.after == 70
         g, left = p.kidnap.to_frame, p.start + 69
-        assert 0 <= g and g + after - 70 <= lengths[p.session]
+        assert g >= 0 and g + after - 70 <= lengths[p.session]
         assert np.linalg.norm(positions[p.session][g] - positions[p.session][left]) >= 5.0
     tasks = tasks_of(plan, ["gp", "uniform"], 2000, 10, seed=7)
     assert sum(t.method == "uniform" for t in tasks) == 10 and sum(t.method == "gp" for t in tasks) == 2050

@@ -172,6 +172,14 @@ class AttemptRunner:
         """Frames an attempt may read from its start (or from a kidnap's to_frame): the updates + the held check."""
         return max_updates + HELD_UPDATES
 
+    def warm_up(self, frames: Frames, start: int) -> None:
+        """One throwaway update per seeded method this runner can run, from frame `start`: the first call of
+        a numba kernel or of torch in a process costs far more CPU than the later ones (loading, allocating),
+        which the first attempt of each worker would otherwise be charged with."""
+        methods = (["gp"] if self.predictor is not None else []) + (["sc"] if self.retriever is not None else [])
+        for m in methods:  # (uniform alone: its kernels are the same, and its attempts last minutes)
+            self.run(AttemptSpec(-1, "warm-up", start, m, (0,)), frames, 1)
+
     def run(self, spec: AttemptSpec, frames: Frames, max_updates: int) -> AttemptRows:
         if spec.method not in METHODS:
             raise AttemptError(f"attempt {spec.index}: method {spec.method!r} is not one of {', '.join(METHODS)}")

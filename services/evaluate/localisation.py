@@ -190,6 +190,8 @@ def run_task(spec: AttemptSpec, max_updates: int) -> Outcome:
     assert _RUNNER is not None, "init_worker was not called"
     if spec.session not in _SESSIONS:
         _SESSIONS[spec.session] = SessionFrames(_DATA, spec.session)
+        if len(_SESSIONS) == 1:  # this worker's first attempt: no first-call costs in its time
+            _RUNNER.warm_up(_SESSIONS[spec.session], spec.start)
     return outcome(_RUNNER.run(spec, _SESSIONS[spec.session], max_updates))
 
 

@@ -1,0 +1,209 @@
+"""Table II run for real on the tiny simulated world (tests/mcl_fixtures.make_tiny_sim and its map) with a tiny
+untrained System 1 (tests/test_gp_serve.created_model: it predicts badly, which is fine for the mechanics):
+one attempt in process is deterministic for a seed; its CPU time is the sum of its update times; a kidnap is
+detected and re-localised from (near-)true seeds; `hyloc evaluate localisation` end to end gives the same
+table2.json on 1 and 2 workers (measured times aside), writes table2.md and PNGs, and refuses another world's
+map or model in one line."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from common.geometry import make_transform
+from common.ndt_map import NdtMap
+from common.splits import load_split, world_id
+from services.evaluate.__main__ import main as evaluate_main
+from services.evaluate.attempt import AttemptRunner, AttemptSpec, Kidnap, outcome
+from services.evaluate.localisation import SessionFrames
+from services.gp.serve import SeedPredictor
+from services.gp.train import load_model
+from services.mcl.config import MclConfig
+from tests.mcl_fixtures import SIM_TEST, TinySim, make_tiny_sim, sim_available
+from tests.test_gp_serve import created_model
+from tests.test_gp_synth import BEV
+
+torch.set_num_threads(1)
+pytestmark = pytest.mark.skipif(not sim_available(), reason="hyloc sim is not installed")
+SESSION = SIM_TEST[0]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> TinySim:
+    return make_tiny_sim(tmp_path_factory.getbasetemp() / "mcl_tiny_sim")
+
+
+@pytest.fixture(scope="module")
+def model(tiny: TinySim, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    images = np.random.default_rng(0).integers(0, 255, (64, BEV.pixels, BEV.pixels), dtype=np.uint8)
+    return created_model(tmp_path_factory.mktemp("eval_loc") / "tiny.pt", world_id(tiny.root, load_split(tiny.split)),
+                         BEV, images)
+
+
+@pytest.fixture(scope="module")
+def runner(tiny: TinySim, model: Path) -> AttemptRunner:
+    net, meta = load_model(model)
+    return AttemptRunner(NdtMap.load(tiny.map_path), MclConfig(), SeedPredictor(net, meta, str(model)), BEV)
+
+
+def test_one_attempt_is_deterministic_for_a_seed(tiny: TinySim, runner: AttemptRunner) -> None:
+    frames = SessionFrames(str(tiny.root), SESSION)
+    spec = AttemptSpec(0, SESSION, 40, "gp", (5, 0))
+    a, b = runner.run(spec, frames, 10), runner.run(spec, frames, 10)
+    assert a.status == b.status and np.array_equal(a.error_m, b.error_m) and np.array_equal(a.frame, b.frame)
+    assert a.frame.tolist() == list(range(40, 40 + len(a.frame))) and len(a.frame) >= 10
+    assert a.status[0] in ("converging", "localised")  # a seed on the first update: an estimate at once
+    other = runner.run(AttemptSpec(0, SESSION, 40, "gp", (6, 0)), frames, 10)
+    assert not np.array_equal(a.error_m, other.error_m)  # the seed is what drives the filter's randomness
+
+
+def test_cpu_time_is_the_sum_of_the_update_times(tiny: TinySim, tmp_path: Path, model: Path) -> None:
+    """The clock is read around each update (BEV + seed + MCL) and nowhere else; the attempt's time is their sum."""
+    reads: list[float] = []
+
+    def clock() -> float:
+        reads.append(time.thread_time())
+        return reads[-1]
+
+    net, meta = load_model(model)
+    r = AttemptRunner(NdtMap.load(tiny.map_path), MclConfig(), SeedPredictor(net, meta, str(model)), BEV,
+                      clock=clock)
+    rows = r.run(AttemptSpec(1, SESSION, 60, "fixed", (0, 1)), SessionFrames(str(tiny.root), SESSION), 6)
+    assert len(reads) == 2 * len(rows.cpu_s)
+    np.testing.assert_array_equal(rows.cpu_s, np.diff(reads)[::2])
+    assert np.all(rows.cpu_s > 0)
+    o = outcome(rows)
+    assert o.cpu_s == pytest.approx(float(rows.cpu_s.sum()), rel=1e-12) and o.cpu_s > 0
+
+
+class NearTruth:
+    """A retriever (the `sc` slot) that knows each scan's true pose and answers 1.5 m, 0.1 rad off it."""
+
+    def __init__(self, frames: SessionFrames, idx: range) -> None:
+        self.truth = {hashlib.sha1(frames.points(i).tobytes()).hexdigest(): frames.T_map_base[i] for i in idx}
+
+    def query(self, points_base: np.ndarray) -> Any:
+        T = self.truth[hashlib.sha1(np.asarray(points_base).tobytes()).hexdigest()]
+        off = make_transform(np.array([[np.cos(0.1), -np.sin(0.1), 0], [np.sin(0.1), np.cos(0.1), 0], [0, 0, 1]]),
+                             np.array([1.5, -1.0, 0.0]))
+
+        class Match:
+            T_map_base = T @ off
+
+        return Match()
+
+
+def test_a_kidnap_is_detected_and_relocalised(tiny: TinySim) -> None:
+    frames = SessionFrames(str(tiny.root), SESSION)
+    start, after, to, n = 20, 30, 250, 70
+    idx = range(start, start + after)
+    near = NearTruth(frames, range(0, len(frames.stamps_ns)))
+    assert len(near.truth) == len(frames.stamps_ns) and idx
+    r = AttemptRunner(NdtMap.load(tiny.map_path), MclConfig(), retriever=near)
+    rows = r.run(AttemptSpec(2, SESSION, start, "sc", (0, 2), Kidnap(after, to)), frames, n)
+    assert rows.frame[after - 1] == start + after - 1 and rows.frame[after] == to  # the scans jumped
+    jump = np.linalg.norm(frames.T_map_base[to, :3, 3] - frames.T_map_base[start + after - 1, :3, 3])
+    assert jump > 20.0
+    o = outcome(rows)
+    assert o.success and o.localised_at_kidnap, (o, rows.status)
+    assert rows.error_m[after] > 10.0  # the estimate is still where the robot was
+    assert o.detected and o.updates_to_detect is not None and o.updates_to_detect <= 10, rows.status[after:]
+    assert o.updates_to_relocalise is not None and o.updates_to_relocalised_declared is not None
+    assert not o.false_localised  # the detection delay is not counted as a false `localised`
+
+
+# ---------------------------------------------------------------------------------------------- the command
+
+
+def strip_timings(doc: Any) -> Any:
+    """table2.json without what is measured (CPU and wall seconds) or says how it was run (workers, out)."""
+    if isinstance(doc, dict):
+        return {k: strip_timings(v) for k, v in doc.items()
+                if not (k.endswith("time_s") or k.startswith("mean_cpu") or k in ("cpu_s", "seconds", "workers", "out"))}
+    if isinstance(doc, list):
+        return [strip_timings(v) for v in doc]
+    return doc
+
+
+@pytest.fixture(scope="module")
+def two_runs(tiny: TinySim, model: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    base = tmp_path_factory.mktemp("eval_loc_cli")
+    cfg = base / "cfg.json"
+    cfg.write_text(json.dumps({"sc": {"db_min_travel_m": 6.0}}))  # a small Scan Context database: seconds to build
+    outs = []
+    for w in (1, 2):
+        out = base / f"w{w}"
+        rc = evaluate_main(["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map",
+                            str(tiny.map_path), "--model", str(model), "--methods", "gp,fixed,uniform,sc",
+                            "--attempts", "3", "--uniform-attempts", "1", "--max-updates", "6", "--kidnaps", "1",
+                            "--kidnap-after", "3", "--workers", str(w), "--seed", "4", "-o", str(out), "--config",
+                            str(cfg), "--no-progress"])
+        assert rc == 0
+        outs.append(out)
+    return outs[0], outs[1]
+
+
+def test_one_and_two_workers_give_the_same_table(two_runs: tuple[Path, Path]) -> None:
+    a, b = (json.loads((p / "table2.json").read_text()) for p in two_runs)
+    assert strip_timings(a) == strip_timings(b)
+    ra, rb = ((p / "attempts.jsonl").read_text().splitlines() for p in two_runs)
+    assert [strip_timings(json.loads(x)) for x in ra] == [strip_timings(json.loads(x)) for x in rb]
+    assert a["config"]["evaluate"]["workers"] == 1 and b["config"]["evaluate"]["workers"] == 2
+
+
+def test_the_command_writes_table2(two_runs: tuple[Path, Path], tiny: TinySim) -> None:
+    out = two_runs[1]
+    doc = json.loads((out / "table2.json").read_text())
+    assert list(doc["methods"]) == ["gp", "fixed", "uniform", "sc"]
+    for m, f in doc["methods"].items():
+        # DESIGN §8's keys, per_session over the split's test sessions
+        for key in ("attempts", "success_rate", "held_success_rate", "mean_time_s", "std_time_s", "median_time_s"):
+            assert key in f, (m, key)
+        assert sorted(f["per_session"]) == sorted(SIM_TEST)
+        assert f["attempts"] == (1 if m == "uniform" else 3)
+        assert sum(s["attempts"] for s in f["per_session"].values()) == f["attempts"]
+        assert ("kidnap" in f) == (m != "uniform")
+    lines = [json.loads(x) for x in (out / "attempts.jsonl").read_text().splitlines()]
+    assert len(lines) == 3 * 3 + 1 + 3  # 3 attempts x gp, fixed, sc + uniform's one + a kidnap each for gp, fixed, sc
+    assert all(x["cpu_s"] > 0 and x["updates"] >= 6 for x in lines)
+    md = (out / "table2.md").read_text()
+    assert "Hybrid, GP covariance (paper)" in md and "| Hybrid, GP covariance |" in md and "Kidnaps" in md
+    for png in ("table2_time_per_session.png", "table2_time_cdf.png"):
+        assert (out / png).stat().st_size > 5_000
+    assert doc["config"]["world_id"] == world_id(tiny.root, load_split(tiny.split))
+
+
+def test_another_worlds_map_or_model_is_refused(tiny: TinySim, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    other = created_model(tmp_path / "other.pt", "elsewhere:0123456789abcdef", BEV,
+                          np.zeros((8, BEV.pixels, BEV.pixels), np.uint8))
+    args = ["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map", str(tiny.map_path),
+            "-o", str(tmp_path / "o"), "--attempts", "1", "--max-updates", "2", "--no-progress"]
+    assert evaluate_main([*args, "--model", str(other)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "elsewhere:0123456789abcdef" in err[0] and "another dataset or split" in err[0]
+    split = json.loads(tiny.split.read_text())
+    moved = tmp_path / "split.json"
+    moved.write_text(json.dumps({**split, "train": split["train"][:-1]}))  # another training set: another world
+    assert evaluate_main([*args[:3], "--split", str(moved), *args[5:], "--model", str(other)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(tiny.map_path) in err[0] and "map of world" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_dump_config_names_every_flag(capsys: pytest.CaptureFixture[str]) -> None:
+    assert evaluate_main(["localisation", "--methods", "gp,sc", "--attempts", "7", "--kidnaps", "2",
+                          "--dump-config"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["methods"] == ["gp", "sc"] and cfg["attempts"] == 7 and cfg["kidnaps"] == 2
+    for key in ("data", "split", "map", "model", "out", "workers", "seed", "max_updates", "uniform_attempts",
+                "kidnap_after", "filter", "sc"):
+        assert key in cfg
+    assert cfg["filter"]["n_sys2"] == 500
