@@ -90,9 +90,14 @@ def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
     cfg = tiny_config(stage1={"epochs": 1, "lr": 3e-3}, stage2={"epochs": 1, "lr": 1e-2}, batch_size=8)
     straight = train(frames, cfg, tmp_path / "a.pt", {"world_id": "synth:3"}, progress=False)
     train(frames, cfg, tmp_path / "b.pt", {"world_id": "synth:3"}, progress=False, stop_after_epochs=1)
-    meta, _ = load_checkpoint(tmp_path / "b.pt")
+    meta, state = load_checkpoint(tmp_path / "b.pt")
     assert (meta["stage"], meta["epoch"], meta["complete"]) == (1, 1, False)
+    saved_np = state["numpy_rng"]["keys"].numpy()
+    np.random.seed(12345)  # a fresh process: other RNG states than the interrupted one's
+    torch.manual_seed(12345)
     resumed = train(frames, cfg, tmp_path / "b.pt", {"world_id": "synth:3"}, resume=True, progress=False)
+    np_state = np.random.get_state(legacy=True)
+    assert isinstance(np_state, tuple) and np.array_equal(np_state[1].astype(np.int64), saved_np)
     a, b = straight.state_dict(), resumed.state_dict()
     assert a.keys() == b.keys()
     for k in a:

@@ -72,6 +72,19 @@ def init_distributed(device: str) -> DistInfo:
     return DistInfo(dist.get_rank(), dist.get_world_size(), dev)
 
 
+def numpy_rng_state() -> dict[str, Any]:
+    """numpy's global RNG state as tensors and numbers (training draws nothing from it: augmentation uses a
+    Generator seeded per (seed, stage, epoch, index); saved so a resumed process starts exactly where it was)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state(legacy=True)
+    return {"name": str(name), "keys": torch.from_numpy(np.asarray(keys, np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def set_numpy_rng_state(s: dict[str, Any]) -> None:
+    np.random.set_state((s["name"], s["keys"].numpy().astype(np.uint32), s["pos"], s["has_gauss"],
+                         s["cached_gaussian"]))
+
+
 def position_norm(T_map_base: NDArray[np.float64], min_std: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-axis mean and std (floored at min_std) of training positions, metres (3,) each."""
     p = T_map_base[:, :3, 3]
@@ -201,6 +214,8 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
         stage0, epoch0, history = int(meta["stage"]), int(meta["epoch"]), list(meta["history"])
         opt_state = state.get("optimizer")
         torch.set_rng_state(state["torch_rng"])
+        if "numpy_rng" in state:
+            set_numpy_rng_state(state["numpy_rng"])
         log.info("resuming %s at stage %d after epoch %d", out, stage0, epoch0)
     dataset = PairDataset(frames, train_idx, cfg.crop_px, cfg.max_pair_gap, math.radians(cfg.max_rotation_deg),
                           cfg.seed)
@@ -254,7 +269,7 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
                 complete = epoch + 1 == n_ep and (stage == 2 or cfg.stage2.epochs == 0)
                 save_checkpoint(out, run_meta(cfg, extra_meta, net, stage, epoch + 1, complete, history),
                                 {"model": net.state_dict(), "optimizer": opt.state_dict(),
-                                 "torch_rng": torch.get_rng_state()})
+                                 "torch_rng": torch.get_rng_state(), "numpy_rng": numpy_rng_state()})
                 log.info("stage %d epoch %d/%d: %s", stage, epoch + 1, n_ep,
                          ", ".join(f"{k} {v:.3f}" for k, v in entry.items() if isinstance(v, float)))
                 if on_epoch is not None:
