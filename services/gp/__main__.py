@@ -112,7 +112,8 @@ def _train(args: argparse.Namespace) -> int:
     frames = build_frames(args.data, split.train, bev, world, cfg.frame_stride, cache, progress=di.rank == 0)
     if di.rank == 0 and di.distributed:
         torch.distributed.barrier()
-    log.info("%d training frames of %d sessions, world %s", len(frames), len(split.train), world)
+    if di.rank == 0:  # only rank 0 logs
+        log.info("%d training frames of %d sessions, world %s", len(frames), len(split.train), world)
     meta = {"world_id": world, "split": split.to_json(), "bev_config": json.loads(bev.model_dump_json()),
             "frames": len(frames)}
     net = train(frames, cfg, out, meta, resume=args.resume, progress=not args.no_progress, di=di)
