@@ -109,7 +109,8 @@ def _train(args: argparse.Namespace) -> int:
     # every rank builds (or loads) the frames; rank 0 first so the others read its cache
     if di.rank != 0:
         torch.distributed.barrier()
-    frames = build_frames(args.data, split.train, bev, world, cfg.frame_stride, cache, progress=di.rank == 0)
+    frames = build_frames(args.data, split.train, bev, world, cfg.frame_stride, cache,
+                          progress=di.rank == 0 and not args.no_progress)
     if di.rank == 0 and di.distributed:
         torch.distributed.barrier()
     if di.rank == 0:  # only rank 0 logs
