@@ -32,7 +32,7 @@ from services.sim.config import config_for
 from services.sim.core import iter_scans, plan_sessions, session_scene
 from services.sim.lidar import T_BASE_SENSOR, ray_pattern
 from services.sim.sessions import select_dates
-from services.sim.world import generate_world
+from services.sim.worlds import generate_world
 from services.sim.writer import simulate_to_disk
 
 

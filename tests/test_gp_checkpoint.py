@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from common.errors import ModelError
-from services.gp.checkpoint import load_checkpoint, save_checkpoint
+from common.gp_checkpoint import load_checkpoint, save_checkpoint
 from services.gp.train import KIND, build_model, load_model, run_meta
 from tests.test_gp_synth import tiny_config
 

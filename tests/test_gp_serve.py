@@ -14,11 +14,11 @@ import pytest
 import torch
 
 from common.errors import ModelError
+from common.gp_checkpoint import save_checkpoint
 from common.messages import BevImage, PoseSeed
 from common.ndt_map import NdtMap, NdtMapConfig
 from services.bev.config import BevConfig
 from services.gp.__main__ import main as gp_main
-from services.gp.checkpoint import save_checkpoint
 from services.gp.dataset import FrameSet
 from services.gp.model import PoseNet
 from services.gp.node import load_predictor

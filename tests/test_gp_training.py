@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.gp.checkpoint import load_checkpoint
+from common.gp_checkpoint import load_checkpoint
 from services.gp.dataset import FrameSet, split_train_val
 from services.gp.model import PoseNet
 from services.gp.train import load_model, pose_errors, predict_frames, train

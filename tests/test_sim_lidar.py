@@ -187,7 +187,7 @@ def test_fused_sensor_model_matches_the_numpy_reference() -> None:
     from services.sim.config import config_for
     from services.sim.core import plan_sessions, session_scene
     from services.sim.sensor_model import sensor_model, sensor_model_reference
-    from services.sim.world import generate_world
+    from services.sim.worlds import generate_world
 
     cfg = config_for("tiny")
     world = generate_world(cfg.world, 0)

@@ -10,7 +10,8 @@ from services.sim.core import Stream, plan_sessions, session_scene, stream
 from services.sim.lidar import ray_pattern, simulate_scans
 from services.sim.meshes import Kind, Mesh
 from services.sim.sessions import all_specs, foliage_level, select_dates
-from services.sim.world import Ground, World, generate_world
+from services.sim.world import Ground, World
+from services.sim.worlds import generate_world
 
 STATIC_KINDS = [Kind.GROUND, Kind.BUILDING, Kind.TRUNK, Kind.POLE, Kind.WALL]
 

@@ -20,7 +20,8 @@ from services.sim.config import config_for
 from services.sim.core import SessionPlan, build, iter_scans, plan_sessions, session_scene
 from services.sim.meshes import Kind, Mesh
 from services.sim.sessions import all_specs
-from services.sim.world import World, generate_world
+from services.sim.world import World
+from services.sim.worlds import generate_world
 
 TWO = ["2012-02-04", "2012-10-28"]
 SPECS = {s.date: s for s in all_specs()}

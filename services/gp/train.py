@@ -32,8 +32,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
 from common.errors import ConfigError, ModelError
+from common.gp_checkpoint import load_checkpoint, save_checkpoint
 from common.log import get_logger
-from services.gp.checkpoint import load_checkpoint, save_checkpoint
 from services.gp.config import GpTrainConfig, ModelConfig
 from services.gp.dataset import FrameSet, PairDataset, centre_crop, split_train_val
 from services.gp.losses import lr_at, stage1_loss, stage2_loss, stage_param_groups

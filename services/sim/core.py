@@ -29,7 +29,8 @@ from services.sim.meshes import Mesh
 from services.sim.odometry import Odometry, simulate_odometry
 from services.sim.routes import Route, Trajectory, make_trajectory, node_distances, plan_route
 from services.sim.sessions import SessionSpec, all_specs
-from services.sim.world import World, generate_world
+from services.sim.world import World
+from services.sim.worlds import generate_world
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]

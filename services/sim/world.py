@@ -300,7 +300,7 @@ class World:
 # --------------------------------------------------------------------------- generation
 
 
-def _terrain(cfg: WorldConfig, x0: float, y0: float, x1: float, y1: float, rng: np.random.Generator
+def make_terrain(cfg: WorldConfig, x0: float, y0: float, x1: float, y1: float, rng: np.random.Generator
              ) -> Terrain:
     area = (x1 - x0) * (y1 - y0)
     k = max(int(area / 70.0**2), 3)
@@ -318,7 +318,7 @@ def _terrain(cfg: WorldConfig, x0: float, y0: float, x1: float, y1: float, rng: 
     return t
 
 
-def _path_rasters(net: PathNetwork, grid: Grid) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
+def path_rasters(net: PathNetwork, grid: Grid) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
     """Distance to the nearest path *edge* (negative on the path) and the ground class of paths."""
     mask = np.ones((grid.nx, grid.ny), bool)
     label = np.full((grid.nx, grid.ny), -1, np.int64)
@@ -352,7 +352,7 @@ def _point_on_edge(net: PathNetwork, e: int, frac: float) -> tuple[F64, F64]:
     return p, d / max(float(np.hypot(*d)), 1e-9)
 
 
-class _Placer:
+class Placer:
     """Rasters and rules for placing objects without collisions."""
 
     def __init__(self, grid: Grid, clear: NDArray[np.float32]):
@@ -400,7 +400,7 @@ class _Placer:
                   np.broadcast_to(jj, (len(i), len(off), len(off)))] = True
 
 
-def _adjacent_rect(net: PathNetwork, placer: _Placer, rng: np.random.Generator, length: float,
+def _adjacent_rect(net: PathNetwork, placer: Placer, rng: np.random.Generator, length: float,
                    depth: float, gap: float, tries: int = 60) -> tuple[F64, float] | None:
     """A free rectangle beside a random path edge (parking lots, construction sites)."""
     for _ in range(tries):
@@ -440,7 +440,7 @@ def _building_parts(rng: np.random.Generator, size: tuple[float, float], height:
     return parts
 
 
-def _place_buildings(cfg: WorldConfig, placer: _Placer, domain: tuple[float, float, float, float],
+def place_buildings(cfg: WorldConfig, placer: Placer, domain: tuple[float, float, float, float],
                      terrain: Terrain, rng: np.random.Generator
                      ) -> tuple[list[Mesh], list[tuple[F64, float, F64, float]]]:
     x0, x1, y0, y1 = domain
@@ -519,7 +519,7 @@ def _paint_lot(grid: Grid, cls: NDArray[np.uint8], c: F64, yaw: float, length: f
                 cls[ii, jj] = Ground.PAINT
 
 
-def _construction_site(net: PathNetwork, placer: _Placer, terrain: Terrain, rng: np.random.Generator,
+def _construction_site(net: PathNetwork, placer: Placer, terrain: Terrain, rng: np.random.Generator,
                        index: int) -> ConstructionSite | None:
     length, depth = rng.uniform(16, 30), rng.uniform(12, 22)
     found = _adjacent_rect(net, placer, rng, length, depth, 2.5)
@@ -558,7 +558,7 @@ def _construction_site(net: PathNetwork, placer: _Placer, terrain: Terrain, rng:
     p1 = np.array([s[1] for s in segs])
     mid = (p0 + p1) / 2
     fence_reflect = 200.0 if rng.random() < 0.5 else 110.0  # orange safety netting or plain mesh
-    site.parts.append((start, _wall_mesh(p0, p1, terrain.height(mid) - 0.1, 2.0, 0.05, Kind.FENCE,
+    site.parts.append((start, wall_mesh(p0, p1, terrain.height(mid) - 0.1, 2.0, 0.05, Kind.FENCE,
                                          fence_reflect, 115)))
     # Containers, material piles, an excavator, barriers, cones: appear during the first 40%.
     for _ in range(int(rng.integers(1, 3))):
@@ -593,7 +593,7 @@ def _construction_site(net: PathNetwork, placer: _Placer, terrain: Terrain, rng:
     return site
 
 
-def _wall_mesh(p0: F64, p1: F64, z0: F64, height: float | F64, thickness: float, kind: Kind,
+def wall_mesh(p0: F64, p1: F64, z0: F64, height: float | F64, thickness: float, kind: Kind,
                reflect: float | F64, opacity: float) -> Mesh:
     d = p1 - p0
     length = np.hypot(d[:, 0], d[:, 1])
@@ -626,13 +626,9 @@ def _along(net: PathNetwork, e: int, spacing: float, jitter: float, rng: np.rand
     return p, d
 
 
-def generate_world(cfg: WorldConfig, seed: int) -> World:
-    """The campus (or with `cfg.yard`, the container yard) for `seed` (deterministic: the same config
-    and seed give the same world)."""
-    if cfg.yard is not None:
-        from services.sim.yard import generate_yard  # yard.py builds on this module's pieces
-
-        return generate_yard(cfg, cfg.yard, seed)
+def generate_campus(cfg: WorldConfig, seed: int) -> World:
+    """The campus for `seed` (deterministic: the same config and seed give the same world). The yard builds on
+    this module's pieces (services.sim.yard); services.sim.worlds.generate_world picks between them."""
     ss = np.random.SeedSequence([seed, 0xC0FFEE])
     r_net, r_ter, r_lots, r_bld, r_small, r_tree, r_tex = (np.random.default_rng(s) for s in ss.spawn(7))
     hx, hy = cfg.size_x_m / 2, cfg.size_y_m / 2
@@ -642,10 +638,10 @@ def generate_world(cfg: WorldConfig, seed: int) -> World:
     dom = (-hx - cfg.outskirts_m, hx + cfg.outskirts_m, -hy - cfg.outskirts_m, hy + cfg.outskirts_m)
     m = cfg.outskirts_m + cfg.terrain_margin_m
     tx0, tx1, ty0, ty1 = -hx - m, hx + m, -hy - m, hy + m
-    terrain = _terrain(cfg, tx0, ty0, tx1, ty1, r_ter)
+    terrain = make_terrain(cfg, tx0, ty0, tx1, ty1, r_ter)
     grid = Grid(tx0, ty0, RASTER_RES, int(np.ceil((tx1 - tx0) / RASTER_RES)), int(np.ceil((ty1 - ty0) / RASTER_RES)))
-    clear, cls = _path_rasters(net, grid)
-    placer = _Placer(grid, clear)
+    clear, cls = path_rasters(net, grid)
+    placer = Placer(grid, clear)
     # Keep everything but terrain inside the built domain.
     gx, gy = grid.centres()
     outside = ((gx[:, None] < dom[0]) | (gx[:, None] > dom[1]) | (gy[None, :] < dom[2]) | (gy[None, :] > dom[3]))
@@ -678,9 +674,9 @@ def generate_world(cfg: WorldConfig, seed: int) -> World:
         a = c + np.array([cy * -length / 2 - sy * depth / 2, sy * -length / 2 + cy * depth / 2])
         b = c + np.array([cy * length / 2 - sy * depth / 2, sy * length / 2 + cy * depth / 2])
         mid = ((a + b) / 2)[None]
-        static.append(_wall_mesh(a[None], b[None], terrain.height(mid) - 0.1, 0.7, 0.3, Kind.WALL, 90, 255))
+        static.append(wall_mesh(a[None], b[None], terrain.height(mid) - 0.1, 0.7, 0.3, Kind.WALL, 90, 255))
 
-    bmeshes, footprints = _place_buildings(cfg, placer, dom, terrain, r_bld)
+    bmeshes, footprints = place_buildings(cfg, placer, dom, terrain, r_bld)
     static += bmeshes
 
     # Street parking: a lane of parallel slots beside some edges.
@@ -726,7 +722,7 @@ def generate_world(cfg: WorldConfig, seed: int) -> World:
             continue
         a, b = a[seg_ok], b[seg_ok]
         mid = (a + b) / 2
-        static.append(_wall_mesh(a, b, terrain.height(mid) - 0.1, height, thick, kind, reflect, opacity))
+        static.append(wall_mesh(a, b, terrain.height(mid) - 0.1, height, thick, kind, reflect, opacity))
         placer.mark_points(np.concatenate([a, b]), 0.6)
         walls += [(a[k], b[k], int(kind)) for k in range(len(a))]
 
@@ -816,7 +812,7 @@ def ground_texture(grid: Grid, rng: np.random.Generator) -> NDArray[np.int8]:
     return np.clip(tex / max(float(np.std(tex)), 1e-9) * 50, -127, 127).astype(np.int8)
 
 
-def _place_trees(cfg: WorldConfig, net: PathNetwork, placer: _Placer, terrain: Terrain,
+def _place_trees(cfg: WorldConfig, net: PathNetwork, placer: Placer, terrain: Terrain,
                  dom: tuple[float, float, float, float], rng: np.random.Generator) -> Trees:
     cand = []
     for e in range(len(net.edges)):

@@ -27,7 +27,8 @@ from common.log import get_logger
 from services.sim.config import SimConfig
 from services.sim.core import SessionPlan, iter_scans, plan_sessions, relative_odometry, session_scene
 from services.sim.lidar import ray_pattern
-from services.sim.world import World, generate_world
+from services.sim.world import World
+from services.sim.worlds import generate_world
 
 log = get_logger("sim")
 F64 = NDArray[np.float64]

@@ -23,15 +23,15 @@ from services.sim.world import (
     RASTER_RES,
     Grid,
     Ground,
+    Placer,
     Terrain,
     Trees,
     World,
-    _path_rasters,
-    _place_buildings,
-    _Placer,
-    _terrain,
-    _wall_mesh,
     ground_texture,
+    make_terrain,
+    path_rasters,
+    place_buildings,
+    wall_mesh,
 )
 
 FENCE_HEIGHT_M = 2.4
@@ -98,7 +98,7 @@ def _fence(x0: float, x1: float, y0: float, y1: float, terrain: Terrain) -> tupl
         p0.append(pts[:-1])
         p1.append(pts[1:])
     a_, b_ = np.concatenate(p0), np.concatenate(p1)
-    mesh = _wall_mesh(a_, b_, terrain.height((a_ + b_) / 2) - 0.1, FENCE_HEIGHT_M, 0.06, Kind.FENCE, 90, 110)
+    mesh = wall_mesh(a_, b_, terrain.height((a_ + b_) / 2) - 0.1, FENCE_HEIGHT_M, 0.06, Kind.FENCE, 90, 110)
     return mesh, [(a_[k], b_[k], int(Kind.FENCE)) for k in range(len(a_))]
 
 
@@ -136,9 +136,9 @@ def generate_yard(cfg: WorldConfig, yc: YardConfig, seed: int) -> World:
     dom = (-hx - cfg.outskirts_m, hx + cfg.outskirts_m, -hy - cfg.outskirts_m, hy + cfg.outskirts_m)
     m = cfg.outskirts_m + cfg.terrain_margin_m
     tx0, tx1, ty0, ty1 = -hx - m, hx + m, -hy - m, hy + m
-    terrain = _terrain(cfg, tx0, ty0, tx1, ty1, r_ter)
+    terrain = make_terrain(cfg, tx0, ty0, tx1, ty1, r_ter)
     grid = Grid(tx0, ty0, RASTER_RES, int(np.ceil((tx1 - tx0) / RASTER_RES)), int(np.ceil((ty1 - ty0) / RASTER_RES)))
-    clear, cls = _path_rasters(net, grid)
+    clear, cls = path_rasters(net, grid)
     xs, ys = _grid_lines(net)
     f = yc.fence_margin_m
     fx0, fx1, fy0, fy1 = xs[0] - f, xs[-1] + f, ys[0] - f, ys[-1] + f
@@ -152,12 +152,12 @@ def generate_yard(cfg: WorldConfig, yc: YardConfig, seed: int) -> World:
     inside = within(0.0)
     cls[inside & (cls == Ground.GRASS)] = Ground.CONCRETE
     cls[inside & (clear > -0.6) & (clear <= 0)] = Ground.PAINT
-    placer = _Placer(grid, clear)
+    placer = Placer(grid, clear)
     outside = ((gx[:, None] < dom[0]) | (gx[:, None] > dom[1]) | (gy[None, :] < dom[2]) | (gy[None, :] > dom[3]))
     placer.occ |= outside
     placer.occ |= within(3.0)  # buildings only beyond the fence
     static: list[Mesh] = [terrain.mesh()]
-    bmeshes, footprints = _place_buildings(cfg, placer, dom, terrain, r_bld)
+    bmeshes, footprints = place_buildings(cfg, placer, dom, terrain, r_bld)
     static += bmeshes
     fence, walls = _fence(fx0, fx1, fy0, fy1, terrain)
     masts, mast_xy = _masts(yc, xs, ys, terrain)
