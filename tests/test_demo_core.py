@@ -35,3 +35,18 @@ def test_localisation_report_pairs_by_stamp_and_finds_success() -> None:
     assert math.isnan(rep.error_m[0]) and rep.error_m[1:] == (5.0, 0.5, 0.1)
     assert rep.first_success == 2 and rep.first_localised == 3
     assert "within 0.75 m after 3 updates" in rep.summary() and "max 0.10 m" in rep.summary()
+
+
+def test_kidnap_outcomes_count_updates_to_detect_and_to_relocalise() -> None:
+    from services.demo.core import LocalisationReport, kidnap_outcomes
+
+    status = ["localised"] * 5 + ["localised", "converging", "lost", "converging", "converging", "localised",
+                                  "localised"] + ["localised", "localised", "localised"]
+    err = [0.1] * 5 + [30.0, 30.0, 30.0, 5.0, 0.5, 2.0, 0.3] + [0.2, 9.0, 9.0]
+    stamps = tuple(range(100, 100 + len(status)))
+    rep = LocalisationReport(stamps, tuple(err), tuple([0.0] * len(err)), tuple(status), 0, 0)
+    first, second = kidnap_outcomes(rep, [105, 112])
+    assert (first.stamp_ns, first.updates_to_detect, first.updates_to_relocalise) == (105, 3, 7)
+    assert first.detected and first.recovered
+    # the second kidnap: never `lost` (wrongly still `localised` 9 m off): not detected, not recovered
+    assert second.updates_to_detect is None and not second.recovered

@@ -6,7 +6,7 @@ Pure: the runner asks `plan()` what to do and executes it; tests check the plan 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -17,22 +17,32 @@ from common.errors import HylocError
 PIPELINE = (
     ("sim", "simulated NCLT sessions (hyloc sim)"),
     ("record", "MCAP recorder (hyloc record)"),
-    ("replay", "NCLT replayer (hyloc replay nclt)"),
+    ("replay", "NCLT replayer with kidnaps (hyloc replay nclt)"),
     ("map", "NDT map of the training sessions (hyloc map build)"),
     ("mcl", "System 2: NDT-MCL filter (hyloc mcl)"),
     ("bev", "bird's-eye-view accumulator (hyloc bev)"),
-    ("gp", "System 1: deep-kernel GP (hyloc gp serve)"),
-    ("evaluate", "the paper's evaluation (hyloc evaluate)"),
+    ("gp", "System 1: deep-kernel GP (hyloc gp train, hyloc gp serve)"),
 )
 
 
 class DemoConfig(ServiceConfig):
-    out: str = Field("out/demo", description="working folder: data, map, recording, pictures")
-    preset: str = Field("small", description="simulator preset for the built-in world")
-    seed: int = 0
-    session: str = Field("2012-02-12", description="test session to replay")
-    duration_s: float = Field(60.0, gt=0, description="seconds of the session to replay")
-    rate: float | None = Field(None, description="replay rate; null = as fast as possible")
+    out: str = Field(default="out/demo", description="working folder: data, map, model, recording, pictures")
+    preset: str = Field(default="small", description="simulator preset for the built-in world")
+    seed: int = Field(default=0, description="the simulator's seed")
+    session: str = Field(default="2012-02-12", description="test session to replay")
+    duration_s: float = Field(default=60.0, gt=0, description="seconds of the session to replay")
+    kidnaps: int = Field(default=2, ge=0, description="kidnaps during the replay (evenly spaced)")
+    kidnap_seed: int = Field(default=0, description="where each kidnap jumps to")
+    kidnap_at: list[str] = Field(
+        default_factory=list, description="explicit kidnaps 'AT:TO' (s of the session) instead of `kidnaps` drawn")
+    sim_config: str | None = Field(default=None, description="--config FILE for `hyloc sim` (e.g. longer sessions)")
+    model: str | None = Field(
+        default=None, description="System 1 model (hyloc gp train); null: OUT/<world>_gp.pt, else the one shipped "
+                                  "in models/ for this world, else trained now")
+    train_config: str | None = Field(default=None, description="--config FILE for `hyloc gp train` when training")
+    system1: Literal["gp", "ground_truth"] = Field(
+        default="gp", description="where seeds come from: `gp` (bev + gp serve, the real System 1) or `ground_truth` "
+                                  "(a test tool: ground truth + 10 m noise, mcl in fixed mode; no bev, no gp)")
 
 
 class DemoError(HylocError):
@@ -130,3 +140,41 @@ def localisation_report(estimates: list, ground_truth: list, success_m: float = 
     first_success = next((i for i, x in enumerate(err) if x < success_m), None)
     first_localised = next((i for i, s in enumerate(status) if s == "localised"), None)
     return LocalisationReport(tuple(stamps), tuple(err), tuple(deg), tuple(status), first_success, first_localised)
+
+
+@dataclass(frozen=True)
+class KidnapOutcome:
+    """What the filter did after one kidnap (the scans jumped elsewhere, odometry stayed continuous):
+    updates_to_detect counts scans from the first one after the jump to the first `lost` (None: never
+    detected); updates_to_relocalise from the jump to the first `localised` estimate within success_m of the
+    truth after the detection (None: not within the replay)."""
+
+    stamp_ns: int
+    updates_to_detect: int | None
+    updates_to_relocalise: int | None
+
+    @property
+    def detected(self) -> bool:
+        return self.updates_to_detect is not None
+
+    @property
+    def recovered(self) -> bool:
+        return self.updates_to_relocalise is not None
+
+
+def kidnap_outcomes(report: LocalisationReport, kidnap_stamps_ns: list[int], success_m: float = 0.75
+                    ) -> list[KidnapOutcome]:
+    """Pair each kidnap (the output stamp of the first scan after the jump, from replay/status) with the
+    estimates that follow it, up to the next kidnap."""
+    stamps = list(report.stamps_ns)
+    out = []
+    bounds = sorted(kidnap_stamps_ns) + [2**63 - 1]
+    for k, t in enumerate(bounds[:-1]):
+        idx = [i for i, s in enumerate(stamps) if t <= s < bounds[k + 1]]
+        detect = next((n for n, i in enumerate(idx) if report.status[i] == "lost"), None)
+        back = None
+        if detect is not None:
+            back = next((n for n, i in enumerate(idx) if n > detect and report.status[i] == "localised"
+                         and report.error_m[i] < success_m), None)
+        out.append(KidnapOutcome(int(t), None if detect is None else detect + 1, None if back is None else back + 1))
+    return out

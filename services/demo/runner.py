@@ -12,10 +12,20 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
+from common.errors import HylocError
 from common.messages import PoseEstimate, PoseStamped
 from common.recording import read_recording, recording_summary
-from services.demo.core import DemoConfig, DemoError, LocalisationReport, last_line, localisation_report, plan
+from services.demo.core import (
+    DemoConfig,
+    DemoError,
+    LocalisationReport,
+    kidnap_outcomes,
+    last_line,
+    localisation_report,
+    plan,
+)
 
 
 def _free_port() -> int:
@@ -155,64 +165,126 @@ def report_localisation(recording: Path, png: Path) -> LocalisationReport:
     return rep
 
 
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _model_meta(path: Path) -> dict[str, Any]:
+    """A System 1 model's metadata (world_id, bev_config, ...), checksum verified (common.gp_checkpoint)."""
+    from common.gp_checkpoint import load_checkpoint
+
+    return load_checkpoint(path)[0]
+
+
+def _world_of_model(path: Path) -> str | None:
+    try:
+        return str(_model_meta(path).get("world_id"))
+    except HylocError:  # a corrupt or foreign file is simply not the model of this world
+        return None
+
+
+def find_model(cfg: DemoConfig, out: Path, world: str) -> Path | None:
+    """The System 1 model of this world: the configured one, else OUT/<world folder>_gp.pt, else the one
+    shipped in models/ (the command that made it is in models/README.md); None when none fits."""
+    if cfg.model:
+        return Path(cfg.model)
+    name = world.split(":")[0]
+    for p in (out / f"{name}_gp.pt", REPO / "models" / f"{name}_gp.pt"):
+        if p.is_file() and _world_of_model(p) == world:
+            return p
+    return None
+
+
+def kidnap_stamps(recording: Path) -> list[int]:
+    """Output stamps of the first scan after each kidnap, from the last replay/status in the recording."""
+    from common.messages import ReplayStatus
+
+    last = None
+    for m in read_recording(recording):
+        if m.key.endswith("/replay/status"):
+            last = ReplayStatus.decode(m.payload)
+    return [int(e["stamp_ns"]) for e in (last.events if last else ()) if e.get("type") == "kidnap"]
+
+
 def run_demo(cfg: DemoConfig, available: set[str]) -> int:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     (out / "effective_config.json").write_text(cfg.model_dump_json(indent=2))
     p = plan(available)
-    print("hyloc demo: " + " -> ".join(p.steps), flush=True)
     if p.missing:
-        print("  not built yet (later issues), so the demo stops short of them:", flush=True)
-        for m in p.missing:
-            print(f"    - {m}", flush=True)
+        raise DemoError("this installation lacks " + "; ".join(p.missing))
+    print("hyloc demo: " + " -> ".join(p.steps), flush=True)
 
-    data = out / "nclt"
+    # the folder's name is part of the world's identity (DESIGN §3 world_id): keep it per preset
+    data = out / f"{cfg.preset}_world"
     svc = Services(_free_port(), out / "logs")
     t0 = time.monotonic()
-    world = data / "sim_world.json"
-    if world.is_file() and json.loads(world.read_text()).get("seed") == cfg.seed \
-            and json.loads(world.read_text()).get("preset") == cfg.preset:
-        print(f"[1] simulated campus already in {data} (delete it to regenerate)", flush=True)
+    world_json = data / "sim_world.json"
+    if world_json.is_file() and json.loads(world_json.read_text()).get("seed") == cfg.seed \
+            and json.loads(world_json.read_text()).get("preset") == cfg.preset:
+        print(f"[1] simulated world already in {data} (delete it to regenerate)", flush=True)
     else:
-        print(f"[1] simulating the '{cfg.preset}' campus (16 NCLT sessions) into {data}", flush=True)
-        svc.run("sim", "sim", "--preset", cfg.preset, "--out", str(data), "--seed", str(cfg.seed))
+        print(f"[1] simulating the '{cfg.preset}' world (16 NCLT sessions) into {data}", flush=True)
+        svc.run("sim", "sim", "--preset", cfg.preset, "--out", str(data), "--seed", str(cfg.seed),
+                *(["--config", cfg.sim_config] if cfg.sim_config else []))
     print(f"    map of the world and routes: {data / 'sim_map.png'}", flush=True)
 
-    has_mcl = {"map", "mcl"} <= available
     map_path = out / "ndt_map.npz"
-    if has_mcl:
-        if map_path.is_file() and map_path.stat().st_mtime > world.stat().st_mtime:
-            print(f"[2] NDT map already in {map_path}", flush=True)
-        else:
-            print(f"[2] building the NDT map of the 8 training sessions -> {map_path}", flush=True)
-            svc.run("map", "map", "build", "--data", str(data), "-o", str(map_path))
-        print(f"    top view of the map: {map_path.with_suffix('.png')}", flush=True)
+    if map_path.is_file() and map_path.stat().st_mtime > world_json.stat().st_mtime:
+        print(f"[2] NDT map already in {map_path}", flush=True)
+    else:
+        print(f"[2] building the NDT map of the 8 training sessions -> {map_path}", flush=True)
+        svc.run("map", "map", "build", "--data", str(data), "-o", str(map_path))
+    print(f"    top view of the map: {map_path.with_suffix('.png')}", flush=True)
+    from common.ndt_map import NdtMap
+
+    world = NdtMap.load(map_path).world_id
+    model = find_model(cfg, out, world) if cfg.system1 == "gp" else None
+    if cfg.system1 == "ground_truth":
+        print("[3] seeds: ground truth + 10 m noise (test tool, no System 1)", flush=True)
+    elif model is None:
+        model = out / f"{world.split(':')[0]}_gp.pt"
+        print(f"[3] training System 1 for world {world} -> {model} (the longest step; later runs reuse it)",
+              flush=True)
+        train = ["gp", "train", "--data", str(data), "-o", str(model), "--preset", "small"]
+        svc.run("gp train", *train, *(["--config", cfg.train_config] if cfg.train_config else []))
+    else:
+        print(f"[3] System 1 model {model} (world {world})", flush=True)
 
     recording = out / "demo.mcap"
-    print(f"[3] services on a private bus tcp/127.0.0.1:{svc.port} "
+    print(f"[4] services on a private bus tcp/127.0.0.1:{svc.port} "
           f"(watch: hyloc status --connect tcp/127.0.0.1:{svc.port} --watch)", flush=True)
     try:
         svc.start("router", "router", "--listen", f"tcp/127.0.0.1:{svc.port}", wait_for="router: listening")
         svc.start("recorder", "record", "-o", str(recording), wait_for="recorder: recording")
-        replay_args = ["replay", "nclt", "--data", str(data), "--session", cfg.session, "--end", str(cfg.duration_s)]
-        if has_mcl:
-            from common.ndt_map import NdtMap
-            wid = NdtMap.load(map_path).world_id
-            svc.start("mcl", "mcl", "--map", str(map_path), "--init", "fixed", wait_for="mcl: init", timeout=120)
-            # System 1 (bev + gp) is a later issue: until then seeds are ground truth + 10 m noise
-            svc.start("gt_seeder", "--world-id", wid, wait_for="gt_seeder:", module="services.demo.gt_seeder")
-            replay_args.append("--lockstep")
-            how = "in lockstep with the filter"
+        if model is not None:
+            bev_json = out / "bev_config.json"  # the bev node renders what the model was trained on
+            try:
+                bev_json.write_text(json.dumps({"bev": _model_meta(model)["bev_config"]}, indent=2))
+            except KeyError as e:
+                raise DemoError(f"{model}: not a System 1 model of `hyloc gp train` (no bev_config)") from e
+            svc.start("bev", "bev", "--config", str(bev_json), wait_for="bev: ", timeout=120)
+            svc.start("gp", "gp", "serve", "--model", str(model), "--map", str(map_path),
+                      wait_for="gp serve: model", timeout=120)
+            svc.start("mcl", "mcl", "--map", str(map_path), "--init", "gp", wait_for="mcl: init", timeout=120)
         else:
-            replay_args += ["--rate", "max" if cfg.rate is None else str(cfg.rate)]
-            how = f"at rate {cfg.rate or 'max'}"
-        print(f"[4] replaying {cfg.duration_s:.0f} s of test session {cfg.session} {how}", flush=True)
+            svc.start("mcl", "mcl", "--map", str(map_path), "--init", "fixed", wait_for="mcl: init", timeout=120)
+            svc.start("gt_seeder", "--world-id", world, wait_for="gt_seeder:", module="services.demo.gt_seeder")
+        replay_args = ["replay", "nclt", "--data", str(data), "--session", cfg.session, "--end", str(cfg.duration_s),
+                       "--lockstep"]
+        if cfg.kidnap_at:
+            replay_args += ["--kidnap", *cfg.kidnap_at]
+        elif cfg.kidnaps:
+            replay_args += ["--kidnap-every", f"{cfg.duration_s / (cfg.kidnaps + 1):.3f}", "--kidnap-seed",
+                            str(cfg.kidnap_seed)]
+        chain = "bev -> gp -> mcl" if model is not None else "gt_seeder -> mcl"
+        print(f"[5] replaying {cfg.duration_s:.0f} s of test session {cfg.session} in lockstep with {chain}, "
+              f"{len(cfg.kidnap_at) or cfg.kidnaps} kidnaps (announced only in replay/status)", flush=True)
         replay_log = out / "logs" / "replayer.err.log"
         with open(replay_log, "wb") as err:  # the replayer's stdout (its summary) goes to the terminal
             replay = subprocess.Popen(svc.cmd(*replay_args), env=svc.env(), stderr=err)
             time.sleep(3.0)
-            print("[5] hyloc status while replaying:", flush=True)
+            print("[6] hyloc status while replaying:", flush=True)
             print(svc.run("status", "status", "--window", "1.5"), flush=True)
             replay.wait()
         if replay.returncode != 0:
@@ -220,17 +292,25 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
                             f"{last_line(replay_log.read_text(errors='replace'))} (log: {replay_log})")
         time.sleep(0.5)
     finally:
-        print("[6] stopping services", flush=True)
+        print("[7] stopping services", flush=True)
         svc.stop_all()
     s = recording_summary(recording)
-    print(f"[7] recording {recording}: {s['message_count']} messages", flush=True)
+    print(f"[8] recording {recording}: {s['message_count']} messages", flush=True)
     for k, n in sorted(s["per_topic"].items()):
         print(f"      {k}: {n}", flush=True)
-    if has_mcl:
-        report = report_localisation(recording, out / "localisation.png")
-        (out / "localisation.json").write_text(json.dumps(report.figures(), indent=2) + "\n")
-        print(f"[8] System 2 against ground truth: {report.summary()}", flush=True)
-        print(f"    plot: {out / 'localisation.png'}, figures: {out / 'localisation.json'}", flush=True)
+    report = report_localisation(recording, out / "localisation.png")
+    kidnaps = kidnap_outcomes(report, kidnap_stamps(recording))
+    figures = {**report.figures(), "kidnaps": [
+        {"stamp_ns": k.stamp_ns, "updates_to_detect": k.updates_to_detect,
+         "updates_to_relocalise": k.updates_to_relocalise} for k in kidnaps]}
+    (out / "localisation.json").write_text(json.dumps(figures, indent=2) + "\n")
+    what = "hybrid localisation (System 1 seeds, System 2)" if model is not None else "System 2 (ground-truth seeds)"
+    print(f"[9] {what} against ground truth: {report.summary()}", flush=True)
+    for n, k in enumerate(kidnaps, 1):
+        det = f"detected after {k.updates_to_detect} updates" if k.detected else "NOT detected"
+        back = f"re-localised after {k.updates_to_relocalise}" if k.recovered else "not re-localised"
+        print(f"    kidnap {n}: {det}, {back}", flush=True)
+    print(f"    plot: {out / 'localisation.png'}, figures: {out / 'localisation.json'}", flush=True)
     print(f"hyloc demo: done in {time.monotonic() - t0:.0f} s. Replay it with: "
           f"hyloc replay mcap {recording}", flush=True)
     return 0
