@@ -195,8 +195,8 @@ def build_frames(root: str | os.PathLike[str], dates: Sequence[str], bev_cfg: ob
     r = Path(root)
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(desc="BEV frames", unit="scan")
+        from common.progress import progress_bar
+        bar = progress_bar(desc="BEV frames", unit="scan")
     parts = [load_session_frames(r, d, bev_cfg, world, stride, Path(cache_dir) if cache_dir else None,
                                  bar.update if bar is not None else None) for d in dates]
     if bar is not None:

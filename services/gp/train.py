@@ -240,8 +240,8 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
         model = wrap(net, di)
         bar = None
         if progress and di.rank == 0:
-            from tqdm import tqdm
-            bar = tqdm(total=(n_ep - start) * len(loader), desc=f"stage {stage}", unit="batch")
+            from common.progress import progress_bar
+            bar = progress_bar(total=(n_ep - start) * len(loader), desc=f"stage {stage}", unit="batch")
         for epoch in range(start, n_ep):
             set_lr(opt, cfg, stage, epoch)
             sampler.set_epoch(epoch + 1000 * (stage - 1))
