@@ -20,6 +20,16 @@ LOG_INTERVAL_S = 10.0
 class LineProgress(tqdm):
     """tqdm that writes whole lines (newline-terminated), at most one every `mininterval` seconds."""
 
+    _last_line_t = float("-inf")
+
+    def refresh(self, nolock: bool = False, lock_args: Any = None) -> None:
+        # set_postfix / set_description refresh on every call: in a log that would be a line per update again
+        now = self._time()
+        if now - self._last_line_t < self.mininterval:
+            return
+        self._last_line_t = now
+        super().refresh(nolock=nolock, lock_args=lock_args)
+
     @staticmethod
     def status_printer(file: IO[str]) -> Callable[[str], None]:
         def print_status(s: str) -> None:

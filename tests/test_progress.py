@@ -23,6 +23,7 @@ def test_a_log_gets_a_few_whole_lines_not_one_per_update() -> None:
     n = 0
     while n < 20_000:
         bar.update(1)
+        bar.set_postfix(cells=n)  # refreshes on every call: must not become a line per update
         n += 1
         if n % 2000 == 0:
             time.sleep(max(0.0, (t_end - time.monotonic()) / 10))
