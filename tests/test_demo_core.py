@@ -50,3 +50,15 @@ def test_kidnap_outcomes_count_updates_to_detect_and_to_relocalise() -> None:
     assert first.detected and first.recovered
     # the second kidnap: never `lost` (wrongly still `localised` 9 m off): not detected, not recovered
     assert second.updates_to_detect is None and not second.recovered
+
+
+def test_kidnap_plan_spreads_the_jumps_over_the_replay() -> None:
+    import pytest
+
+    from services.demo.core import DemoError, kidnap_plan
+
+    assert kidnap_plan(0, 60, 140) == []
+    assert kidnap_plan(2, 60, 140) == ["20.000:60.000", "80.000:120.000"]  # skip (140 - 60) / 2 = 40 s
+    assert kidnap_plan(1, 30, 300) == ["15.000:75.000"]  # skip capped at 60 s
+    with pytest.raises(DemoError, match="too short"):
+        kidnap_plan(3, 60, 80)

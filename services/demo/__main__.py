@@ -25,9 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--session", help="test session to replay (default 2012-02-12)")
     p.add_argument("--duration", type=float, help="seconds of the session to replay (default 60)")
     p.add_argument("--kidnaps", type=int, help="kidnaps during the replay (default 2)")
-    p.add_argument("--kidnap-seed", type=int, help="where the kidnaps jump to (default 0)")
     p.add_argument("--kidnap", nargs="+", metavar="AT:TO", dest="kidnap_at",
-                   help="explicit kidnaps, seconds of the session (instead of --kidnaps drawn at random)")
+                   help="explicit kidnaps, seconds of the session (instead of --kidnaps spread evenly)")
     p.add_argument("--sim-config", metavar="FILE", help="--config FILE for `hyloc sim` (e.g. longer sessions)")
     p.add_argument("--model", help="System 1 model to serve (default: cached, shipped, or trained now)")
     p.add_argument("--train-config", metavar="FILE", help="--config FILE for `hyloc gp train` if it trains")
@@ -41,7 +40,7 @@ def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(DemoConfig, args, {"out": args.out, "preset": args.preset, "session": args.session,
                                             "duration_s": args.duration, "kidnaps": args.kidnaps,
-                                            "kidnap_seed": args.kidnap_seed, "model": args.model,
+                                            "model": args.model,
                                             "train_config": args.train_config, "system1": args.system1,
                                             "kidnap_at": args.kidnap_at, "sim_config": args.sim_config})
     if maybe_dump(cfg, args):

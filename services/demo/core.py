@@ -32,7 +32,6 @@ class DemoConfig(ServiceConfig):
     session: str = Field(default="2012-02-12", description="test session to replay")
     duration_s: float = Field(default=60.0, gt=0, description="seconds of the session to replay")
     kidnaps: int = Field(default=2, ge=0, description="kidnaps during the replay (evenly spaced)")
-    kidnap_seed: int = Field(default=0, description="where each kidnap jumps to")
     kidnap_at: list[str] = Field(
         default_factory=list, description="explicit kidnaps 'AT:TO' (s of the session) instead of `kidnaps` drawn")
     sim_config: str | None = Field(default=None, description="--config FILE for `hyloc sim` (e.g. longer sessions)")
@@ -178,3 +177,23 @@ def kidnap_outcomes(report: LocalisationReport, kidnap_stamps_ns: list[int], suc
                          and report.error_m[i] < success_m), None)
         out.append(KidnapOutcome(int(t), None if detect is None else detect + 1, None if back is None else back + 1))
     return out
+
+
+def kidnap_plan(n: int, duration_s: float, session_s: float) -> list[str]:
+    """n kidnaps spread over a replay of duration_s (played time) of a session session_s long, as `--kidnap
+    AT:TO` pairs in session seconds: after each stretch of duration_s / (n + 1) the scans jump ahead by the
+    same skip, as long as the session allows (at most 60 s, at least 10 s), so every kidnap happens within the
+    replay and has time after it to re-localise."""
+    if n <= 0:
+        return []
+    stretch = duration_s / (n + 1)
+    skip = min(60.0, (session_s - duration_s) / n)
+    if skip < 10.0:
+        raise DemoError(f"the session is {session_s:.0f} s long: too short for {n} kidnaps in a {duration_s:.0f} s "
+                        "replay (each needs 10 s to skip); use --duration or --kidnaps")
+    plan, t = [], 0.0
+    for _ in range(n):
+        t += stretch
+        plan.append(f"{t:.3f}:{t + skip:.3f}")
+        t += skip
+    return plan

@@ -22,6 +22,7 @@ from services.demo.core import (
     DemoError,
     LocalisationReport,
     kidnap_outcomes,
+    kidnap_plan,
     last_line,
     localisation_report,
     plan,
@@ -272,14 +273,15 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
             svc.start("gt_seeder", "--world-id", world, wait_for="gt_seeder:", module="services.demo.gt_seeder")
         replay_args = ["replay", "nclt", "--data", str(data), "--session", cfg.session, "--end", str(cfg.duration_s),
                        "--lockstep"]
-        if cfg.kidnap_at:
-            replay_args += ["--kidnap", *cfg.kidnap_at]
-        elif cfg.kidnaps:
-            replay_args += ["--kidnap-every", f"{cfg.duration_s / (cfg.kidnaps + 1):.3f}", "--kidnap-seed",
-                            str(cfg.kidnap_seed)]
+        from common.nclt import NcltSession
+
+        stamps = NcltSession.open(data, cfg.session).stamps_ns
+        plan_at = cfg.kidnap_at or kidnap_plan(cfg.kidnaps, cfg.duration_s, (stamps[-1] - stamps[0]) / 1e9)
+        if plan_at:
+            replay_args += ["--kidnap", *plan_at]
         chain = "bev -> gp -> mcl" if model is not None else "gt_seeder -> mcl"
         print(f"[5] replaying {cfg.duration_s:.0f} s of test session {cfg.session} in lockstep with {chain}, "
-              f"{len(cfg.kidnap_at) or cfg.kidnaps} kidnaps (announced only in replay/status)", flush=True)
+              f"kidnaps {' '.join(plan_at) or 'none'} (AT:TO s; announced only in replay/status)", flush=True)
         replay_log = out / "logs" / "replayer.err.log"
         with open(replay_log, "wb") as err:  # the replayer's stdout (its summary) goes to the terminal
             replay = subprocess.Popen(svc.cmd(*replay_args), env=svc.env(), stderr=err)
