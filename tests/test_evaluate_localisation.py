@@ -207,3 +207,22 @@ def test_the_plan_has_room_and_depends_on_the_seed_only() -> None:
     tasks = tasks_of(plan, ["gp", "uniform"], 2000, 10, seed=7)
     assert sum(t.method == "uniform" for t in tasks) == 10 and sum(t.method == "gp" for t in tasks) == 2050
     assert all(t.seed == (7, t.index) for t in tasks)
+
+
+def test_sc_without_bench_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib
+
+    from common.errors import ConfigError
+    from services.evaluate.config import LocalisationEvalConfig
+    from services.evaluate.localisation import scan_context_database
+
+    real = importlib.import_module
+
+    def no_bench(name: str, package: str | None = None) -> object:
+        if name.startswith("bench"):
+            raise ModuleNotFoundError(f"No module named {name!r}")
+        return real(name, package)
+
+    monkeypatch.setattr(importlib, "import_module", no_bench)
+    with pytest.raises(ConfigError, match=r"method sc needs bench/scancontext.py .*drop sc from --methods"):
+        scan_context_database(LocalisationEvalConfig(data="/nowhere", methods=["sc"]), ["2012-01-08"])

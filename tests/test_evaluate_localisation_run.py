@@ -122,11 +122,15 @@ def test_a_kidnap_is_detected_and_relocalised(tiny: TinySim) -> None:
 # ---------------------------------------------------------------------------------------------- the command
 
 
+#: keys of table2.json / attempts.jsonl that say how the run went (workers, folder), not what it found
+RUN_KEYS = ("cpu_s", "seconds", "workers", "out")
+
+
 def strip_timings(doc: Any) -> Any:
-    """table2.json without what is measured (CPU and wall seconds) or says how it was run (workers, out)."""
+    """table2.json without what is measured (CPU and wall seconds) or says how it was run (RUN_KEYS)."""
     if isinstance(doc, dict):
         return {k: strip_timings(v) for k, v in doc.items()
-                if not (k.endswith("time_s") or k.startswith("mean_cpu") or k in ("cpu_s", "seconds", "workers", "out"))}
+                if not (k.endswith("time_s") or k.startswith("mean_cpu") or k in RUN_KEYS)}
     if isinstance(doc, list):
         return [strip_timings(v) for v in doc]
     return doc

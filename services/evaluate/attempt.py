@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -277,14 +277,9 @@ class Outcome:
     updates_to_detect: int | None = None
     updates_to_relocalise: int | None = None
     updates_to_relocalised_declared: int | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
-        from dataclasses import asdict
-
-        d = asdict(self)
-        d.pop("extra")
-        return {**d, **self.extra}
+        return asdict(self)
 
 
 def _first(mask: NDArray[np.bool_], lo: int = 0, hi: int | None = None) -> int | None:

@@ -359,7 +359,7 @@ def table2_markdown(doc: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------- the command
 
 
-def _scan_context(cfg: LocalisationEvalConfig, train: Sequence[str]) -> Any:
+def scan_context_database(cfg: LocalisationEvalConfig, train: Sequence[str]) -> Any:
     """The Scan Context database of the training sessions (bench/scancontext.py, imported at run time: it is a
     benchmark's module, present in a source checkout, not part of the shipped services)."""
     try:
@@ -407,7 +407,7 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
                          k - 1, after, cfg.kidnap_after, cfg.kidnap_min_jump_m, cfg.seed)
     del sessions
     tasks = tasks_of(plan, cfg.methods, cfg.attempts, cfg.uniform_attempts, cfg.seed)
-    retriever = _scan_context(cfg, split.train) if "sc" in cfg.methods else None
+    retriever = scan_context_database(cfg, split.train) if "sc" in cfg.methods else None
     setup = WorkerSetup(cfg.data, cfg.map, cfg.model if needs_model else None, cfg.filter.model_dump_json(),
                         retriever)
     log.info("evaluate localisation: %d attempts (%d kidnapped) x %s = %d runs on %d worker(s)", cfg.attempts,
@@ -435,5 +435,5 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
     time_per_session_png(main, cfg.methods, dates, out / "table2_time_per_session.png",
                          f"Time to localise per session ({Path(cfg.data).name})")
     time_cdf_png(main, cfg.methods, out / "table2_time_cdf.png",
-                 f"Time to localise, failures censored ({Path(cfg.data).name})")
+                 f"Time to localise, failures censored ({Path(cfg.data).name})", SUCCESS_M)
     return doc

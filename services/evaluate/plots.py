@@ -109,21 +109,24 @@ def time_per_session_png(outcomes: Sequence[Outcome], methods: Sequence[str], da
     return path
 
 
-def time_cdf_png(outcomes: Sequence[Outcome], methods: Sequence[str], path: Path, title: str) -> Path:
-    """CDF of the time to localise per method over all its attempts (log x): failures are censored (they never
-    arrive, so each curve ends at the method's success rate)."""
+def time_cdf_png(outcomes: Sequence[Outcome], methods: Sequence[str], path: Path, title: str,
+                 success_m: float) -> Path:
+    """CDF of the time to localise (to within success_m) per method over all its attempts (log x): failures are
+    censored (they never arrive, so each curve ends flat at the method's success rate)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 5))
+    every = [o.time_s for o in outcomes if o.success and o.time_s is not None]
+    right = 2.0 * max(every) if every else 1.0  # each curve runs flat to here: the censored failures
     for mi, m in enumerate(methods):
         rows = [o for o in outcomes if o.method == m]
         t = np.sort(np.asarray([o.time_s for o in rows if o.success and o.time_s is not None], np.float64))
         if rows and len(t):
-            ax.step(np.maximum(np.r_[t[0], t], 1e-4), np.r_[0, np.arange(1, len(t) + 1)] / len(rows), where="post",
-                    color=f"C{mi}", label=f"{m} ({len(t)}/{len(rows)} localised)")
+            ax.step(np.maximum(np.r_[t[0], t, right], 1e-4), np.r_[0, np.arange(1, len(t) + 1), len(t)] / len(rows),
+                    where="post", color=f"C{mi}", label=f"{m} ({len(t)}/{len(rows)} within {success_m:g} m)")
     ax.set_xscale("log")
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("CPU time to localise (s)")
