@@ -24,6 +24,8 @@ class LineProgress(tqdm):
 
     def refresh(self, nolock: bool = False, lock_args: Any = None) -> None:
         # set_postfix / set_description refresh on every call: in a log that would be a line per update again
+        if self.disable:
+            return
         now = self._time()
         if now - self._last_line_t < self.mininterval:
             return

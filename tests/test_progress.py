@@ -42,3 +42,13 @@ def test_a_terminal_gets_the_redrawn_bar() -> None:
     assert type(bar) is tqdm
     assert list(bar) == [0, 1, 2]
     assert "\r" in term.getvalue()
+
+
+def test_a_disabled_bar_prints_nothing_and_takes_every_call() -> None:
+    log = io.StringIO()
+    bar = progress_bar(total=10, desc="quiet", file=log, disable=True)
+    for _ in range(10):
+        bar.update(1)
+        bar.set_postfix(n=1)
+    bar.close()
+    assert log.getvalue() == ""
