@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import bisect
+import logging
 import threading
 from collections import deque
 from typing import Generic, TypeVar
@@ -30,6 +31,7 @@ class OdometryBuffer:
         self._T: deque[F64] = deque(maxlen=capacity)
         self._lock = threading.Condition()
         self.out_of_order = 0
+        self.scans_without_odometry = 0
 
     def add(self, stamp_ns: int, T_odom_base: F64) -> bool:
         """Append a sample; False (and counted) if it is older than the newest one."""
@@ -64,6 +66,16 @@ class OdometryBuffer:
         with self._lock:
             self._lock.wait_for(lambda: bool(self._stamps) and self._stamps[-1] >= stamp_ns, timeout_s)
         return self.at(stamp_ns)
+
+    def for_scan(self, stamp_ns: int, timeout_s: float, log: logging.Logger) -> F64 | None:
+        """What a node does with each scan: the odometry at its stamp (waiting up to timeout_s), or None —
+        counted in `scans_without_odometry` and logged — when there is none (a scan is skipped, never paired
+        with a guessed pose)."""
+        T = self.wait_at(stamp_ns, timeout_s)
+        if T is None:
+            self.scans_without_odometry += 1
+            log.warning("scan %d: no odometry at its stamp (newest %s); skipped", stamp_ns, self.newest_stamp())
+        return T
 
     def newest_stamp(self) -> int | None:
         with self._lock:

@@ -36,7 +36,6 @@ class BevNode:
         self.acc = BevAccumulator(cfg.bev)
         self.odom = OdometryBuffer()
         self.images = 0
-        self.no_odometry = 0
         self.update_ms: list[float] = []
         # scans queue (never block Zenoh's thread); odometry goes straight into the buffer
         # scans queue, decoded off Zenoh's thread; odometry goes straight into the buffer (bad ones counted)
@@ -51,10 +50,8 @@ class BevNode:
     def process(self, scan: PointCloud) -> BevResult | None:
         """One scan into the window and one BevImage out; None when the scan was dropped."""
         t = scan.stamp_ns
-        T_odom = self.odom.wait_at(t, self.cfg.odom_wait_s)
+        T_odom = self.odom.for_scan(t, self.cfg.odom_wait_s, log)
         if T_odom is None:
-            self.no_odometry += 1
-            log.warning("scan %d: no odometry at its stamp (newest %s); skipped", t, self.odom.newest_stamp())
             return None
         t0 = time.perf_counter()
         res = self.acc.update(t, scan.points, T_odom)
@@ -75,8 +72,8 @@ class BevNode:
         t = self.bus.stats.totals()
         ms = f", update median {np.median(self.update_ms):.2f} ms" if self.update_ms else ""
         return (f"bev: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
-                f"{self.images} images, {self.acc.resets} window resets, {self.no_odometry} scans without "
-                f"odometry{ms}")
+                f"{self.images} images, {self.acc.resets} window resets, "
+                f"{self.odom.scans_without_odometry} scans without odometry{ms}")
 
 
 def run_bev(cfg: BevServiceConfig, bus_cfg: BusConfig) -> int:

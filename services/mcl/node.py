@@ -62,7 +62,6 @@ class MclNode:
         self.seeds: SeedBuffer[PosePrior] = SeedBuffer()
         self.updates = 0
         self.status_counts: dict[str, int] = {}
-        self.no_odometry = 0
         self.seeds_of_other_world = 0
         self._resets: list[PosePrior | None] = []
         self._reset_lock = threading.Lock()
@@ -122,10 +121,8 @@ class MclNode:
     def process(self, scan: PointCloud) -> Estimate | None:
         """One scan through the filter; returns the estimate (None when the scan was skipped)."""
         t = scan.stamp_ns
-        T_odom = self.odom.wait_at(t, self.cfg.odom_wait_s)
+        T_odom = self.odom.for_scan(t, self.cfg.odom_wait_s, log)
         if T_odom is None:
-            self.no_odometry += 1
-            log.warning("scan %d: no odometry at its stamp (newest %s); skipped", t, self.odom.newest_stamp())
             return None
         est = self.core.update(scan.points, t, T_odom, self._seed_for(t))
         self.updates += 1
@@ -149,7 +146,8 @@ class MclNode:
     def summary(self) -> str:
         t = self.bus.stats.totals()
         return (f"mcl: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
-                f"{self.updates} updates {self.status_counts}, {self.no_odometry} scans without odometry, "
+                f"{self.updates} updates {self.status_counts}, "
+                f"{self.odom.scans_without_odometry} scans without odometry, "
                 f"{self.seeds_of_other_world} seeds of another world")
 
 

@@ -98,7 +98,7 @@ def test_bad_messages_are_logged_counted_and_the_node_keeps_serving(tiny: TinySi
             node.scans.offer(Received(key, scan.encode(), scan.encoding(), 0))
             got = node.scans.get(timeout=0)
             assert got is not None and node.process(got[0]) is None
-            assert node.no_odometry == 1
+            assert node.odom.scans_without_odometry == 1
             # and a good scan with its odometry is served as usual
             node.odom_sub.offer(Received(bus.key("odom"), Odometry(stamp_ns=5_000, T_odom_base=Pose.identity(),
                                                                    covariance=None).encode(), "", 0))
