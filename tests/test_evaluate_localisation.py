@@ -1,27 +1,39 @@
-"""Table II's pieces against slow references: the kidnap re-basing of the inputs, one attempt's figures
-(services.evaluate.attempt.outcome), the aggregation (per-session rates, times of the successes only,
-Wilson intervals) and the plan (starts with room, kidnap jumps far enough, drawn from the seed alone)."""
+"""Table II's pieces against slow references: a kidnapped attempt plays the replayer's plan and feeds its filter
+what `hyloc replay nclt --kidnap` publishes, one attempt's figures (services.evaluate.attempt.outcome), the
+aggregation (per-session rates, times of the successes only, Wilson intervals) and the plan (starts with room,
+kidnap jumps far enough, drawn from the seed alone)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import pytest
 
+import services.evaluate.attempt as attempt_module
 from common.geometry import euler_to_matrix, invert_transform, make_transform
+from common.nclt import NcltSession
 from services.evaluate.attempt import (
     HELD_UPDATES,
     SUCCESS_M,
     AttemptRows,
+    AttemptRunner,
     AttemptSpec,
     Kidnap,
     Outcome,
-    continuous_inputs,
     outcome,
+    played_scans,
     update_frames,
 )
-from services.evaluate.localisation import method_figures, plan_attempts, tasks_of, wilson
+from services.evaluate.localisation import SessionFrames, method_figures, plan_attempts, tasks_of, wilson
+from services.mcl.config import MclConfig
+from services.replayer.kidnap import Jump, kidnapped_sequence, play_sequence
+from services.replayer.nclt_source import SCAN, SCAN_ODOM, NcltSource
+from tests.support.handmade_nclt import write_session
 
 STATUSES = ("initialising", "converging", "localised", "lost")
 
@@ -33,26 +45,98 @@ def random_odometry(n: int, rng: np.random.Generator) -> np.ndarray:
     return np.stack(T)
 
 
-def test_a_kidnap_keeps_stamps_monotonic_and_odometry_continuous() -> None:
+@dataclass
+class ArrayFrames:
+    """A session's stamps and poses as the attempt's Frames (no points: the plan does not read them)."""
+
+    stamps_ns: np.ndarray
+    T_odom_base: np.ndarray
+    T_map_base: np.ndarray
+    date: str = "2012-01-08"
+
+    def points(self, i: int) -> np.ndarray:
+        raise AssertionError("the plan reads no scan")
+
+
+def test_a_kidnapped_attempt_plays_the_replayers_plan() -> None:
     rng = np.random.default_rng(0)
     n = 200
     stamps = 1_000_000_000 + np.cumsum(rng.integers(90_000_000, 110_000_000, n)).astype(np.int64)
     odom = random_odometry(n, rng)
+    fr = ArrayFrames(stamps, odom, random_odometry(n, rng))
     frames = update_frames(20, 60, Kidnap(after=25, to_frame=130))
     assert frames[:25].tolist() == list(range(20, 45)) and frames[25:].tolist() == list(range(130, 165))
-    s, T = continuous_inputs(frames, stamps, odom)
-    for m in range(1, len(frames)):
-        a, b = int(frames[m - 1]), int(frames[m])
-        rel = invert_transform(T[m - 1]) @ T[m]
-        if b == a + 1:  # the session's own step, in stamps and odometry
-            assert s[m] - s[m - 1] == stamps[b] - stamps[a]
-            np.testing.assert_allclose(rel, invert_transform(odom[a]) @ odom[b], atol=1e-9)
-        else:  # the jump: the next step in time, no motion
-            assert s[m] - s[m - 1] == stamps[a + 1] - stamps[a]
-            np.testing.assert_allclose(rel, np.eye(4), atol=1e-9)
+    seq, p = played_scans(fr, 20, 60, 44, 130)
+    np.testing.assert_array_equal(seq, frames)
+    # the replayer's plan of the whole session (scans 0..44, then 130..): the attempt's 60 scans are its 20..79
+    whole = play_sequence(stamps, odom, fr.T_map_base, [Jump(44, 130)])
+    np.testing.assert_array_equal(whole.scan_index[20:80], seq)
+    np.testing.assert_array_equal(p.stamp_ns, whole.stamp_ns[20:80])
+    np.testing.assert_allclose(p.T_odom_base, whole.T_odom_base[20:80], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(p.T_map_base, fr.T_map_base[seq])
+    # a backward jump (the evaluation's plan may draw one): the replayer's re-basing all the same, stamps
+    # monotonic with the normal period across the jump, odometry moving by the step the robot would have driven
+    seq_b, pb = played_scans(fr, 100, 30, 109, 40)
+    assert seq_b.tolist() == [*range(100, 110), *range(40, 60)]
+    assert np.all(np.diff(pb.stamp_ns) > 0) and pb.stamp_ns[10] - pb.stamp_ns[9] == stamps[110] - stamps[109]
+    steps = invert_transform(pb.T_odom_base[:-1]) @ pb.T_odom_base[1:]
+    src = seq_b[:-1]
+    np.testing.assert_allclose(steps, invert_transform(odom[src]) @ odom[src + 1], atol=1e-9)
     # without a jump the inputs are the session's
-    s0, T0 = continuous_inputs(update_frames(5, 30, None), stamps, odom)
-    assert np.array_equal(s0, stamps[5:35]) and np.array_equal(T0, odom[5:35])
+    seq0, p0 = played_scans(fr, 5, 30)
+    np.testing.assert_array_equal(seq0, update_frames(5, 30, None))
+    assert np.array_equal(p0.stamp_ns, stamps[5:35]) and np.array_equal(p0.T_odom_base, odom[5:35])
+
+
+class FedFilter:
+    """Stands in for NdtMcl in an attempt and records what it is fed: (stamp, T_odom_base, points) per update."""
+
+    fed: ClassVar[list[tuple[int, np.ndarray, np.ndarray]]] = []
+
+    def __init__(self, *args: object) -> None:
+        FedFilter.fed = []
+
+    def update(self, points_base: np.ndarray, stamp_ns: int, T_odom_base: np.ndarray, prior: object) -> Any:
+        FedFilter.fed.append((stamp_ns, T_odom_base.copy(), np.asarray(points_base).copy()))
+        return SimpleNamespace(T_map_base=None, status="initialising")
+
+
+def test_an_attempt_feeds_the_filter_what_the_replayer_plays(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                                             ) -> None:
+    """One kidnap: the odometry at each scan and the scans, in order, that an attempt feeds its filter are those
+    services.replayer.nclt_source plays for `--kidnap AT:TO` at the same frames (built in process, no bus)."""
+    session = NcltSession.open(write_session(tmp_path / "nclt", n_scans=60), "2012-02-12")
+    frames = SessionFrames(str(tmp_path / "nclt"), "2012-02-12")
+    start, after, to, max_updates = 5, 8, 30, 12
+    monkeypatch.setattr(attempt_module, "NdtMcl", FedFilter)
+    runner = AttemptRunner(cast(Any, None), MclConfig())
+    rows = runner.run(AttemptSpec(0, frames.date, start, "uniform", (0,), Kidnap(after, to)), frames, max_updates)
+    fed = FedFilter.fed
+    assert len(fed) == len(rows.frame) == max_updates  # never a success: the budget, no held check
+    assert rows.frame.tolist() == [*range(start, start + after), *range(to, to + max_updates - after)]
+    # the same jump as the replayer's flag: AT between the last scan before it and the next, TO at the target
+    rel = (session.stamps_ns - session.stamps_ns[0]) / 1e9
+    last = start + after - 1
+    at_s, to_s = (rel[last] + rel[last + 1]) / 2, (rel[to - 1] + rel[to]) / 2
+    plan = kidnapped_sequence(session.stamps_ns, session.T_odom_base, session.T_map_base, at_to_s=[(at_s, to_s)])
+    src = NcltSource(session, plan=plan)
+    played_odom: list[tuple[int, np.ndarray]] = []
+    played_scans: list[tuple[int, np.ndarray]] = []
+    for item, kind in zip(src(), src.kinds.tolist(), strict=True):
+        if kind in (SCAN_ODOM, SCAN):
+            assert item.build is not None
+            msg = item.build(0, 0)
+            if kind == SCAN_ODOM:
+                played_odom.append((msg.stamp_ns, msg.T_odom_base.matrix()))
+            else:
+                played_scans.append((msg.stamp_ns, np.asarray(msg.points, np.float32)))
+    assert len(played_odom) == len(played_scans) == len(plan.scan_index) >= start + len(fed)
+    # the attempt starts at frame `start`, which the replay (from the session's first scan) plays at `start`
+    for (stamp, T, pts), (o_stamp, o_T), (s_stamp, s_pts) in zip(
+            fed, played_odom[start:], played_scans[start:], strict=False):
+        assert stamp == o_stamp == s_stamp
+        np.testing.assert_allclose(T, o_T, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(pts, s_pts)
 
 
 def slow_outcome(spec: AttemptSpec, err: list[float], status: list[str], cpu: list[float], max_updates: int
@@ -225,4 +309,5 @@ def test_sc_without_bench_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> N
 
     monkeypatch.setattr(importlib, "import_module", no_bench)
     with pytest.raises(ConfigError, match=r"method sc needs bench/scancontext.py .*drop sc from --methods"):
-        scan_context_database(LocalisationEvalConfig(data="/nowhere", methods=["sc"]), ["2012-01-08"])
+        cfg = LocalisationEvalConfig.model_validate({"data": "/nowhere", "methods": ["sc"]})
+        scan_context_database(cfg, ["2012-01-08"])

@@ -12,10 +12,11 @@ An attempt = (session, start frame, method, seed[, kidnap]):
   the status, the CPU seconds. When the first success comes in the last HELD_UPDATES updates the attempt runs
   on until the held check can be made (the plan leaves room for it).
 
-A kidnap (services/replayer has no kidnap plan yet, so the re-basing is done here, as DESIGN §6 describes
-the replayer's): after `kidnap.after` updates the scans continue from frame `kidnap.to_frame` of the same
-session, stamps shifted to stay monotonic and odometry re-based so it is continuous (no motion at the jump):
-nothing but the scans tells the filter.
+A kidnap is played by the replayer's own plan (services/replayer/kidnap.py play_sequence, DESIGN §6), so an
+attempt sees exactly what `hyloc replay nclt --kidnap` publishes: after `kidnap.after` updates the scans
+continue from frame `kidnap.to_frame` of the same session, the stamps shifted so the step across the jump is
+the normal scan period, the odometry re-based so across the jump it moves by the step the robot would have
+driven and afterwards exactly as the source: nothing but the scans tells the filter.
 
 `outcome` turns the per-update rows into the attempt's figures (success, held, time, `localised`, false
 `localised`, tracking error, kidnap detection and re-localisation).
@@ -32,7 +33,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.errors import HylocError
-from common.geometry import invert_transform
 from common.ndt_map import NdtMap
 from services.bev.config import BevConfig
 from services.bev.core import BevAccumulator
@@ -40,6 +40,7 @@ from services.gp.serve import SeedPredictor
 from services.mcl.config import MclConfig
 from services.mcl.core import NdtMcl
 from services.mcl.seeding import PosePrior
+from services.replayer.kidnap import Jump, PlayedSequence, play_sequence
 
 F64 = NDArray[np.float64]
 
@@ -104,34 +105,30 @@ def update_frames(start: int, n: int, kidnap: Kidnap | None) -> NDArray[np.int64
     return np.where(i < kidnap.after, start + i, kidnap.to_frame + i - kidnap.after)
 
 
-def continuous_inputs(frames: NDArray[np.int64], stamps_ns: NDArray[np.int64], T_odom_base: F64
-                      ) -> tuple[NDArray[np.int64], F64]:
-    """Stamps (n,) int ns and odometry (n, 4, 4) the filter sees for a sequence of session frames: where the
-    sequence jumps (a frame not following its predecessor) stamps are shifted so the step is the session's
-    own next step (monotonic, no gap) and odometry is re-based so it does not move at the jump."""
-    n = len(frames)
-    stamps = stamps_ns[frames].astype(np.int64)
-    odom = T_odom_base[frames].copy()
-    if n == 0:
-        return stamps, odom
-    jumps = np.flatnonzero(frames[1:] != frames[:-1] + 1) + 1
-    shift = np.zeros(n, np.int64)
-    nominal = int(np.median(np.diff(stamps_ns))) if len(stamps_ns) > 1 else 100_000_000
-    for j in jumps:
-        prev = int(frames[j - 1])
-        step = int(stamps_ns[prev + 1] - stamps_ns[prev]) if prev + 1 < len(stamps_ns) else nominal
-        want = int(stamps[j - 1] - shift[j - 1]) + step  # the stamp the jump's frame gets, before this shift
-        shift[j:] += int(stamps[j]) - want
-    stamps = stamps - shift
-    if len(jumps):
-        T = T_odom_base[frames[0]].copy()
-        odom[0] = T
-        for m in range(1, n):
-            a, b = int(frames[m - 1]), int(frames[m])
-            if b == a + 1:
-                T = T @ (invert_transform(T_odom_base[a]) @ T_odom_base[b])
-            odom[m] = T
-    return stamps, odom
+def played_scans(frames: Frames, first: int, n: int, kidnap_before: int | None = None,
+                 kidnap_to: int | None = None, what: str = "an attempt") -> tuple[NDArray[np.int64], PlayedSequence]:
+    """The n scans an attempt plays from session frame `first`, as the replayer's plan (kidnap.play_sequence):
+    without a kidnap frames first, first+1, ...; with one, up to frame `kidnap_before` (the last scan before
+    the jump), then kidnap_to, kidnap_to+1, ... Returns (the session frame of each scan played (n,), the plan:
+    its stamp_ns (n,), re-based T_odom_base and true T_map_base (n, 4, 4) in play order).
+
+    The plan is made on the attempt's window of the session (the scans played plus the one the jump replaces,
+    whose odometry step carries across the jump): forward jumps give exactly the whole session's plan there;
+    a backward jump (which the evaluation's plan may draw, `--kidnap` may not) gets the same re-basing.
+    AttemptError naming `what` for frames outside the session."""
+    if kidnap_before is None or kidnap_to is None or kidnap_before - first + 1 >= n:  # (no jump within the n)
+        src = np.arange(first, first + n, dtype=np.int64)
+        jumps: tuple[Jump, ...] = ()
+    else:
+        k = kidnap_before - first + 1  # scans played before the jump
+        src = np.concatenate([np.arange(first, kidnap_before + 2, dtype=np.int64),
+                              np.arange(kidnap_to, kidnap_to + n - k, dtype=np.int64)])
+        jumps = (Jump(k - 1, k + 1),)
+    if len(src) and (src.min() < 0 or src.max() >= len(frames.stamps_ns)):
+        raise AttemptError(f"{what}: session {frames.date} has {len(frames.stamps_ns)} frames, the attempt needs "
+                           f"frames {int(src.min())}..{int(src.max())}")
+    plan = play_sequence(frames.stamps_ns[src], frames.T_odom_base[src], frames.T_map_base[src], jumps)
+    return src[plan.scan_index], plan
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,17 +186,17 @@ class AttemptRunner:
         if spec.method == "sc" and self.retriever is None:
             raise AttemptError(f"attempt {spec.index}: method sc needs the Scan Context database, none built")
         n_total = self.frames_needed(max_updates)
-        upd = update_frames(spec.start, n_total, spec.kidnap)
-        warm = np.arange(spec.start - self.warmup_scans, spec.start, dtype=np.int64) if uses_bev else upd[:0]
-        seq = np.concatenate([warm, upd])
-        if seq.min() < 0 or seq.max() >= len(frames.stamps_ns):
-            raise AttemptError(f"attempt {spec.index}: session {spec.session} has {len(frames.stamps_ns)} frames, "
-                               f"the attempt needs frames {int(seq.min())}..{int(seq.max())} (start {spec.start})")
-        stamps, odom = continuous_inputs(seq, frames.stamps_ns, frames.T_odom_base)
+        nw = self.warmup_scans if uses_bev else 0
+        kid = spec.kidnap
+        if kid is not None and kid.after < 1:
+            raise AttemptError(f"attempt {spec.index}: a kidnap after {kid.after} updates (expected >= 1)")
+        seq, plan = played_scans(frames, spec.start - nw, nw + n_total,
+                                 None if kid is None else spec.start + kid.after - 1,
+                                 None if kid is None else kid.to_frame, f"attempt {spec.index} (start {spec.start})")
+        stamps, odom = plan.stamp_ns, plan.T_odom_base
         mcl = NdtMcl(self.map, self.filter_cfg.model_copy(update={"init": FILTER_MODE[spec.method]}),
                      np.random.default_rng(np.random.SeedSequence(list(spec.seed))))
         acc = BevAccumulator(self.bev_cfg) if uses_bev and self.bev_cfg is not None else None
-        nw = len(warm)
         if acc is not None:
             for m in range(nw):
                 acc.update(int(stamps[m]), frames.points(int(seq[m])), odom[m])
@@ -217,14 +214,15 @@ class AttemptRunner:
             prior = self._prior(spec.method, acc, pts, stamp, T_odom)
             est = mcl.update(pts, stamp, T_odom, prior)
             cpu.append(self.clock() - c0)
-            G = frames.T_map_base[int(seq[m])]
+            G = plan.T_map_base[m]
             e = float("inf") if est.T_map_base is None else float(np.linalg.norm(est.T_map_base[:3, 3] - G[:3, 3]))
             err.append(e)
             status.append(est.status)
             seg_end = spec.kidnap.after if spec.kidnap is not None else max_updates
             if first_success is None and e < SUCCESS_M and n < min(seg_end, max_updates):
                 first_success = n
-        return AttemptRows(spec, np.asarray(err), tuple(status), np.asarray(cpu), upd[:len(err)].copy(), max_updates)
+        return AttemptRows(spec, np.asarray(err), tuple(status), np.asarray(cpu), seq[nw:nw + len(err)].copy(),
+                           max_updates)
 
     def _prior(self, method: str, acc: BevAccumulator | None, pts: NDArray[np.float32], stamp: int,
                T_odom: F64) -> PosePrior | None:
