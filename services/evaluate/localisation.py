@@ -21,6 +21,7 @@ import importlib
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -362,6 +363,9 @@ def table2_markdown(doc: dict[str, Any]) -> str:
 def scan_context_database(cfg: LocalisationEvalConfig, train: Sequence[str]) -> Any:
     """The Scan Context database of the training sessions (bench/scancontext.py, imported at run time: it is a
     benchmark's module, present in a source checkout, not part of the shipped services)."""
+    source_tree = Path(__file__).resolve().parents[2]  # a checkout (or editable install) has bench/ there
+    if (source_tree / "bench" / "scancontext.py").is_file() and str(source_tree) not in sys.path:
+        sys.path.append(str(source_tree))  # spawned workers inherit sys.path, so they can unpickle the database
     try:
         sc = importlib.import_module("bench.scancontext")
     except ImportError as e:
