@@ -54,7 +54,9 @@ def merge_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str
         if isinstance(v, dict):
             base = out.get(k)
             merged = merge_overrides(base if isinstance(base, dict) else {}, v)
-            if merged or isinstance(base, dict):
+            # a section whose flags were all not given adds nothing; an explicitly empty one ({}) is kept:
+            # "this section, with its defaults" (e.g. a preset's `yard: {}`)
+            if merged or isinstance(base, dict) or not v:
                 out[k] = merged
             continue
         out[k] = v

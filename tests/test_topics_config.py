@@ -328,3 +328,12 @@ def test_bus_config_file_replaces_the_builtin_defaults(clean_env: pytest.MonkeyP
     conf = zenoh_config(bus_config_from_args(_args()))
     assert _get(conf, "mode") == "client"
     assert _get(conf, "listen/endpoints") == ["tcp/127.0.0.1:8222"]  # env over the file
+
+
+def test_overrides_keep_an_explicitly_empty_section_but_not_one_of_flags_not_given() -> None:
+    from common.config import merge_overrides
+
+    assert merge_overrides({}, {"yard": {}}) == {"yard": {}}  # "this section, with its defaults"
+    assert merge_overrides({}, {"filter": {"init": None, "n_sys2": None}}) == {}  # no flag given: nothing added
+    assert merge_overrides({"filter": {"n_sys2": 7}}, {"filter": {"init": "pose", "n_sys1": None}}) == \
+        {"filter": {"n_sys2": 7, "init": "pose"}}
