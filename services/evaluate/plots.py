@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,14 +16,33 @@ if TYPE_CHECKING:  # the attempt module loads torch; the figures only read its r
     from services.evaluate.attempt import Outcome
 
 
-def error_cdf_png(trans_m: NDArray[np.float64], sessions: NDArray[np.str_], path: Path, title: str) -> Path:
-    """CDF of System 1's translation error per test session (log x), with the 5 m line."""
+def _axes(width_in: float = 7.5) -> tuple[Any, Any]:
+    """A figure of one axes (matplotlib's Agg backend: no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    return plt.subplots(figsize=(width_in, 5))
+
+
+def _save(fig: Any, ax: Any, path: Path, title: str, legend_size: float | None = 8,
+          grid_axis: str = "both") -> Path:
+    """The common finish of every figure here: title, light grid, legend, PNG at 110 dpi; closes it."""
+    import matplotlib.pyplot as plt
+
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis=grid_axis)
+    ax.legend(**({} if legend_size is None else {"fontsize": legend_size}))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def error_cdf_png(trans_m: NDArray[np.float64], sessions: NDArray[np.str_], path: Path, title: str) -> Path:
+    """CDF of System 1's translation error per test session (log x), with the 5 m line."""
+    fig, ax = _axes()
     for d in sorted(set(sessions.tolist())):
         e = np.sort(trans_m[sessions == d])
         ax.plot(np.maximum(e, 1e-3), np.arange(1, len(e) + 1) / len(e), label=f"{d} ({len(e)})")
@@ -33,26 +52,15 @@ def error_cdf_png(trans_m: NDArray[np.float64], sessions: NDArray[np.str_], path
     ax.set_xscale("log")
     ax.set_xlabel("translation error (m)")
     ax.set_ylabel("share of frames")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title)
 
 
 def error_vs_uncertainty_png(trans_m: NDArray[np.float64], variance: NDArray[np.float64], path: Path,
                              title: str) -> Path:
     """Translation error against the predicted uncertainty magnitude ‖σ²xyz‖₂ (Fig. 4's axis), with the bin
     medians: an informative uncertainty rises with the error."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     mag = np.linalg.norm(variance, axis=1)
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    fig, ax = _axes()
     ax.scatter(mag, np.maximum(trans_m, 1e-3), s=3, alpha=0.3, label="frames")
     mids, meds = [], []
     for lo, hi in itertools.pairwise(BIN_EDGES):
@@ -64,25 +72,14 @@ def error_vs_uncertainty_png(trans_m: NDArray[np.float64], variance: NDArray[np.
     ax.set_yscale("log")
     ax.set_xlabel("predicted uncertainty ‖σ²x, σ²y, σ²z‖₂ (m²)")
     ax.set_ylabel("translation error (m)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title, legend_size=None)
 
 
 def time_per_session_png(outcomes: Sequence[Outcome], methods: Sequence[str], dates: Sequence[str], path: Path,
                          title: str) -> Path:
     """Table II's time to localise (CPU s, log y) per test session and method: each success a dot, the
     session's median a bar; the success share under each group (failures have no time)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(7.5, 1.2 * len(dates) * max(len(methods), 1) / 2), 5))
+    fig, ax = _axes(width_in=max(7.5, 1.2 * len(dates) * max(len(methods), 1) / 2))
     width = 0.8 / max(len(methods), 1)
     jitter = np.random.default_rng(0)  # fixed: the same figure for the same results
     for mi, m in enumerate(methods):
@@ -100,25 +97,14 @@ def time_per_session_png(outcomes: Sequence[Outcome], methods: Sequence[str], da
     ax.set_xticks(range(len(dates)), list(dates), rotation=30)
     ax.set_yscale("log")
     ax.set_ylabel("CPU time to localise (s)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title, grid_axis="y")
 
 
 def time_cdf_png(outcomes: Sequence[Outcome], methods: Sequence[str], path: Path, title: str,
                  success_m: float) -> Path:
     """CDF of the time to localise (to within success_m) per method over all its attempts (log x): failures are
     censored (they never arrive, so each curve ends flat at the method's success rate)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    fig, ax = _axes()
     every = [o.time_s for o in outcomes if o.success and o.time_s is not None]
     right = 2.0 * max(every) if every else 1.0  # each curve runs flat to here: the censored failures
     for mi, m in enumerate(methods):
@@ -131,10 +117,4 @@ def time_cdf_png(outcomes: Sequence[Outcome], methods: Sequence[str], path: Path
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("CPU time to localise (s)")
     ax.set_ylabel("share of attempts")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title)
