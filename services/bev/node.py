@@ -69,9 +69,8 @@ class BevNode:
                 self.process(got[0])
 
     def summary(self) -> str:
-        t = self.bus.stats.totals()
         ms = f", update median {np.median(self.update_ms):.2f} ms" if self.update_ms else ""
-        return (f"bev: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
+        return (self.bus.stats.summary("bev") + "; "
                 f"{self.images} images, {self.acc.resets} window resets, "
                 f"{self.odom.scans_without_odometry} scans without odometry{ms}")
 

@@ -71,9 +71,8 @@ class GpNode:
                 self.process(got[0])
 
     def summary(self) -> str:
-        t = self.bus.stats.totals()
         ms = f", latency median {np.median(self.latency_ms):.2f} ms" if self.latency_ms else ""
-        return (f"gp serve: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
+        return (self.bus.stats.summary("gp serve") + "; "
                 f"{self.seeds} seeds, {self.refused} BEVs refused{ms}")
 
 

@@ -144,8 +144,7 @@ class MclNode:
                 self.process(got[0])
 
     def summary(self) -> str:
-        t = self.bus.stats.totals()
-        return (f"mcl: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}; "
+        return (self.bus.stats.summary("mcl") + "; "
                 f"{self.updates} updates {self.status_counts}, "
                 f"{self.odom.scans_without_odometry} scans without odometry, "
                 f"{self.seeds_of_other_world} seeds of another world")
