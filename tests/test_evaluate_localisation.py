@@ -27,7 +27,6 @@ from services.evaluate.attempt import (
     Outcome,
     outcome,
     played_scans,
-    update_frames,
 )
 from services.evaluate.localisation import SessionFrames, method_figures, plan_attempts, tasks_of, wilson
 from services.mcl.config import MclConfig
@@ -56,6 +55,15 @@ class ArrayFrames:
 
     def points(self, i: int) -> np.ndarray:
         raise AssertionError("the plan reads no scan")
+
+
+def update_frames(start: int, n: int, kidnap: Kidnap | None) -> np.ndarray:
+    """The obvious reference: the session frame of each of n updates, start, start+1, ... and after a kidnap
+    to_frame, to_frame+1, ..."""
+    i = np.arange(n, dtype=np.int64)
+    if kidnap is None:
+        return start + i
+    return np.where(i < kidnap.after, start + i, kidnap.to_frame + i - kidnap.after)
 
 
 def test_a_kidnapped_attempt_plays_the_replayers_plan() -> None:

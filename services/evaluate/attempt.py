@@ -97,14 +97,6 @@ class AttemptSpec:
     kidnap: Kidnap | None = None
 
 
-def update_frames(start: int, n: int, kidnap: Kidnap | None) -> NDArray[np.int64]:
-    """Session frame of each of n updates: start, start+1, ... and after a kidnap to_frame, to_frame+1, ..."""
-    i = np.arange(n, dtype=np.int64)
-    if kidnap is None:
-        return start + i
-    return np.where(i < kidnap.after, start + i, kidnap.to_frame + i - kidnap.after)
-
-
 def played_scans(frames: Frames, first: int, n: int, kidnap_before: int | None = None,
                  kidnap_to: int | None = None, what: str = "an attempt") -> tuple[NDArray[np.int64], PlayedSequence]:
     """The n scans an attempt plays from session frame `first`, as the replayer's plan (kidnap.play_sequence):
