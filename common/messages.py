@@ -472,14 +472,14 @@ class Transform(Message):
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class ReplayStatus(Message):
-    """Replayer progress. source `nclt` or `mcap`; session (date or file); progress 0..1;
+    """Replayer progress. source `nclt`, `mcap` or `bag`; session (date or file); progress 0..1;
     sensor_stamp_ns the newest published stamp; rate (None = as fast as possible); state
     `playing`/`finished`; events: maps such as {"type": "kidnap", "from_stamp_ns": .., "to_stamp_ns": ..}
     (evaluation only)."""
 
     SCHEMA = "ReplayStatus"
     DEFAULT_FRAME = ""
-    source: str = _scalar(str, choices=("nclt", "mcap"))
+    source: str = _scalar(str, choices=("nclt", "mcap", "bag"))
     session: str = _scalar(str)
     progress: float = _scalar(float)
     sensor_stamp_ns: int = _scalar(int)

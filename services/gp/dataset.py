@@ -144,10 +144,10 @@ def cache_key(bev_cfg_json: str, world: str, date: str, stride: int) -> str:
 
 def _render_session(root: Path, date: str, bev_cfg: object, stride: int,
                     progress: Callable[[int], None] | None) -> FrameSet:
-    from common.nclt import NcltSession
+    from common.rosbag_session import open_session
     from services.bev.core import BevAccumulator  # the one renderer (DESIGN §2: training may import cores)
 
-    session = NcltSession.open(root, date)
+    session = open_session(root, date)  # an NCLT root or a bag root
     acc = BevAccumulator(bev_cfg)  # type: ignore[arg-type]
     keep = list(range(0, len(session), stride))
     keep_set = set(keep)

@@ -14,9 +14,9 @@ import numpy as np
 from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
 from common.errors import ConfigError
 from common.log import get_logger
-from common.nclt import NcltSession
 from common.ndt_map import NdtMap, NdtMapConfig
 from common.progress import progress_bar
+from common.rosbag_session import open_session
 from common.splits import load_split, world_id
 from services.map.config import MapBuildConfig, MapInfoConfig
 from services.map.core import NdtMapBuilder
@@ -68,7 +68,7 @@ def build_map(data: Path, split_path: str | None, cfg: NdtMapConfig, progress: b
     builder = NdtMapBuilder(cfg)
     sessions: dict[str, Any] = {}
     for date in split.train:
-        session = NcltSession.open(data, date)
+        session = open_session(data, date)  # an NCLT root or a bag root
         builder.new_session()
         builder.add_explored(session.T_map_base[:, :3, 3])
         used = 0

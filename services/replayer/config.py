@@ -1,4 +1,4 @@
-"""Configuration of `hyloc replay nclt|mcap`: the timing core's settings plus the source and the node's."""
+"""Configuration of `hyloc replay nclt|mcap|bag`: the timing core's settings plus the source and the node's."""
 
 from __future__ import annotations
 
@@ -14,8 +14,19 @@ from services.replayer.core import ReplayTimingConfig
 class ReplayConfig(ReplayTimingConfig):
     """Every flag of `hyloc replay`, so --dump-config shows it and --config FILE sets it."""
 
-    source: Literal["nclt", "mcap"] = Field(default="nclt", description="what to replay")
+    source: Literal["nclt", "mcap", "bag"] = Field(default="nclt", description="what to replay")
     file: str | None = Field(default=None, description="mcap: the recording")
+    bag: str | None = Field(default=None, description="bag: a ROS 1 .bag file or a ROS 2 bag directory (MCAP or "
+                                                       "SQLite3 storage)")
+    points: str | None = Field(default=None, description="bag: the sensor_msgs/PointCloud2 topic")
+    odom: str | None = Field(default=None, description="bag: the nav_msgs/Odometry topic (T_odom_base)")
+    gt: str | None = Field(default=None, description="bag: the ground-truth topic (nav_msgs/Odometry, "
+                                                     "geometry_msgs/PoseStamped or PoseWithCovarianceStamped: "
+                                                     "T_map_base); null: no ground_truth is published")
+    T_base_lidar: list[float] | None = Field(
+        default=None, min_length=6, max_length=6,
+        description="bag: the cloud's frame in base_link as x y z roll pitch yaw (m, rad); null: the points "
+                    "are taken as base_link")
     data: str | None = Field(default=None, description="nclt: the NCLT root (any layout of NCLT_FORMAT.md)")
     session: str | None = Field(default=None, description="nclt: the session date, e.g. 2012-02-12")
     wait_subscribers_s: float = Field(default=5.0, ge=0,
@@ -27,14 +38,14 @@ class ReplayConfig(ReplayTimingConfig):
                                       description="under lockstep, go on after this long without a pose")
     progress: bool = Field(default=True, description="show a progress bar")
     kidnap: list[tuple[float, float]] = Field(
-        default_factory=list, description="nclt: kidnap jumps [AT_S, TO_S] (--kidnap AT_S:TO_S), seconds from the "
+        default_factory=list, description="nclt, bag: kidnap jumps [AT_S, TO_S] (--kidnap AT_S:TO_S), seconds from the "
                                           "session's first scan: at AT_S the replay jumps to the scan at TO_S")
     kidnap_every_s: float | None = Field(default=None, gt=0,
-                                         description="nclt: also kidnap every S seconds of play since the previous "
-                                                     "jump (--kidnap-every)")
+                                         description="nclt, bag: also kidnap every S seconds of play since the "
+                                                     "previous jump (--kidnap-every)")
     kidnap_seed: int = Field(default=0, ge=0, description="nclt: seed of the --kidnap-every targets (--kidnap-seed)")
     kidnap_min_jump_s: float = Field(default=10.0, ge=0,
-                                     description="nclt: a --kidnap-every jump skips at least this many seconds "
+                                     description="nclt, bag: a --kidnap-every jump skips at least this many seconds "
                                                  "(--kidnap-min-jump)")
 
     @field_validator("kidnap", mode="before")
@@ -70,12 +81,13 @@ class ReplayConfig(ReplayTimingConfig):
 
     @model_validator(mode="after")
     def _inputs_of_the_source(self) -> ReplayConfig:
-        need = ("file",) if self.source == "mcap" else ("data", "session")
+        need = {"mcap": ("file",), "nclt": ("data", "session"), "bag": ("bag", "points", "odom")}[self.source]
         missing = [k for k in need if not getattr(self, k)]
         if missing:
             raise ValueError(f"replay {self.source} needs {' and '.join(missing)}")
         if self.source == "mcap" and (self.kidnap or self.kidnap_every_s is not None):
-            raise ValueError("--kidnap/--kidnap-every: only replay nclt kidnaps (a recording replays as recorded)")
+            raise ValueError("--kidnap/--kidnap-every: only replay nclt and bag kidnap (a recording replays as "
+                             "recorded)")
         return self
 
     @property
