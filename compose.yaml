@@ -1,5 +1,7 @@
 # hyloc on one host with containers: zenohd is the router, every service connects to it.
 #   docker compose up zenohd recorder          # then: docker compose run --rm replayer
+#   docker compose --profile localisation up   # + bev, gp serve (System 1) and mcl --init gp (System 2)
+# The localisation profile needs ./data/ndt_map.npz (hyloc map build) and ./data/gp.pt (hyloc gp train).
 # Data and recordings are bind-mounted from ./data and ./recordings.
 x-hyloc: &hyloc
   image: hyloc:latest
@@ -41,4 +43,9 @@ services:
   bev:
     <<: *hyloc
     command: ["bev"]
+    profiles: [localisation]
+
+  gp:
+    <<: *hyloc
+    command: ["gp", "serve", "--model", "/data/gp.pt", "--map", "/data/ndt_map.npz"]
     profiles: [localisation]
