@@ -67,9 +67,10 @@ def test_zenoh_cli_decodes_a_running_pipeline(tmp_path: Path) -> None:
             alive = zenoh_once(port, "liveliness", "get", "-k", topics.ALIVE_ALL, "-t", "3")
             info = zenoh_once(port, "get", "-s", topics.INFO_ALL, "--decoder", "hyloc")
     finally:
-        for p in (sub, bev):
-            if p is not None:
-                p.stop(signal.SIGINT) if p is bev else p.kill()
+        if sub is not None:
+            sub.kill()  # zenoh-cli subscribes until interrupted; its output so far is what is checked
+        if bev is not None:
+            bev.stop(signal.SIGINT)
         r.stop()
 
     out = sub.output()
