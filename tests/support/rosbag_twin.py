@@ -75,9 +75,12 @@ class _Msgs:
                              twist=self.TwistCov(twist=self.Twist(linear=zero, angular=zero), covariance=np.zeros(36)))
 
 
-def write_twin(session: NcltSession, path: Path, storage: str, T_base_lidar: np.ndarray | None = None) -> Path:
-    """Write `session` as a bag at `path` (must not exist). With T_base_lidar the clouds are written in the lidar
-    frame (points_lidar = T_base_lidar^-1 points_base), so a reader given T_base_lidar recovers base_link."""
+def write_twin(session: NcltSession, path: Path, storage: str, T_base_lidar: np.ndarray | None = None,
+               names: tuple[str, str, str] = (POINTS, ODOM, GT)) -> Path:
+    """Write `session` as a bag at `path` (must not exist) on topics `names` (points, odom, gt). With T_base_lidar
+    the clouds are written in the lidar frame (points_lidar = T_base_lidar^-1 points_base), so a reader given
+    T_base_lidar recovers base_link."""
+    n_points, n_odom, n_gt = names
     from rosbags.typesys import Stores, get_typestore
 
     ros1 = storage == "ros1"
@@ -87,16 +90,16 @@ def write_twin(session: NcltSession, path: Path, storage: str, T_base_lidar: np.
     odo, gt = session.odometry, session.ground_truth
     for k in range(len(odo)):
         cov = None if odo.cov is None else odo.cov[k]
-        items.append((int(odo.stamps_ns[k]), 0, ODOM, m.odometry(int(odo.stamps_ns[k]), odo.T[k], cov, "odom")))
+        items.append((int(odo.stamps_ns[k]), 0, n_odom, m.odometry(int(odo.stamps_ns[k]), odo.T[k], cov, "odom")))
     for k in range(len(gt)):
-        items.append((int(gt.stamps_ns[k]), 1, GT, m.odometry(int(gt.stamps_ns[k]), gt.T[k], None, "map")))
+        items.append((int(gt.stamps_ns[k]), 1, n_gt, m.odometry(int(gt.stamps_ns[k]), gt.T[k], None, "map")))
     T_lidar_base = None if T_base_lidar is None else invert_transform(T_base_lidar)
     for sc in session.iter_scans():
         p = sc.points_base if T_lidar_base is None else \
             (sc.points_base.astype(np.float64) @ T_lidar_base[:3, :3].T + T_lidar_base[:3, 3]).astype(np.float32)
-        items.append((sc.stamp_ns, 2, POINTS, m.cloud(sc.stamp_ns, p, sc.intensity, sc.laser_id)))
+        items.append((sc.stamp_ns, 2, n_points, m.cloud(sc.stamp_ns, p, sc.intensity, sc.laser_id)))
     items.sort(key=lambda it: (it[0], it[1]))
-    types = {POINTS: "sensor_msgs/msg/PointCloud2", ODOM: "nav_msgs/msg/Odometry", GT: "nav_msgs/msg/Odometry"}
+    types = {n_points: "sensor_msgs/msg/PointCloud2", n_odom: "nav_msgs/msg/Odometry", n_gt: "nav_msgs/msg/Odometry"}
     if ros1:
         from rosbags.rosbag1 import Writer as Writer1
 
