@@ -268,3 +268,17 @@ def test_bad_inputs_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "expected a protobuf Foxglove schema" in capsys.readouterr().err
     assert export_main(["foxglove", str(RECORDING), str(out), "--map-max-cells", "0"]) == 1
     assert "map_max_cells" in capsys.readouterr().err
+
+
+def test_bridge_core_resends_the_map_on_its_period() -> None:
+    from services.foxglove.core import BridgeCore
+
+    core = BridgeCore(FoxgloveConverter(FoxgloveViewConfig(map_max_cells=10)), NdtMap.load(MAP), map_period_ns=100)
+    assert [it.log_time_ns for it in core.due(1_000)] == [0]  # at once, before any data
+    assert core.due(1_050) == []
+    rec = next(iter(read_recording(RECORDING, keys=[topics.key(topics.GROUND_TRUTH)])))
+    items = core.on_sample(rec.key, rec.payload, rec.encoding)
+    assert [it.topic for it in items] == [f"{P}/ground_truth"]
+    assert core.on_sample(rec.key, b"\xc1", rec.encoding) == [] and core.converter.stats.bad == 1
+    resent = core.due(1_100)
+    assert [it.log_time_ns for it in resent] == [rec.publish_time_ns] and core.map_sent == 2  # on the data's timeline

@@ -1,0 +1,47 @@
+"""Bridge node: subscribe hyloc/<robot>/** on the bus, convert, and log to foxglove-sdk channels whose sink is
+its WebSocket server (the Foxglove app connects to ws://HOST:PORT)."""
+
+from __future__ import annotations
+
+import time
+
+from common import topics
+from common.bus import Bus, BusConfig
+from common.foxglove_channels import ChannelSet, FoxgloveConverter
+from common.log import get_logger
+from common.ndt_map import NdtMap
+from services.foxglove.config import FoxgloveBridgeConfig
+from services.foxglove.core import BridgeCore
+
+log = get_logger("foxglove")
+
+
+def run_bridge(cfg: FoxgloveBridgeConfig, bus_cfg: BusConfig) -> int:
+    """Serve until SIGINT/SIGTERM. Returns the exit code."""
+    import foxglove  # the Rust extension only for this command
+
+    ndt_map = NdtMap.load(cfg.map) if cfg.map else None
+    converter = FoxgloveConverter(cfg.view, bus_cfg.robot)
+    core = BridgeCore(converter, ndt_map, int(cfg.map_period_s * 1e9))
+    ctx = foxglove.Context()
+    channels = ChannelSet(ctx, converter.channels())
+    channels.declare()  # every channel advertised from the start, before the first message
+    with Bus("foxglove", bus_cfg) as bus:
+        server = foxglove.start_server(name="hyloc", host=cfg.host, port=cfg.port, context=ctx)
+        try:
+            sub = bus.subscribe(f"{topics.prefix(bus.robot)}/**", capacity=cfg.queue_messages)
+            print(f"foxglove: serving ws://{cfg.host}:{server.port} (open it in the Foxglove app), "
+                  f"bridging {topics.prefix(bus.robot)}/** ({bus.endpoints()})", flush=True)
+            while not bus.stop.is_set():
+                channels.log(core.due(time.monotonic_ns()))
+                rec = sub.get(timeout=0.2)
+                if rec is not None:
+                    channels.log(core.on_sample(rec.key, rec.payload, rec.encoding))
+        finally:
+            server.stop()
+            channels.close()
+            st = converter.stats
+            print(f"foxglove: done: {bus.stats.summary('foxglove')}; converted {st.converted} -> "
+                  f"{st.items} Foxglove messages, failed to decode {st.bad}, map sent {core.map_sent} times",
+                  flush=True)
+    return 0
