@@ -282,3 +282,19 @@ def test_bridge_core_resends_the_map_on_its_period() -> None:
     assert core.on_sample(rec.key, b"\xc1", rec.encoding) == [] and core.converter.stats.bad == 1
     resent = core.due(1_100)
     assert [it.log_time_ns for it in resent] == [rec.publish_time_ns] and core.map_sent == 2  # on the data's timeline
+
+
+def test_shipped_layout_is_current_and_names_real_channels(tmp_path: Path) -> None:
+    import json
+
+    out = tmp_path / "layout.json"
+    assert export_main(["layout", "-o", str(out)]) == 0
+    shipped = Path(__file__).resolve().parents[1] / "foxglove" / "hyloc_layout.json"
+    assert out.read_text() == shipped.read_text()  # regenerate with `hyloc export layout` when channels change
+    lay = json.loads(shipped.read_text())
+    three_d, side = lay["content"]["items"][0]["content"], lay["content"]["items"][1]["content"]
+    channels = FoxgloveConverter().channels()
+    assert three_d["panelType"] == "ThreeDee" and set(three_d["config"]["topics"]) <= set(channels)
+    image, logs = (item["content"] for item in side["items"])
+    assert channels[image["config"]["imageMode"]["imageTopic"]] is fm.RawImage
+    assert channels[logs["config"]["topicToRender"]] is fm.Log

@@ -3,6 +3,7 @@
   hyloc export foxglove IN.mcap OUT.mcap [--map MAP.npz]   Foxglove-typed channels (open OUT in the Foxglove app)
   hyloc export tum IN.mcap --key K OUT.txt                  a TUM trajectory of one key (for evo)
   hyloc export png FOXGLOVE.mcap OUT.png                    a top view of a Foxglove export
+  hyloc export layout [-o foxglove/hyloc_layout.json]        the Foxglove layout for these channels
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from collections.abc import Sequence
 
 from common.cli_support import add_common_arguments, maybe_dump, resolve_config, run_main
 from common.log import get_logger
-from services.export.config import ExportFoxgloveConfig, ExportPngConfig, ExportTumConfig
+from services.export.config import ExportFoxgloveConfig, ExportLayoutConfig, ExportPngConfig, ExportTumConfig
 
 log = get_logger("export")
 
@@ -60,6 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--robot", help="robot whose topics to draw (default robot0)")
     g.add_argument("--title", help="figure title")
     add_common_arguments(g)
+    lay = sub.add_parser("layout", help="the Foxglove layout file",
+                         description="Write the Foxglove layout of hyloc's channels (3D panel with map, scan, "
+                                     "particles and poses; the BEV image; the log). Import it in the app: "
+                                     "Layouts -> Import from file.")
+    lay.add_argument("-o", "--output", metavar="FILE.json", help="default foxglove/hyloc_layout.json")
+    lay.add_argument("--robot", help="robot whose topics the panels show (default robot0)")
+    add_common_arguments(lay)
     return p
 
 
@@ -91,6 +99,13 @@ def _main(argv: Sequence[str] | None) -> int:
             log.warning("%s: %d message(s) failed to decode, first: %s", tcfg.key, ts.bad, ts.first_error)
         print(f"export tum: {ts.poses} poses of {files.full_key(tcfg.key, tcfg.robot)} -> {tcfg.output} "
               f"({ts.without_pose} without a pose, failed to decode {ts.bad})", flush=True)
+        return 0
+    if args.format == "layout":
+        lcfg = resolve_config(ExportLayoutConfig, args, {"output": args.output, "robot": args.robot})
+        if maybe_dump(lcfg, args):
+            return 0
+        files.write_layout(lcfg)
+        print(f"export layout: {lcfg.output}", flush=True)
         return 0
     pcfg = resolve_config(ExportPngConfig, args, {"input": args.input, "output": args.output, "robot": args.robot,
                                                   "title": args.title})

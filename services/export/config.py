@@ -30,3 +30,8 @@ class ExportPngConfig(ServiceConfig):
     output: str = Field(description="PNG to write")
     robot: str = Field(default=topics.DEFAULT_ROBOT, description="robot whose topics to draw")
     title: str = Field(default="", description="figure title (default: a generic one)")
+
+
+class ExportLayoutConfig(ServiceConfig):
+    output: str = Field(default="foxglove/hyloc_layout.json", description="Foxglove layout file to write")
+    robot: str = Field(default=topics.DEFAULT_ROBOT, description="robot whose topics the panels show")

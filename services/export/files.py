@@ -11,9 +11,10 @@ from common.errors import ConfigError, RecordingError
 from common.foxglove_channels import ChannelSet, ConvertStats, FoxgloveConverter
 from common.ndt_map import NdtMap
 from common.recording import read_recording, recording_summary
-from services.export.config import ExportFoxgloveConfig, ExportPngConfig, ExportTumConfig
+from services.export.config import ExportFoxgloveConfig, ExportLayoutConfig, ExportPngConfig, ExportTumConfig
 from services.export.foxglove_core import export_items
 from services.export.foxglove_read import read_foxglove
+from services.export.layout import layout_json
 from services.export.top_view import collect, render
 from services.export.tum_core import TumStats, trajectory, tum_text
 
@@ -92,6 +93,15 @@ def export_png(cfg: ExportPngConfig) -> dict[str, int]:
     render(view, dst, cfg.title)
     return {"map_cells": len(view.map_xy), "ground_truth": len(view.gt), "estimate": len(view.estimate),
             "seeds": len(view.seeds), "particle_sets": len(view.particles)}
+
+
+def write_layout(cfg: ExportLayoutConfig) -> None:
+    dst = Path(cfg.output)
+    try:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_text(layout_json(cfg.robot))
+    except OSError as e:
+        raise ConfigError(f"{dst}: cannot write the layout ({e.strerror})") from e
 
 
 def stats_json(stats: ConvertStats) -> str:
