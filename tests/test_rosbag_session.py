@@ -4,6 +4,7 @@ for the map builder and the GP dataset, which then give what they give on the NC
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import shutil
@@ -239,3 +240,19 @@ def test_map_build_and_gp_frames_from_a_bag_root_equal_the_nclt_ones(nclt: NcltS
     np.testing.assert_array_equal(fb.images, fa.images)
     np.testing.assert_allclose(fb.T_map_base, fa.T_map_base, atol=1e-12)
     np.testing.assert_array_equal(fb.stamps_ns, fa.stamps_ns)
+
+
+def test_scans_outside_or_in_a_gap_of_the_odometry_are_dropped_and_counted(nclt: NcltSession, tmp_path: Path) -> None:
+    o = nclt.odometry
+    t = o.stamps_ns
+    s = nclt.stamps_ns
+    drop = (t < s[2] - 20_000_000) | ((t > s[5] + 50_000_000) & (t < s[7] + 50_000_000))
+    keep = ~drop
+    cut = dataclasses.replace(nclt, odometry=dataclasses.replace(o, stamps_ns=t[keep], T=o.T[keep],
+                                                                 cov=None if o.cov is None else o.cov[keep]))
+    p = write_twin(cut, tmp_path / "cut.bag", "ros1")
+    b = RosbagSession(p, TOPICS, max_gap_s=0.3)  # the cut is 0.4 s long
+    assert b.skipped["scans_outside_odometry"] == 2  # scans 0 and 1 come before the first odometry
+    assert b.skipped["scans_in_odometry_gap"] == 2  # scans 6 and 7 (5 is before the cut, 8 after it)
+    np.testing.assert_array_equal(b.stamps_ns, nclt.stamps_ns[[2, 3, 4, 5, 8, 9, 10, 11]])
+    np.testing.assert_array_equal(b.scan(4).points_base, nclt.scan(8).points_base)
