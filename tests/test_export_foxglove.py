@@ -298,3 +298,12 @@ def test_shipped_layout_is_current_and_names_real_channels(tmp_path: Path) -> No
     image, logs = (item["content"] for item in side["items"])
     assert channels[image["config"]["imageMode"]["imageTopic"]] is fm.RawImage
     assert channels[logs["config"]["topicToRender"]] is fm.Log
+
+
+def test_top_view_leaves_kidnap_jumps_out_of_the_track() -> None:
+    from services.export.top_view import break_jumps
+
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [40.0, 0.0], [41.0, 0.5]])
+    out = break_jumps(xy, 5.0)
+    assert out.shape == (5, 2) and np.isnan(out[2]).all()
+    np.testing.assert_array_equal(out[[0, 1, 3, 4]], xy)

@@ -16,6 +16,7 @@ from common.foxglove_channels import TOPIC_MAP
 from services.export.foxglove_read import FoxgloveRecord
 
 MAX_PARTICLE_POINTS = 30_000
+JUMP_M = 5.0  # a longer step between consecutive ground-truth poses is a kidnap: the track is not joined there
 
 
 @dataclass
@@ -56,6 +57,15 @@ def collect(records: Iterable[FoxgloveRecord], robot: str = topics.DEFAULT_ROBOT
     return view
 
 
+def break_jumps(xy: NDArray[np.float64], jump_m: float = JUMP_M) -> NDArray[np.float64]:
+    """(N, 2) track -> the same with a NaN row wherever consecutive points are more than jump_m apart (a line
+    plot then leaves the jump out)."""
+    if len(xy) < 2:
+        return xy
+    cut = np.flatnonzero(np.linalg.norm(np.diff(xy, axis=0), axis=1) > jump_m) + 1
+    return np.insert(xy, cut, np.nan, axis=0)
+
+
 def render(view: TopView, path: str | Path, title: str = "") -> Path:
     """Write the top view PNG (matplotlib, Agg) and return its path."""
     import matplotlib
@@ -70,19 +80,23 @@ def render(view: TopView, path: str | Path, title: str = "") -> Path:
     if view.particles:
         every = np.concatenate(view.particles)
         step = max(1, len(every) // MAX_PARTICLE_POINTS)
-        ax.scatter(every[::step, 0], every[::step, 1], s=1.5, color="tab:purple", alpha=0.15, linewidths=0,
+        ax.scatter(every[::step, 0], every[::step, 1], s=2.0, color="tab:purple", alpha=0.3, linewidths=0,
                    label="particles")
     if len(view.seeds):
-        ax.scatter(view.seeds[:, 0], view.seeds[:, 1], s=6, color="tab:orange", alpha=0.6, label="GP seeds")
+        ax.scatter(view.seeds[:, 0], view.seeds[:, 1], s=5, color="tab:orange", alpha=0.5, linewidths=0,
+                   label="GP seeds (System 1)")
     if len(view.gt):
-        ax.plot(view.gt[:, 0], view.gt[:, 1], "-", color="black", lw=1.5, label="ground truth")
+        gt = break_jumps(view.gt)
+        ax.plot(gt[:, 0], gt[:, 1], "-", color="black", lw=1.2, zorder=5, label="ground truth")
+        ax.plot(view.gt[:1, 0], view.gt[:1, 1], "o", color="black", ms=3, mfc="none", zorder=5, label="start")
     if len(view.estimate):
-        ax.plot(view.estimate[:, 0], view.estimate[:, 1], ".", color="tab:red", ms=3, label="estimate (mcl/pose)")
+        ax.plot(view.estimate[:, 0], view.estimate[:, 1], ".", color="tab:red", ms=2.5, zorder=4,
+                label="estimate (System 2, mcl/pose)")
     ax.set_xlabel("x (m, map)")
     ax.set_ylabel("y (m, map)")
     ax.set_aspect("equal")
     ax.set_title(title or "hyloc: top view of a Foxglove export")
-    ax.legend(loc="upper right", fontsize=7, markerscale=3)
+    ax.legend(loc="upper right", fontsize=7, markerscale=2)
     fig.tight_layout()
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
