@@ -132,7 +132,9 @@ def decode_pointcloud2(msg: Any, where: str, T_base_lidar: F64Array | None = Non
     opt = {name: _field_view(msg, name, where) for name in ("intensity", "ring")}
     n, step, row = int(msg.width) * int(msg.height), int(msg.point_step), int(msg.row_step)
     data = np.frombuffer(msg.data, np.uint8)
-    if n and (step <= 0 or row < int(msg.width) * step or data.size < row * int(msg.height)):
+    if n == 0:  # an empty scan is never passed on as if it were one (DESIGN §3)
+        raise DatasetError(f"{where}: PointCloud2 holds no point (width {msg.width} x height {msg.height})")
+    if row < int(msg.width) * step or data.size < row * int(msg.height):
         raise DatasetError(f"{where}: PointCloud2 layout: width {msg.width} x height {msg.height} points of "
                            f"point_step {step}, row_step {row} need {row * int(msg.height)} bytes, found {data.size}")
     # rows may be padded beyond width * point_step: keep each row's points only
@@ -141,9 +143,12 @@ def decode_pointcloud2(msg: Any, where: str, T_base_lidar: F64Array | None = Non
     views = xyz + [v for v in opt.values() if v is not None]
     dt = np.dtype({"names": names, "formats": [d for d, _ in views], "offsets": [o for _, o in views],
                    "itemsize": step})
-    rec = data.view(dt) if n else np.zeros(0, dt)
+    rec = data.view(dt)
     p = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
     ok = np.all(np.isfinite(p), axis=1)
+    if not np.any(ok):
+        raise DatasetError(f"{where}: PointCloud2 at {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d} s has "
+                           f"no finite point ({n} points)")
     p = p[ok]
     if T_base_lidar is not None:
         p = p @ T_base_lidar[:3, :3].T + T_base_lidar[:3, 3]

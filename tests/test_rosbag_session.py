@@ -256,3 +256,11 @@ def test_scans_outside_or_in_a_gap_of_the_odometry_are_dropped_and_counted(nclt:
     assert b.skipped["scans_in_odometry_gap"] == 2  # scans 6 and 7 (5 is before the cut, 8 after it)
     np.testing.assert_array_equal(b.stamps_ns, nclt.stamps_ns[[2, 3, 4, 5, 8, 9, 10, 11]])
     np.testing.assert_array_equal(b.scan(4).points_base, nclt.scan(8).points_base)
+
+
+def test_a_cloud_without_a_finite_point_is_an_error_not_an_empty_scan() -> None:
+    with pytest.raises(DatasetError, match=r"c\.bag: topic '/p': PointCloud2 holds no point \(width 0 x height 1\)"):
+        decode_pointcloud2(_cloud([("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], b"", 0), "c.bag: topic '/p'")
+    nan = np.full((2, 4), np.nan, "<f4")
+    with pytest.raises(DatasetError, match=r"PointCloud2 at 1\.000000000 s has no finite point \(2 points\)"):
+        decode_pointcloud2(_cloud([("x", 0, 7), ("y", 4, 7), ("z", 8, 7)], nan.tobytes(), 2), "c.bag: topic '/p'")
