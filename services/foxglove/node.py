@@ -36,12 +36,16 @@ def run_bridge(cfg: FoxgloveBridgeConfig, bus_cfg: BusConfig) -> int:
                 channels.log(core.due(time.monotonic_ns()))
                 rec = sub.get(timeout=0.2)
                 if rec is not None:
+                    bad = converter.stats.bad
                     channels.log(core.on_sample(rec.key, rec.payload, rec.encoding))
+                    if converter.stats.bad > bad:  # counted where `hyloc status` reads a service's counters
+                        bus.stats.count_bad()
+                        if converter.stats.bad_per_key[rec.key] == 1:  # the first per key; the summary counts all
+                            log.warning("%s: failed to decode: %s", rec.key, converter.stats.first_error[rec.key])
         finally:
             server.stop()
             channels.close()
             st = converter.stats
-            print(f"foxglove: done: {bus.stats.summary('foxglove')}; converted {st.converted} -> "
-                  f"{st.items} Foxglove messages, failed to decode {st.bad}, map sent {core.map_sent} times",
-                  flush=True)
+            print(f"{bus.stats.summary('foxglove')}; converted {st.converted} -> {st.items} Foxglove messages, "
+                  f"failed to decode {st.bad}, map sent {core.map_sent} times", flush=True)
     return 0

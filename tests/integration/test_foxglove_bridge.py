@@ -1,6 +1,7 @@
 """`hyloc foxglove` as a real process on a loopback bus: a WebSocket client speaking the Foxglove protocol gets the
 server info and every channel advertised with its foxglove schema, subscribes, and receives a ground truth
-published on the bus and the NDT map, both decoded with the advertised protobuf schemas.
+published on the bus and the NDT map, both decoded with the advertised protobuf schemas; a garbage payload on the
+bus is counted and logged while the bridge goes on.
 
 foxglove-sdk 0.30's server speaks `foxglove.sdk.v1`, the successor of `foxglove.websocket.v1` (same operations:
 serverInfo, advertise, subscribe, binary message data); the client offers both, as the Foxglove app does."""
@@ -92,6 +93,7 @@ def test_bridge_advertises_and_serves_foxglove_channels(tmp_path: Path) -> None:
         with Bus("tester", conn, token=False, handle_signals=False) as bus:
             pub = bus.publisher(bus.key(topics.GROUND_TRUTH))
             assert wait_for_subscribers(bus, pub.key, 20)
+            pub.put_raw(b"\x93garbage", "application/msgpack;PoseStamped/1")  # counted, logged, and the bridge goes on
             proto, info, channels, decoded = asyncio.run(session(ws_port, lambda: pub.publish(gt)))
         assert bridge.stop(signal.SIGINT) == 0, bridge.output()[-3000:]
     finally:
@@ -109,4 +111,5 @@ def test_bridge_advertises_and_serves_foxglove_channels(tmp_path: Path) -> None:
     assert (pif.pose.position.x, pif.pose.position.y, pif.pose.orientation.w) == (12.5, -3.25, 0.8)
     scene = decoded["/hyloc/map"]
     assert scene.entities[0].id == "ndt_map" and len(scene.entities[0].cubes) == 300
-    assert "map sent" in bridge.output() and "failed to decode 0" in bridge.output()
+    out = bridge.output()
+    assert "bad 1;" in out and "failed to decode 1," in out and "ground_truth: failed to decode" in out, out[-2000:]
