@@ -49,6 +49,9 @@ class ModelConfig(ServiceConfig):
     #: dimension of the learned features the GP's RBF kernel sees
     feature_dim: int = Field(default=32, ge=1)
     inducing_points: int = Field(default=350, ge=1)
+    #: max-pool the BEV by this factor before the backbone (1 = off). Max, not mean: a pixel keeps the
+    #: tallest structure in it. 2 on the `small` BEV = 1 m/px, a quarter of the backbone's FLOPs.
+    input_pool: int = Field(default=1, ge=1)
 
 
 class StageConfig(ServiceConfig):
@@ -80,6 +83,14 @@ class GpTrainConfig(ServiceConfig):
     lam: float = Field(default=10.0, ge=0)
     #: weight of the geometric-consistency loss on frame pairs k in [1, max_pair_gap] apart
     consistency_weight: float = Field(default=1.0, ge=0)
+    #: weight of the kernel-alignment term (not in the paper; losses.kernel_alignment_loss): the GP's
+    #: RBF kernel on the learned features is pulled towards an RBF kernel on the frames' positions with
+    #: lengthscale metric_sigma_m, so "alike in feature space" means "near in the map" (0 = off)
+    metric_weight: float = Field(default=0.0, ge=0)
+    metric_sigma_m: float = Field(default=5.0, gt=0)
+    #: what the SVGP's inducing outputs start from in stage 2: `labels` = the true (normalised) positions
+    #: of the training frames chosen as inducing points, `head` = the stage-1 linear head's predictions there
+    gp_init: Literal["labels", "head"] = "head"
     max_pair_gap: int = Field(default=10, ge=1)
     #: every val_every-th training frame is held out for the per-epoch validation error
     val_every: int = Field(default=10, ge=2)

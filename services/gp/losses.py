@@ -64,6 +64,25 @@ def consistency_loss(p_hat: tuple[Tensor, Tensor], q_hat: tuple[Tensor, Tensor],
     return pose_loss(t_hat, r_hat, t, r, lam)
 
 
+def kernel_alignment_loss(f: Tensor, p: Tensor, sigma_m: float) -> Tensor:
+    """Pull the RBF kernel of features towards an RBF kernel of positions (not in the paper).
+
+    f (N, D) learned features (unit lengthscale), p (N, 3) positions in metres. Over the pairs i < j of
+    the batch: (exp(-|f_i - f_j|^2 / 2) - exp(-|p_i - p_j|^2 / (2 sigma^2)))^2, the mean over "near"
+    pairs (|p_i - p_j| < 3 sigma: the partners of the frame pairs, mostly) plus the mean over the far
+    ones, so a random batch's many far pairs do not drown the few near ones. What it buys the GP: its
+    kernel on features then behaves like a kernel on map positions, a smooth thing to regress on.
+    """
+    n = f.shape[0]
+    iu = torch.triu_indices(n, n, 1, device=f.device)
+    df2 = (f[iu[0]] - f[iu[1]]).square().sum(-1)
+    dp2 = (p[iu[0]] - p[iu[1]]).square().sum(-1)
+    err = (torch.exp(-0.5 * df2) - torch.exp(-0.5 * dp2 / sigma_m**2)).square()
+    near = dp2 < (3.0 * sigma_m) ** 2
+    terms = [err[m].mean() for m in (near, ~near) if bool(m.any())]
+    return torch.stack(terms).sum() if terms else f.sum() * 0.0
+
+
 def stage1_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tensor], q: tuple[Tensor, Tensor],
                 cfg: GpTrainConfig, net: PoseNet) -> tuple[Tensor, dict[str, float]]:
     """Stage-1 loss of a batch of pairs. `model` is the net or its DDP wrapper (called), `net` the net itself.
@@ -71,14 +90,20 @@ def stage1_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tens
     images: (anchor, partner) each (B, 1, C, C); p in metres (B, 3); q (B, 4).
     """
     b = images[0].shape[0]
-    p_norm, q_hat = model(torch.cat(images, 0))
+    p_norm, q_hat, feats = model(torch.cat(images, 0), with_features=True)
     p_hat = net.to_metres(p_norm)
     pa, pb = p_hat[:b], p_hat[b:]
     qa, qb = q_hat[:b], q_hat[b:]
-    l_abs = pose_loss(p_hat, q_hat, torch.cat(p, 0), torch.cat(q, 0), cfg.lam)
+    p_all = torch.cat(p, 0)
+    l_abs = pose_loss(p_hat, q_hat, p_all, torch.cat(q, 0), cfg.lam)
     l_con = consistency_loss((pa, pb), (qa, qb), p, q, cfg.lam)
     loss = l_abs + cfg.consistency_weight * l_con
-    return loss, {"loss": float(loss.detach()), "abs": float(l_abs.detach()), "cons": float(l_con.detach())}
+    stats = {"abs": float(l_abs.detach()), "cons": float(l_con.detach())}
+    if cfg.metric_weight > 0:
+        l_met = kernel_alignment_loss(feats, p_all, cfg.metric_sigma_m)
+        loss = loss + cfg.metric_weight * l_met
+        stats["metric"] = float(l_met.detach())
+    return loss, {"loss": float(loss.detach()), **stats}
 
 
 def stage2_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tensor], q: tuple[Tensor, Tensor],

@@ -17,6 +17,7 @@ mean, unit scale) is sensible.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gpytorch
 import torch
@@ -142,8 +143,9 @@ class PositionSVGP(gpytorch.models.ApproximateGP):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
 
 
-def farthest_points(feats: Tensor, m: int) -> Tensor:
-    """m rows of feats (N, D) spread by greedy farthest-point sampling, from row 0 (deterministic).
+def farthest_points(feats: Tensor, m: int) -> tuple[Tensor, Tensor]:
+    """m rows of feats (N, D) spread by greedy farthest-point sampling, from row 0 (deterministic), and the
+    row each came from (m,).
 
     With fewer than m distinct rows, the rest are copies moved by a seeded offset of 1e-2 of the median
     spacing, so K_zz stays well conditioned."""
@@ -156,14 +158,16 @@ def farthest_points(feats: Tensor, m: int) -> Tensor:
             break  # only duplicates left
         chosen.append(i)
         d = torch.minimum(d, torch.cdist(feats, feats[i:i + 1]).squeeze(1))
-    z = feats[chosen]
+    rows = torch.tensor(chosen, dtype=torch.long)
+    z = feats[rows]
     if len(chosen) < m:
         g = torch.Generator(device="cpu").manual_seed(0)
         nn_d = torch.cdist(z, z) + torch.diag(torch.full((len(chosen),), float("inf")))
         scale = float(nn_d.min(1).values.median()) if len(chosen) > 1 else 1.0
-        extra = z[torch.arange(m - len(chosen)) % len(chosen)]
-        z = torch.cat([z, extra + 1e-2 * scale * torch.randn(extra.shape, generator=g).to(z)])
-    return z
+        pick = torch.arange(m - len(chosen)) % len(chosen)
+        z = torch.cat([z, z[pick] + 1e-2 * scale * torch.randn((len(pick), z.shape[1]), generator=g).to(z)])
+        rows = torch.cat([rows, rows[pick]])
+    return z, rows
 
 
 @dataclass
@@ -216,16 +220,19 @@ class PoseNet(nn.Module):
     def features(self, images: Tensor) -> tuple[Tensor, Tensor]:
         """(N, 1, H, W) images -> GP features (N, feature_dim) and unit quaternions (N, 4)."""
         x = images.float() / 255.0 if images.dtype == torch.uint8 else images
+        if self.cfg.input_pool > 1:
+            x = F.max_pool2d(x, self.cfg.input_pool)
         h = self.mlp(torch.flatten(self.pool(self.context(self.backbone(x))), 1))
         q = F.normalize(self.quat_branch(h), dim=1)
         return self.pos_branch(h), q
 
-    def forward(self, images: Tensor) -> tuple[Tensor | gpytorch.distributions.MultivariateNormal, Tensor]:
-        """Stage 1: (normalised positions (N, 3), quaternions); stage 2: (the GP's latent MVN, quaternions)."""
+    def forward(self, images: Tensor, with_features: bool = False) -> tuple[Any, ...]:
+        """Stage 1: (normalised positions (N, 3), quaternions); stage 2: (the GP's latent MVN, quaternions);
+        with_features: the GP features (N, feature_dim) as a third element (through DDP's forward, so the
+        gradients of a loss on them are reduced too)."""
         f, q = self.features(images)
-        if self.stage == 1:
-            return self.pos_head(f), q
-        return self.gp(f), q
+        head = self.pos_head(f) if self.stage == 1 else self.gp(f)
+        return (head, q, f) if with_features else (head, q)
 
     def norm_stats(self) -> tuple[Tensor, Tensor]:
         """Position normalisation: per-axis mean and std of the training positions (3,) each, metres."""
@@ -240,7 +247,7 @@ class PoseNet(nn.Module):
         return (p_m - mean) / std
 
     @torch.no_grad()
-    def init_gp(self, feats: Tensor, noise: float = 0.01) -> None:
+    def init_gp(self, feats: Tensor, noise: float = 0.01, positions_m: Tensor | None = None) -> None:
         """Start stage 2 from the stage-1 regressor, not from the prior (the GP is sensitive to its start).
 
         feats (N, feature_dim): features of training frames; the M inducing points are M of them spread
@@ -249,11 +256,12 @@ class PoseNet(nn.Module):
         variational mean is the stage-1 head's prediction there, its covariance small (0.01^2 I): near
         the training features the GP starts confident and as good as stage 1, far from them it reverts
         to the prior (unit variance in normalised units: the spread of the training positions).
-        `noise`: initial per-axis likelihood noise.
+        `noise`: initial per-axis likelihood noise. positions_m (N, 3): the frames' true positions in
+        metres; given, the variational mean starts from them instead of the stage-1 head (`gp_init: labels`).
         """
         base = self.gp.variational_strategy.base_variational_strategy
         m = base.inducing_points.shape[0]
-        z = farthest_points(feats.to(base.inducing_points), m)
+        z, rows = farthest_points(feats.to(base.inducing_points), m)
         base.inducing_points.copy_(z)
         d = torch.cdist(z, z) + torch.diag(torch.full((m,), float("inf"), dtype=z.dtype, device=z.device))
         nn_d = d.min(1).values
@@ -264,7 +272,8 @@ class PoseNet(nn.Module):
         self.gp.mean_module.constant.zero_()
         K = self.gp.covar_module(z).to_dense() + base.jitter_val * torch.eye(m, dtype=z.dtype, device=z.device)
         L = torch.linalg.cholesky(K)
-        target = self.pos_head(z).T  # (3, M) stage-1 predictions, normalised
+        # (3, M) normalised targets at the inducing points: the stage-1 head's predictions or the true positions
+        target = (self.pos_head(z) if positions_m is None else self.to_norm(positions_m.to(z)[rows.to(z.device)])).T
         vd = base._variational_distribution
         vd.variational_mean.copy_(torch.linalg.solve_triangular(L, target[..., None], upper=False)[..., 0])
         vd.chol_variational_covar.copy_(0.01 * torch.eye(m, dtype=z.dtype, device=z.device).expand(3, m, m))

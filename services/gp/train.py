@@ -164,18 +164,20 @@ def pose_errors(pred: Prediction, T_map_base: NDArray[np.float64]) -> tuple[NDAr
 
 @torch.no_grad()
 def init_inducing_points(net: PoseNet, frames: FrameSet, train_idx: NDArray[np.int64], crop_px: int,
-                         device: torch.device) -> None:
+                         device: torch.device, labels: bool = False) -> None:
     """Stage 2 starts with the inducing points at features of training frames (candidates: up to 4 M evenly
-    spaced ones; `PoseNet.init_gp` spreads M of them by farthest-point sampling)."""
+    spaced ones; `PoseNet.init_gp` spreads M of them by farthest-point sampling); labels: their outputs start
+    at the frames' true positions, else at the stage-1 head's predictions."""
     n = min(len(train_idx), 4 * net.cfg.inducing_points)
     pick = train_idx[np.linspace(0, len(train_idx) - 1, n).round().astype(np.int64)]
+    positions = torch.from_numpy(frames.T_map_base[pick, :3, 3]) if labels else None
     feats = []
     net.eval()
     for a in range(0, len(pick), 64):
         imgs = torch.from_numpy(np.ascontiguousarray(centre_crop(frames.images[pick[a:a + 64]], crop_px)))
         feats.append(net.features(imgs[:, None].to(device))[0])
     net.train()
-    net.init_gp(torch.cat(feats))
+    net.init_gp(torch.cat(feats), positions_m=positions)
 
 
 def run_meta(cfg: GpTrainConfig, extra: dict[str, Any], net: PoseNet, stage: int, epoch: int, complete: bool,
@@ -233,7 +235,7 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
             continue
         if stage == 2 and start == 0:
             stage_param_groups(net, 2, cfg)
-            init_inducing_points(net, frames, train_idx, cfg.crop_px, di.device)
+            init_inducing_points(net, frames, train_idx, cfg.crop_px, di.device, labels=cfg.gp_init == "labels")
         opt = make_optimizer(net, stage, cfg)
         if opt_state is not None and stage == stage0 and start > 0:
             opt.load_state_dict(opt_state)
