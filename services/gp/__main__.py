@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "pose + geometric-consistency losses) and stage 2 (SVGP by the ELBO, backbone "
                                    "frozen), checkpointing every epoch to MODEL. Under torchrun it trains with "
                                    "DistributedDataParallel (gloo on CPU, NCCL on CUDA); rank 0 writes.")
-    t.add_argument("--data", help="NCLT root (real or simulated)")
+    t.add_argument("--data", help="NCLT root (real or simulated) or a folder of ROS bags (README: your own robot)")
     t.add_argument("--split", help="split file (default: the shipped paper split)")
     t.add_argument("-o", "--out", help="model file to write (and to resume from)")
     t.add_argument("--preset", choices=["small", "paper"], default="small", help="network and optimiser preset")
