@@ -314,7 +314,7 @@ class RosbagSession:
         gt_rows: list[Any] = []
         log_t: list[int] = []
         scan_t: list[int] = []
-        for c, ts, raw in self._reader.messages(connections=conns):
+        for c, ts, raw in self._messages(conns):
             msg = self._deserialize(raw, c)
             if c.topic == t.points:
                 log_t.append(int(ts))
@@ -325,6 +325,21 @@ class RosbagSession:
             if c.topic == t.gt:
                 gt_rows.append((_stamp_ns(msg.header), *_pose_of(msg, c.msgtype)))
         return odom_rows, gt_rows, log_t, scan_t
+
+    def _messages(self, conns: list[Any], start: int | None = None) -> Iterator[tuple[Any, int, bytes]]:
+        """The reader's (connection, receive time ns, raw bytes) in bag order from `start`; DatasetError naming the
+        bag and topics where the bag is damaged (rosbags raises its own reader errors mid-file, after open)."""
+        it = iter(self._reader.messages(connections=conns, start=start))
+        while True:
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+            except Exception as e:
+                names = sorted({c.topic for c in conns})
+                raise DatasetError(f"{self.path}: cannot read the messages of {names} (a damaged bag?): "
+                                   f"{type(e).__name__}: {e}") from e
+            yield item
 
     def _deserialize(self, raw: bytes, conn: Any) -> Any:
         try:
@@ -347,7 +362,7 @@ class RosbagSession:
         building), else seek by receive time (a kidnap, a loop) and skip the earlier ones of that time."""
         cur = self._cursor
         if cur is None or pos < cur[1] or pos - cur[1] > 32:
-            gen = iter(self._reader.messages(connections=self._points_conns, start=int(self._log_t[pos])))
+            gen = self._messages(self._points_conns, start=int(self._log_t[pos]))
             cur = (gen, pos - int(self._rank[pos]))
         gen, at = cur
         try:

@@ -158,6 +158,20 @@ def test_wrong_or_missing_topics_are_named(twins: dict[str, Path], tmp_path: Pat
         RosbagSession(tmp_path / "x.mcap", TOPICS)
 
 
+
+def test_a_bag_damaged_after_its_index_is_a_dataset_error(twins: dict[str, Path], tmp_path: Path) -> None:
+    # ROS 1 records are header_len, header, data_len, data: a message record claiming 2 GiB of data opens (the
+    # index at the end is intact) and then fails mid-read, inside rosbags
+    raw = bytearray(twins["ros1"].read_bytes())
+    h = raw.find(b"\x04\x00\x00\x00op=\x02") - 4  # the first message record (its header starts with op=0x02)
+    data_len_at = h + 4 + int.from_bytes(raw[h:h + 4], "little")
+    raw[data_len_at:data_len_at + 4] = (2**31 - 1).to_bytes(4, "little")
+    bad = tmp_path / "damaged.bag"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match=r"damaged\.bag: cannot read the messages of \[.*'/odom'.*\] "
+                                           r"\(a damaged bag\?\): ReaderError"):
+        RosbagSession(bad, TOPICS)
+
 # ------------------------------------------------------------------ bag roots: map build and GP frames
 
 
