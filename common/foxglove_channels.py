@@ -23,9 +23,8 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import foxglove
 import foxglove.channels as fc
 import foxglove.messages as fm
 import numpy as np
@@ -51,6 +50,9 @@ from common.messages import (
     parse_encoding,
 )
 from common.ndt_map import NdtMap
+
+if TYPE_CHECKING:  # a bare `import foxglove` reads as first-party to isort: the repo has a foxglove/ folder
+    from foxglove import Context
 
 FRAME_MAP, FRAME_ODOM, FRAME_BASE = "map", "odom", "base_link"
 GT_ODOM, GT_BASE = "gt/odom", "gt/base_link"
@@ -373,7 +375,7 @@ class ChannelSet:
     """Typed foxglove-sdk channels of one context (an MCAP writer or a WebSocket server is its sink), created
     on first use or all at once (`declare`, so a live client sees every channel advertised at once)."""
 
-    def __init__(self, context: foxglove.Context, types: dict[str, type]) -> None:
+    def __init__(self, context: Context, types: dict[str, type]) -> None:
         self._context = context
         self._types = types
         self._channels: dict[str, Any] = {}
