@@ -35,6 +35,7 @@ from common import topics
 from common.config import ServiceConfig
 from common.errors import DecodeError
 from common.geometry import Pose, invert_transform, matrix_to_quat
+from common.key_decode import decode_on_key
 from common.messages import (
     BevImage,
     Message,
@@ -46,7 +47,6 @@ from common.messages import (
     PoseStamped,
     ReplayStatus,
     Transform,
-    decode_message,
     parse_encoding,
 )
 from common.ndt_map import NdtMap
@@ -191,14 +191,15 @@ class FoxgloveConverter:
 
     # ------------------------------------------------------------------ entry points
     def convert_payload(self, key: str, payload: bytes, encoding: str) -> list[FoxgloveItem]:
-        """A bus sample or recorded message -> Foxglove items. A payload that fails to decode is counted (per
-        key, first error kept) and gives nothing; so do foreign payloads and other robots' keys (skipped)."""
+        """A bus sample or recorded message -> Foxglove items. A payload that fails to decode as its key's message
+        (garbage, or a message on the wrong key) is counted (per key, first error kept) and gives nothing; so do
+        foreign payloads and other robots' keys (skipped)."""
         parsed = topics.suffix_of(key)
         if parsed is None or parsed[0] != self.robot or parse_encoding(encoding) is None:
             self.stats.skipped += 1
             return []
         try:
-            msg = decode_message(payload)
+            msg = decode_on_key(key, payload)
         except DecodeError as e:
             self.stats.bad += 1
             self.stats.bad_per_key[key] = self.stats.bad_per_key.get(key, 0) + 1

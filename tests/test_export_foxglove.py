@@ -307,3 +307,15 @@ def test_top_view_leaves_kidnap_jumps_out_of_the_track() -> None:
     out = break_jumps(xy, 5.0)
     assert out.shape == (5, 2) and np.isnan(out[2]).all()
     np.testing.assert_array_equal(out[[0, 1, 3, 4]], xy)
+
+
+def test_a_message_on_the_wrong_key_is_counted_not_drawn() -> None:
+    # a ground truth published on mcl/pose must not show as the estimate (nor as ground truth: its key is wrong)
+    conv = FoxgloveConverter()
+    gt = PoseStamped(stamp_ns=5, T_map_base=Pose(np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.0, 0.0, 1.0])))
+    wrong = topics.key(topics.MCL_POSE)
+    assert conv.convert_payload(wrong, gt.encode(), gt.encoding()) == []
+    assert conv.stats.bad_per_key == {wrong: 1}
+    assert "expected 'PoseEstimate', found 'PoseStamped'" in conv.stats.first_error[wrong]
+    items = conv.convert_payload(topics.key(topics.GROUND_TRUTH), gt.encode(), gt.encoding())
+    assert [it.topic for it in items] == [f"{P}/ground_truth"] and conv.stats.bad == 1

@@ -16,7 +16,7 @@ import pytest
 
 from common import topics
 from common.messages import PoseEstimate, PoseStamped, decode_message
-from common.recording import read_recording
+from common.recording import RecordingWriter, read_recording
 from services.export.__main__ import main as export_main
 
 RECORDING = Path(__file__).resolve().parents[1] / "recordings" / "regression" / "tiny_kidnap.mcap"
@@ -99,3 +99,20 @@ def test_a_key_without_poses_or_absent_is_a_clear_error(tmp_path: Path, capsys: 
     assert export_main(["tum", str(RECORDING), "--key", "lidar/points", str(tmp_path / "b.txt")]) == 1
     assert "no pose to export (schemas ['PointCloud']" in capsys.readouterr().err
     assert not (tmp_path / "a.txt").exists() and not (tmp_path / "b.txt").exists()
+
+
+def test_a_message_on_the_wrong_key_is_not_exported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # the estimates plus a ground truth sent on mcl/pose: the trajectory holds the estimates only
+    src, out = tmp_path / "in.mcap", tmp_path / "est.txt"
+    key = topics.key(topics.MCL_POSE)
+    stray = next(decode_message(r.payload) for r in read_recording(RECORDING, keys=[topics.key(topics.GROUND_TRUTH)]))
+    assert isinstance(stray, PoseStamped)
+    with RecordingWriter(src) as w:
+        for rec in read_recording(RECORDING, keys=[key]):
+            w.write(rec.key, rec.payload, rec.encoding, rec.log_time_ns)
+        w.write(key, stray.encode(), stray.encoding(), rec.log_time_ns + 1)
+    assert export_main(["tum", str(src), "--key", "mcl/pose", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "export tum: 58 poses" in printed and "failed to decode 1)" in printed, printed
+    stamps, _ = read_tum(out)
+    assert list(stamps) == sorted(own_errors())  # the 58 estimates with a pose, not the stray ground truth

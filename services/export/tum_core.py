@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from common.errors import DecodeError
 from common.geometry import Pose
+from common.key_decode import decode_on_key
 from common.messages import (
     Message,
     Odometry,
@@ -18,7 +19,6 @@ from common.messages import (
     PoseSeed,
     PoseStamped,
     Transform,
-    decode_message,
     parse_encoding,
 )
 from common.recording import RecordedMessage
@@ -63,7 +63,8 @@ def stamped_pose(msg: Message) -> tuple[int, Pose] | None:
 
 
 def trajectory(records: Iterable[RecordedMessage], stats: TumStats) -> Trajectory:
-    """The poses of `records` (one key's messages), sorted by stamp; undecodable payloads are counted in `stats`."""
+    """The poses of `records` (one key's messages), sorted by stamp; payloads that do not decode as the key's
+    message (garbage, another schema) are counted in `stats`."""
     stamps: list[int] = []
     rows: list[NDArray[np.float64]] = []
     for rec in records:
@@ -71,7 +72,7 @@ def trajectory(records: Iterable[RecordedMessage], stats: TumStats) -> Trajector
             stats.other_schema += 1
             continue
         try:
-            msg = decode_message(rec.payload)
+            msg = decode_on_key(rec.key, rec.payload)
         except DecodeError as e:
             stats.bad += 1
             stats.first_error = stats.first_error or str(e)

@@ -1,6 +1,6 @@
 """One-line summaries of hyloc payloads for people watching the bus (zenoh-cli's `--decoder hyloc`).
 
-`summarize(key, payload)` decodes the payload as the message its key carries (common/topics.SCHEMA_OF),
+`summarize(key, payload)` decodes the payload as the message its key carries (common/key_decode),
 by its header's schema on any other key, or as a service's self-description on `hyloc/@info/...`, and
 renders one line: the key, `Schema/version`, `#seq`, `t=<s>.<ns>` (the exact integer stamp), `[frame]`,
 then the fields separated by ` | `. Arrays show shape, dtype and [min, max] (a scan is never printed point by
@@ -22,7 +22,8 @@ from numpy.typing import NDArray
 from common import topics
 from common.errors import DecodeError, HylocError
 from common.geometry import Pose, matrix_to_euler, quat_to_matrix
-from common.messages import MESSAGE_TYPES, Message, decode_message, unpack_payload
+from common.key_decode import decode_on_key
+from common.messages import Message, unpack_payload
 
 SEP = " | "
 #: the longest rendering of one @info value (a service's description is small; garbage must not flood a terminal)
@@ -147,13 +148,6 @@ def summarize_info(obj: Any, key: str = "@info") -> str:
     return SEP.join(["info", *(f"{k} {info_value(str(k), v)}" for k, v in obj.items())])
 
 
-def expected_type(key: str) -> type[Message] | None:
-    """The message a data key carries (`hyloc/<robot>/lidar/points` -> PointCloud); None if the key does not say."""
-    parsed = topics.suffix_of(key)
-    schema = topics.SCHEMA_OF.get(parsed[1]) if parsed else None
-    return MESSAGE_TYPES[schema] if schema else None
-
-
 def is_info_key(key: str) -> bool:
     parts = key.split("/")
     return len(parts) >= 2 and parts[0] == topics.ROOT and parts[1] == "@info"
@@ -167,8 +161,7 @@ def summarize(key: str, payload: bytes | bytearray | memoryview) -> str:
         if is_info_key(key):
             body = summarize_info(unpack_payload(data, key), key)
         else:
-            cls = expected_type(key)
-            body = summarize_message(cls.decode(data) if cls is not None else decode_message(data))
+            body = summarize_message(decode_on_key(key, data))
     except HylocError as e:  # DecodeError: garbage, another schema or version, a bad field
         return f"{key} hyloc: cannot decode {len(data)} bytes: {clip(str(e), 400)}"
     return f"{key} {body}"
