@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     b = sub.add_parser("build", help="build an NDT map from the training sessions",
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    b.add_argument("--data", metavar="DIR", help="NCLT root (real or simulated) or a folder of ROS bags (README: your own robot)")
+    b.add_argument("--data", metavar="DIR",
+                   help="NCLT root (real or simulated) or a folder of ROS bags (README: your own robot)")
     b.add_argument("--split", metavar="SPLIT", help="split file (default: the shipped paper split)")
     b.add_argument("-o", "--output", metavar="MAP", help="map file to write (.npz)")
     b.add_argument("--resolution", type=float, nargs="+", metavar="R", help="cell size(s) in m, finest first")
