@@ -188,7 +188,7 @@ def read_odometry_relative(path: Path) -> PoseTrack:
                      source=path)
 
 
-def _in_long_gap(sample_ns: Int64Array, stamps: Int64Array, max_gap_s: float | None) -> NDArray[np.bool_]:
+def in_long_gap(sample_ns: Int64Array, stamps: Int64Array, max_gap_s: float | None) -> NDArray[np.bool_]:
     """Mask of stamps strictly inside an interval between consecutive samples longer than max_gap_s
     (stamps on a sample are never in a gap). None disables the rule."""
     if max_gap_s is None or len(sample_ns) < 2:
@@ -285,7 +285,7 @@ class NcltSession:
             inside = track.covers(stamps)
             skipped[f"scans_outside_{name}"] = int(np.count_nonzero(keep & ~inside))
             keep &= inside
-            in_gap = keep & _in_long_gap(track.stamps_ns, stamps, max_gap_s)
+            in_gap = keep & in_long_gap(track.stamps_ns, stamps, max_gap_s)
             skipped[f"scans_in_{name}_gap"] = int(np.count_nonzero(in_gap))
             keep &= ~in_gap
         if any(skipped.values()):

@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 from common.errors import ConfigError, DatasetError
 from common.geometry import euler_to_matrix, make_transform, quat_to_matrix
 from common.log import get_logger
-from common.nclt_session import NcltSession, PoseTrack
+from common.nclt_session import NcltSession, PoseTrack, in_long_gap
 
 _log = get_logger("rosbag")
 
@@ -202,17 +202,6 @@ def _track(rows: list[tuple[int, Any, NDArray[np.float64] | None]], frame_id: st
                      frame_id=frame_id, child_frame_id="base_link", source=source, cov=cov)
 
 
-def _in_long_gap(sample_ns: Int64Array, stamps: Int64Array, max_gap_s: float | None) -> NDArray[np.bool_]:
-    """Mask of stamps strictly inside an interval between consecutive samples longer than max_gap_s (NcltSession's
-    rule: interpolating there would invent a straight path). None disables the rule."""
-    if max_gap_s is None or len(sample_ns) < 2:
-        return np.zeros(len(stamps), dtype=bool)
-    gap = np.diff(sample_ns) > round(max_gap_s * 1e9)
-    j = np.clip(np.searchsorted(sample_ns, stamps, side="right") - 1, 0, len(sample_ns) - 2)
-    on_sample = sample_ns[np.clip(np.searchsorted(sample_ns, stamps), 0, len(sample_ns) - 1)] == stamps
-    return gap[j] & ~on_sample
-
-
 # ------------------------------------------------------------------------------------ the session
 
 
@@ -287,7 +276,7 @@ class RosbagSession:
             inside = track.covers(s)
             self.skipped[f"scans_outside_{name}"] = int(np.count_nonzero(keep & ~inside))
             keep &= inside
-            gap = keep & _in_long_gap(track.stamps_ns, s, max_gap_s)
+            gap = keep & in_long_gap(track.stamps_ns, s, max_gap_s)  # NcltSession's rule
             self.skipped[f"scans_in_{name}_gap"] = int(np.count_nonzero(gap))
             keep &= ~gap
         if not np.any(keep):
