@@ -12,7 +12,6 @@ from typing import Any
 import foxglove.messages as fm
 import numpy as np
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 
 from common import topics
@@ -33,6 +32,7 @@ from common.messages import (
 from common.ndt_map import NdtMap
 from common.recording import RecordingWriter, read_recording
 from services.export.__main__ import main as export_main
+from services.export.foxglove_read import message_class
 
 REG = Path(__file__).resolve().parents[1] / "recordings" / "regression"
 RECORDING, MAP = REG / "tiny_kidnap.mcap", REG / "tiny_map.npz"
@@ -42,11 +42,7 @@ P = "/" + topics.prefix()
 def sdk_class(schema_name: str) -> Any:
     """The protobuf class of a Foxglove schema built from foxglove-sdk's own schema (not the file's)."""
     sdk_schema = getattr(fm, schema_name.removeprefix("foxglove.")).get_schema()
-    fds = descriptor_pb2.FileDescriptorSet.FromString(sdk_schema.data)
-    pool = descriptor_pool.DescriptorPool()
-    for fd in fds.file:
-        pool.Add(fd)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name)), sdk_schema
+    return message_class(schema_name, sdk_schema.data), sdk_schema
 
 
 def matrix(pose_pb: Any) -> np.ndarray:

@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 import pytest
 import websockets
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from common import topics
 from common.bus import Bus, BusConfig, wait_for_subscribers
 from common.foxglove_channels import FoxgloveConverter
 from common.geometry import Pose
 from common.messages import PoseStamped
+from services.export.foxglove_read import message_class
 from tests.support.procs import free_port, hyloc, router
 
 pytestmark = pytest.mark.integration
@@ -37,11 +37,8 @@ MESSAGE_DATA = 0x01  # binary opcode of a message on a subscription
 
 
 def protobuf_class(channel: dict[str, Any]) -> Any:
-    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
-    pool = descriptor_pool.DescriptorPool()
-    for fd in fds.file:
-        pool.Add(fd)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+    """The protobuf class of an advertised channel, from the schema the server sent (base64 FileDescriptorSet)."""
+    return message_class(channel["schemaName"], base64.b64decode(channel["schema"]))
 
 
 async def session(ws_port: int, publish: Any) -> tuple[str | None, dict[str, Any], dict[str, dict[str, Any]],
