@@ -101,7 +101,8 @@ def test_a_key_without_poses_or_absent_is_a_clear_error(tmp_path: Path, capsys: 
     assert not (tmp_path / "a.txt").exists() and not (tmp_path / "b.txt").exists()
 
 
-def test_a_message_on_the_wrong_key_is_not_exported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_message_on_the_wrong_key_is_not_exported(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                    caplog: pytest.LogCaptureFixture) -> None:
     # the estimates plus a ground truth sent on mcl/pose: the trajectory holds the estimates only
     src, out = tmp_path / "in.mcap", tmp_path / "est.txt"
     key = topics.key(topics.MCL_POSE)
@@ -114,5 +115,7 @@ def test_a_message_on_the_wrong_key_is_not_exported(tmp_path: Path, capsys: pyte
     assert export_main(["tum", str(src), "--key", "mcl/pose", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "export tum: 58 poses" in printed and "failed to decode 1)" in printed, printed
+    assert (f"in.mcap: {key}: 1 message(s) failed to decode, first: PoseEstimate.schema: expected 'PoseEstimate', "
+            "found 'PoseStamped'") in caplog.text, caplog.text  # the warning names the file, the key and why
     stamps, _ = read_tum(out)
     assert list(stamps) == sorted(own_errors())  # the 58 estimates with a pose, not the stray ground truth

@@ -83,7 +83,7 @@ def _main(argv: Sequence[str] | None) -> int:
             return 0
         st = files.export_foxglove(fcfg)
         for key, n in sorted(st.bad_per_key.items()):
-            log.warning("%s: %d message(s) failed to decode, first: %s", key, n, st.first_error[key])
+            log.warning("%s: %s: %d message(s) failed to decode, first: %s", fcfg.input, key, n, st.first_error[key])
         print(f"export foxglove: {st.converted} hyloc messages -> {sum(st.per_topic.values())} Foxglove messages "
               f"on {len(st.per_topic)} channels; failed to decode {st.bad}, skipped {st.skipped} "
               f"(other robots or foreign), unpaired with odometry {st.unpaired} -> {fcfg.output}", flush=True)
@@ -96,9 +96,11 @@ def _main(argv: Sequence[str] | None) -> int:
             return 0
         ts = files.export_tum(tcfg)
         if ts.bad:
-            log.warning("%s: %d message(s) failed to decode, first: %s", tcfg.key, ts.bad, ts.first_error)
+            log.warning("%s: %s: %d message(s) failed to decode, first: %s", tcfg.input,
+                        files.full_key(tcfg.key, tcfg.robot), ts.bad, ts.first_error)
         print(f"export tum: {ts.poses} poses of {files.full_key(tcfg.key, tcfg.robot)} -> {tcfg.output} "
-              f"({ts.without_pose} without a pose, failed to decode {ts.bad})", flush=True)
+              f"({ts.without_pose} without a pose, {ts.other_schema} of another schema, failed to decode {ts.bad})",
+              flush=True)
         return 0
     if args.format == "layout":
         lcfg = resolve_config(ExportLayoutConfig, args, {"output": args.output, "robot": args.robot})

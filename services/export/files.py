@@ -76,7 +76,8 @@ def export_tum(cfg: ExportTumConfig) -> TumStats:
     traj = trajectory(read_recording(src, keys=[key]), stats)
     if stats.poses == 0:
         raise ConfigError(f"{src}: {key}: no pose to export (schemas {sorted(stats.schemas)}, "
-                          f"{stats.without_pose} without a pose, {stats.bad} undecodable)")
+                          f"{stats.without_pose} without a pose, {stats.other_schema} of another schema, "
+                          f"{stats.bad} undecodable)")
     try:
         dst.parent.mkdir(parents=True, exist_ok=True)
         dst.write_text(tum_text(traj))

@@ -41,7 +41,7 @@ class TumStats:
     poses: int = 0
     without_pose: int = 0  # estimates while initialising: there is no pose, none is invented
     bad: int = 0
-    other_schema: int = 0
+    other_schema: int = 0  # messages without a pose (e.g. --key bev) or not hyloc's msgpack
     first_error: str = ""
     schemas: set[str] = field(default_factory=set)
 
