@@ -252,6 +252,8 @@ def test_png_top_view_from_the_export(exported: tuple[Path, dict[str, list[tuple
     assert f"map_cells {n_cells}, ground_truth {n_gt}, estimate {n_est}, seeds" in printed
     assert "particle_sets 3" in printed
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert export_main(["png", str(out), str(png / "under_a_file.png")]) == 1  # one line, no traceback
+    assert "under_a_file.png: cannot write the top view" in capsys.readouterr().err
 
 
 def test_bad_inputs_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

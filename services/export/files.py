@@ -35,10 +35,10 @@ def export_foxglove(cfg: ExportFoxgloveConfig) -> ConvertStats:
     ndt_map = NdtMap.load(cfg.map) if cfg.map else None
     converter = FoxgloveConverter(cfg.view, cfg.robot)
     ctx = foxglove.Context()
-    dst.parent.mkdir(parents=True, exist_ok=True)
     try:
+        dst.parent.mkdir(parents=True, exist_ok=True)
         writer = foxglove.open_mcap(dst, allow_overwrite=True, context=ctx)
-    except Exception as e:  # the SDK raises its own FoxgloveError
+    except Exception as e:  # the SDK raises its own FoxgloveError; mkdir an OSError
         raise RecordingError(f"{dst}: cannot create the Foxglove MCAP ({e})") from e
     channels = ChannelSet(ctx, converter.channels())
     ok = False
@@ -91,7 +91,12 @@ def export_png(cfg: ExportPngConfig) -> dict[str, int]:
     src, dst = Path(cfg.input), Path(cfg.output)
     _distinct(src, dst)
     view = collect(read_foxglove(src), cfg.robot)
-    render(view, dst, cfg.title)
+    png = render(view, cfg.title)
+    try:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(png)
+    except OSError as e:
+        raise RecordingError(f"{dst}: cannot write the top view ({e.strerror})") from e
     return {"map_cells": len(view.map_xy), "ground_truth": len(view.gt), "estimate": len(view.estimate),
             "seeds": len(view.seeds), "particle_sets": len(view.particles)}
 

@@ -4,9 +4,9 @@ from what the Foxglove app would show (the protobuf messages of the exported fil
 
 from __future__ import annotations
 
+import io
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,8 +66,8 @@ def break_jumps(xy: NDArray[np.float64], jump_m: float = JUMP_M) -> NDArray[np.f
     return np.insert(xy, cut, np.nan, axis=0)
 
 
-def render(view: TopView, path: str | Path, title: str = "") -> Path:
-    """Write the top view PNG (matplotlib, Agg) and return its path."""
+def render(view: TopView, title: str = "") -> bytes:
+    """The top view as PNG bytes (matplotlib, Agg; the caller writes them)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,8 +98,7 @@ def render(view: TopView, path: str | Path, title: str = "") -> Path:
     ax.set_title(title or "hyloc: top view of a Foxglove export")
     ax.legend(loc="upper right", fontsize=7, markerscale=2)
     fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     plt.close(fig)
-    return p
+    return buf.getvalue()
