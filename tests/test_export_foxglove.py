@@ -317,3 +317,19 @@ def test_a_message_on_the_wrong_key_is_counted_not_drawn() -> None:
     assert "expected 'PoseEstimate', found 'PoseStamped'" in conv.stats.first_error[wrong]
     items = conv.convert_payload(topics.key(topics.GROUND_TRUTH), gt.encode(), gt.encoding())
     assert [it.topic for it in items] == [f"{P}/ground_truth"] and conv.stats.bad == 1
+
+
+def test_bridge_on_a_taken_port_is_a_config_error() -> None:
+    import socket
+
+    import foxglove  # isort files it as first-party: the repo has a foxglove/ (layout) folder
+    from common.errors import ConfigError
+    from services.foxglove.config import FoxgloveBridgeConfig
+    from services.foxglove.node import start_server
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(ConfigError, match=rf"cannot serve ws://127\.0\.0\.1:{port} .*Address already in use"):
+            start_server(FoxgloveBridgeConfig(port=port), foxglove.Context())

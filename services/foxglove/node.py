@@ -4,9 +4,11 @@ its WebSocket server (the Foxglove app connects to ws://HOST:PORT)."""
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from common import topics
 from common.bus import Bus, BusConfig
+from common.errors import ConfigError
 from common.foxglove_channels import ChannelSet, FoxgloveConverter
 from common.log import get_logger
 from common.ndt_map import NdtMap
@@ -16,9 +18,20 @@ from services.foxglove.core import BridgeCore
 log = get_logger("foxglove")
 
 
+def start_server(cfg: FoxgloveBridgeConfig, ctx: Any) -> Any:
+    """foxglove-sdk's WebSocket server of context `ctx` on cfg.host:cfg.port; ConfigError naming the address when
+    it cannot listen there (a taken port, an address not of this machine)."""
+    import foxglove  # the Rust extension only for this command
+
+    try:
+        return foxglove.start_server(name="hyloc", host=cfg.host, port=cfg.port, context=ctx)
+    except RuntimeError as e:  # the SDK's FoxgloveError
+        raise ConfigError(f"foxglove: cannot serve ws://{cfg.host}:{cfg.port} (host, port): {e}") from e
+
+
 def run_bridge(cfg: FoxgloveBridgeConfig, bus_cfg: BusConfig) -> int:
     """Serve until SIGINT/SIGTERM. Returns the exit code."""
-    import foxglove  # the Rust extension only for this command
+    import foxglove
 
     ndt_map = NdtMap.load(cfg.map) if cfg.map else None
     converter = FoxgloveConverter(cfg.view, bus_cfg.robot)
@@ -27,7 +40,7 @@ def run_bridge(cfg: FoxgloveBridgeConfig, bus_cfg: BusConfig) -> int:
     channels = ChannelSet(ctx, converter.channels())
     channels.declare()  # every channel advertised from the start, before the first message
     with Bus("foxglove", bus_cfg) as bus:
-        server = foxglove.start_server(name="hyloc", host=cfg.host, port=cfg.port, context=ctx)
+        server = start_server(cfg, ctx)  # a HylocError here closes the bus on the way out
         try:
             sub = bus.subscribe(f"{topics.prefix(bus.robot)}/**", capacity=cfg.queue_messages)
             print(f"foxglove: serving ws://{cfg.host}:{server.port} (open it in the Foxglove app), "
