@@ -55,6 +55,13 @@ def matrix(pose_pb: Any) -> np.ndarray:
     return T
 
 
+def ellipsoid_cov(sphere: Any, n_sigma: float) -> np.ndarray:
+    """The (3, 3) covariance a SpherePrimitive draws: axes of full length 2·n_sigma·σ along its orientation."""
+    R = matrix(sphere.pose)[:3, :3]
+    semi = np.array([sphere.size.x, sphere.size.y, sphere.size.z]) / (2 * n_sigma)
+    return R @ np.diag(semi**2) @ R.T
+
+
 def ns(ts: Any) -> int:
     return int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
 
@@ -187,9 +194,7 @@ def test_poses_particles_image_and_log(source: tuple[Path, dict[str, list[Messag
     np.testing.assert_allclose([seed_pb.pose.position.x, seed_pb.pose.position.y], seeds[0].position[:2])  # type: ignore[attr-defined]
     sphere = per_topic[f"{P}/gp/seed/covariance"][0][1].entities[0].spheres[0]
     # the ellipsoid's axes (2 σ semi-axes) and orientation give back the seed's position covariance
-    R = matrix(sphere.pose)[:3, :3]
-    semi = np.array([sphere.size.x, sphere.size.y, sphere.size.z]) / (2 * 2.0)
-    np.testing.assert_allclose(R @ np.diag(semi**2) @ R.T, seeds[0].position_cov, atol=1e-9)  # type: ignore[attr-defined]
+    np.testing.assert_allclose(ellipsoid_cov(sphere, 2.0), seeds[0].position_cov, atol=1e-9)  # type: ignore[attr-defined]
 
     parts = [m for m in decoded[topics.key(topics.MCL_PARTICLES)] if isinstance(m, ParticleSet)]
     pif = per_topic[f"{P}/mcl/particles"][1][1]
@@ -234,11 +239,9 @@ def test_map_ellipsoids_give_back_the_cell_covariances() -> None:
     assert len(spheres) == 200
     covs = {tuple(np.round(m, 9)): c for m, c in zip(ndt_map.fine.means, upper_to_cov(ndt_map.fine.covs), strict=True)}
     for s in spheres[::17]:
-        R = matrix(s.pose)[:3, :3]
-        semi = np.array([s.size.x, s.size.y, s.size.z]) / (2 * 3.0)
         cov = covs[tuple(np.round([s.pose.position.x, s.pose.position.y, s.pose.position.z], 9))]
-        np.testing.assert_allclose(R @ np.diag(semi**2) @ R.T, cov, atol=1e-9)
-        assert abs(np.linalg.det(R) - 1) < 1e-9
+        # a reflection from eigh would come out of the quaternion as another rotation: the covariance shows it
+        np.testing.assert_allclose(ellipsoid_cov(s, 3.0), cov, atol=1e-9)
 
 
 def test_png_top_view_from_the_export(exported: tuple[Path, dict[str, list[tuple[int, Any]]], str],
