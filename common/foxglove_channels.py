@@ -258,10 +258,11 @@ class FoxgloveConverter:
         return self._edge(stamp_ns, topic, parent, child, T_parent_base @ invert_transform(T_odom_base))
 
     def _edge(self, stamp_ns: int, topic: str, parent: str, child: str,
-              T: NDArray[np.float64]) -> list[FoxgloveItem]:
+              T_parent_child: NDArray[np.float64]) -> list[FoxgloveItem]:
+        """(4, 4) T_parent_child (here map -> odom or map -> gt/odom) on its tree's topic."""
         if topic == TOPIC_TF:
-            return self._map_odom(stamp_ns, T)
-        return [FoxgloveItem(topic, frame_transform(stamp_ns, parent, child, T), stamp_ns)]
+            return self._map_odom(stamp_ns, T_parent_child)
+        return [FoxgloveItem(topic, frame_transform(stamp_ns, parent, child, T_parent_child), stamp_ns)]
 
     def finish(self) -> None:
         """End of the stream: poses still waiting for their odometry are counted unpaired."""
@@ -285,15 +286,15 @@ class FoxgloveConverter:
         return [FoxgloveItem(self.topic_points, cloud, msg.stamp_ns)]
 
     def _odometry(self, msg: Odometry) -> list[FoxgloveItem]:
-        T = msg.T_odom_base.matrix()
-        self._odom[msg.stamp_ns] = T
+        T_odom_base = msg.T_odom_base.matrix()
+        self._odom[msg.stamp_ns] = T_odom_base
         while len(self._odom) > ODOM_MEMORY:
             self._odom.popitem(last=False)
         t = msg.stamp_ns
-        items = [FoxgloveItem(TOPIC_TF, frame_transform(t, FRAME_ODOM, FRAME_BASE, T), t),
-                 FoxgloveItem(TOPIC_TF_GT, frame_transform(t, GT_ODOM, GT_BASE, T), t)]
+        items = [FoxgloveItem(TOPIC_TF, frame_transform(t, FRAME_ODOM, FRAME_BASE, T_odom_base), t),
+                 FoxgloveItem(TOPIC_TF_GT, frame_transform(t, GT_ODOM, GT_BASE, T_odom_base), t)]
         for topic, parent, child, T_parent_base in self._pending.pop(t, []):
-            items += self._edge(t, topic, parent, child, T_parent_base @ invert_transform(T))
+            items += self._edge(t, topic, parent, child, T_parent_base @ invert_transform(T_odom_base))
         return items
 
     def _in_frame(self, topic: str, stamp_ns: int, pose: Pose) -> FoxgloveItem:

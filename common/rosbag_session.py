@@ -478,9 +478,9 @@ def read_topics(root: Path, bag: Path) -> BagTopics:
         if not isinstance(obj, dict) or not all(isinstance(obj.get(k), str) for k in ("points", "odom", "gt")):
             raise ConfigError(f"{spec}: expected {{\"points\": str, \"odom\": str, \"gt\": str, "
                               f"\"T_base_lidar\": [x, y, z, roll, pitch, yaw] (optional)}}, found {obj!r}")
-        T = obj.get("T_base_lidar")
+        xyzrpy = obj.get("T_base_lidar")
         return BagTopics(obj["points"], obj["odom"], obj["gt"],
-                         None if T is None else pose6_to_matrix(T, f"{spec}: T_base_lidar"))
+                         None if xyzrpy is None else pose6_to_matrix(xyzrpy, f"{spec}: T_base_lidar"))
     return detect_topics(bag)
 
 

@@ -155,8 +155,8 @@ def _bag_source(cfg: ReplayConfig, robot: str) -> BagSource:
     from services.replayer.bag_source import BagSource, plan_ground_truth
 
     assert cfg.bag is not None and cfg.points is not None and cfg.odom is not None  # ReplayConfig's validator
-    T = None if cfg.T_base_lidar is None else pose6_to_matrix(cfg.T_base_lidar, "--T-base-lidar")
-    session = RosbagSession(cfg.bag, BagTopics(cfg.points, cfg.odom, cfg.gt, T))
+    T_base_lidar = None if cfg.T_base_lidar is None else pose6_to_matrix(cfg.T_base_lidar, "--T-base-lidar")
+    session = RosbagSession(cfg.bag, BagTopics(cfg.points, cfg.odom, cfg.gt, T_base_lidar))
     plan = None
     if cfg.kidnaps:
         from services.replayer.kidnap import kidnapped_sequence
