@@ -1,6 +1,7 @@
 """`hyloc export tum`: TUM trajectories of the estimate and the ground truth of a real regression recording
 (a kidnap: large errors, then re-localised), read back exactly, and scored by evo (`evo_ape`, a subprocess of
-the venv's bin) in agreement with hyloc's own translation errors at matching stamps."""
+the venv's bin) in agreement with hyloc's own translation errors (services/evaluate's frame_errors and
+error_stats) at matching stamps."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ import numpy as np
 import pytest
 
 from common import topics
+from common.geometry import Pose
 from common.messages import PoseEstimate, PoseStamped, decode_message
 from common.recording import RecordingWriter, read_recording
+from services.evaluate.system1 import error_stats, frame_errors
 from services.export.__main__ import main as export_main
 
 RECORDING = Path(__file__).resolve().parents[1] / "recordings" / "regression" / "tiny_kidnap.mcap"
@@ -32,16 +35,20 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def own_errors() -> dict[int, float]:
-    """hyloc's translation error of every estimate with a pose, at its scan's stamp, from the decoded messages."""
+    """hyloc's translation error (services/evaluate's frame_errors) of every estimate with a pose, at its scan's
+    stamp, from the decoded messages."""
     gt: dict[int, np.ndarray] = {}
-    est: dict[int, np.ndarray] = {}
+    est: dict[int, Pose] = {}
     for rec in read_recording(RECORDING, keys=[topics.key(topics.GROUND_TRUTH), topics.key(topics.MCL_POSE)]):
         m = decode_message(rec.payload)
         if isinstance(m, PoseStamped):
-            gt[m.stamp_ns] = m.T_map_base.position
+            gt[m.stamp_ns] = m.T_map_base.matrix()
         elif isinstance(m, PoseEstimate) and m.T_map_base is not None:
-            est[m.source_stamp_ns] = m.T_map_base.position
-    return {t: float(np.linalg.norm(p - gt[t])) for t, p in est.items()}
+            est[m.source_stamp_ns] = m.T_map_base
+    stamps = sorted(est)
+    trans, _ = frame_errors(np.array([est[t].position for t in stamps]), np.array([est[t].quaternion for t in stamps]),
+                            np.array([gt[t] for t in stamps]))
+    return dict(zip(stamps, trans.tolist(), strict=True))
 
 
 @pytest.fixture(scope="module")
@@ -86,8 +93,10 @@ def test_evo_ape_agrees_with_hyloc_errors(exports: tuple[Path, Path], tmp_path: 
     # evo matched every estimate to the ground truth at the same stamp (the stamps survive the text exactly)
     np.testing.assert_allclose(evo_stamps, np.array(stamps) / 1e9, rtol=0, atol=1e-6)
     np.testing.assert_allclose(evo_errors, ours, atol=1e-6)
-    for name, value in (("rmse", np.sqrt(np.mean(ours**2))), ("mean", ours.mean()), ("median", np.median(ours)),
-                        ("max", ours.max()), ("min", ours.min())):
+    table = error_stats(ours, np.zeros_like(ours))  # hyloc's Table I figures of these frames
+    assert stats["mean"] == pytest.approx(table["mean_trans_m"], abs=1e-6)
+    assert stats["median"] == pytest.approx(table["median_trans_m"], abs=1e-6)
+    for name, value in (("rmse", np.sqrt(np.mean(ours**2))), ("max", ours.max()), ("min", ours.min())):
         assert stats[name] == pytest.approx(value, abs=1e-6), name
     assert stats["max"] > 5.0 > stats["median"]  # the kidnap is in there: far off, then back
 
