@@ -97,6 +97,17 @@ class AttemptSpec:
     kidnap: Kidnap | None = None
 
 
+def mcl_seed(seed: tuple[int, ...]) -> int:
+    """The integer N for which `hyloc mcl --seed N` (numpy.random.default_rng(N)) gives the attempt's filter
+    generator (default_rng(SeedSequence(seed))), so an attempt can be replayed through the processes:
+    SeedSequence reads an int as its little-endian 32-bit words, so (a, b) and a + b·2³² are the same entropy
+    (and a trailing 0 word, e.g. attempt 0, is no entropy: the pool pads with zeros). AttemptError for a
+    word outside 0 .. 2³² − 1 or more words than the pool holds (4)."""
+    if not 1 <= len(seed) <= 4 or any(not 0 <= int(w) < 2**32 for w in seed):
+        raise AttemptError(f"attempt seed {seed}: expected 1 to 4 words in 0..2**32-1 to pass as hyloc mcl --seed")
+    return sum(int(w) << (32 * i) for i, w in enumerate(seed))
+
+
 def played_scans(frames: Frames, first: int, n: int, kidnap_before: int | None = None,
                  kidnap_to: int | None = None, what: str = "an attempt") -> tuple[NDArray[np.int64], PlayedSequence]:
     """The n scans an attempt plays from session frame `first`, as the replayer's plan (kidnap.play_sequence):
