@@ -236,6 +236,7 @@ def test_the_attempt_through_the_processes_equals_the_in_process_one(tiny: TinyS
         np.testing.assert_allclose(s.position, f.position, rtol=0, atol=SEED_POSITION_TOL_M, err_msg=f"update {i}")
         np.testing.assert_allclose(s.position_cov, f.position_cov, rtol=1e-5, atol=1e-9, err_msg=f"update {i}")
         np.testing.assert_allclose(s.quaternion, f.quaternion, rtol=0, atol=1e-6, err_msg=f"update {i}")
+        np.testing.assert_array_equal(s.orientation_cov, f.orientation_cov, err_msg=f"update {i}")
         p, e = bus.poses[i], ref.estimates[t]
         assert p.status == e.status, f"update {i}: {p.status} on the bus, {e.status} in process"
         assert p.n_particles == e.n_particles, f"update {i}"

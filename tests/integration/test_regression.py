@@ -1,8 +1,11 @@
 """Regression (DESIGN §6): each committed recording's inputs, replayed under --lockstep through a fresh
 `hyloc mcl` with the committed map, give the recorded poses: the same status for every scan, position within
 1 mm, rotation within 0.01°. And each recording covers what it claims (tests.support.make_regression:
-tiny_pose tracks; tiny_kidnap goes initialising -> converging -> localised -> lost -> localised). Only
-committed files are used: no simulator run. Regenerate with `python -m tests.support.make_regression`
+tiny_pose tracks; tiny_kidnap goes initialising -> converging -> localised -> lost -> localised). System 1 in
+the loop: tiny_gp_kidnap's inputs (scans and odometry only) replayed through fresh `hyloc bev`, `hyloc gp serve`
+with the committed model and `hyloc mcl --init gp` give the recorded BEVs (exactly), seeds (1e-5 m) and poses
+(as above), through converging -> localised -> lost -> localised. Only committed files are used: no simulator
+run. Regenerate with `python -m tests.support.make_regression`
 after an intentional change of the filter."""
 
 from __future__ import annotations
@@ -16,21 +19,26 @@ import pytest
 
 from common import topics
 from common.geometry import rotation_angle
-from common.messages import Odometry, PointCloud, PoseSeed, PoseStamped
+from common.gp_checkpoint import load_checkpoint
+from common.messages import BevImage, Odometry, PointCloud, PoseEstimate, PoseSeed, PoseStamped
 from common.ndt_map import NdtMap
 from common.recording import read_recording
 from services.mcl.config import MclConfig
 from tests.support.make_regression import (
     KIDNAP,
     MAP,
+    PIPELINE_INPUT_KEYS,
+    PIPELINE_REGRESSIONS,
     REGRESSIONS,
     REPLAYED_KEYS,
     Regression,
     covers_in_order,
     recorded_poses,
     run_through_mcl,
+    run_through_pipeline,
     sha256_file,
     status_runs,
+    write_bev_config,
     write_node_config,
 )
 
@@ -38,6 +46,7 @@ pytestmark = pytest.mark.integration
 
 POSITION_TOL_M = 1e-3
 ROTATION_TOL_DEG = 0.01
+SEED_POSITION_TOL_M = 1e-5  # the same BEV through the same model: float32 equality
 
 
 def by_key(reg: Regression, suffix: str) -> list[bytes]:
@@ -60,14 +69,23 @@ def config_changes(meta: dict) -> dict[str, tuple[object, object]]:
 
 def test_the_committed_map_is_the_one_the_recordings_were_made_with() -> None:
     m = NdtMap.load(MAP)
-    for reg in REGRESSIONS:
+    for reg in (*REGRESSIONS, *PIPELINE_REGRESSIONS):
         meta = json.loads(reg.sidecar.read_text())
         assert meta["map"]["sha256"] == sha256_file(MAP), f"{MAP} is not the map {reg.sidecar.name} names"
         assert meta["map"]["world_id"] == m.world_id
     assert MAP.stat().st_size < 1_500_000
 
 
-@pytest.mark.parametrize("reg", REGRESSIONS, ids=lambda r: r.name)
+@pytest.mark.parametrize("reg", PIPELINE_REGRESSIONS, ids=lambda r: r.name)
+def test_the_committed_model_is_the_one_the_recording_was_made_with(reg: Regression) -> None:
+    meta = json.loads(reg.sidecar.read_text())
+    model = reg.mcap.parent / meta["model"]["file"]
+    assert meta["model"]["sha256"] == sha256_file(model), f"{model} is not the model {reg.sidecar.name} names"
+    assert load_checkpoint(model)[0]["world_id"] == NdtMap.load(MAP).world_id
+    assert reg.mcap.stat().st_size + model.stat().st_size < 1_500_000
+
+
+@pytest.mark.parametrize("reg", (*REGRESSIONS, *PIPELINE_REGRESSIONS), ids=lambda r: r.name)
 def test_the_recording_covers_what_it_claims(reg: Regression) -> None:
     poses = recorded_poses(reg.mcap)
     n_scans = len(by_key(reg, topics.LIDAR_POINTS))
@@ -129,6 +147,74 @@ def test_replayed_recording_gives_the_recorded_poses(reg: Regression, tmp_path: 
         q = again[p.source_stamp_ns]
         assert (p.T_map_base is None) == (q.T_map_base is None)
         assert q.n_particles == p.n_particles, f"scan {i}: {q.n_particles} particles, recorded {p.n_particles}{hint}"
+        if p.T_map_base is not None and q.T_map_base is not None:
+            a, b = p.T_map_base.matrix(), q.T_map_base.matrix()
+            dp = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+            dr = float(np.degrees(rotation_angle(a[:3, :3], b[:3, :3])))
+            assert dp < POSITION_TOL_M and dr < ROTATION_TOL_DEG, f"scan {i} ({p.status}): {dp:.2e} m, {dr:.2e}°{hint}"
+
+
+@pytest.mark.parametrize("reg", PIPELINE_REGRESSIONS, ids=lambda r: r.name)
+def test_the_system1_recording_is_kidnapped_and_relocalised(reg: Regression) -> None:
+    """Its seeds are System 1's own (one per scan, the model's world); the scans jump (ground truth) while
+    odometry stays continuous; `lost` follows the jump and `localised` means near the truth."""
+    meta = json.loads(reg.sidecar.read_text())
+    stamps = [PointCloud.decode(b).stamp_ns for b in by_key(reg, topics.LIDAR_POINTS)]
+    assert stamps == sorted(set(stamps))
+    seeds = [PoseSeed.decode(b) for b in by_key(reg, topics.GP_SEED)]
+    assert [s.source_stamp_ns for s in seeds] == stamps and {s.world_id for s in seeds} == {meta["model"]["world_id"]}
+    assert [BevImage.decode(b).source_stamp_ns for b in by_key(reg, topics.BEV)] == stamps
+    gt = {m.stamp_ns: m.T_map_base.matrix() for m in (PoseStamped.decode(b) for b in by_key(reg, "ground_truth"))}
+    odom = {m.stamp_ns: m.T_odom_base.matrix() for m in (Odometry.decode(b) for b in by_key(reg, topics.ODOM))}
+    jump = meta["inputs"]["kidnap_after_scans"]
+    gt_steps = [np.linalg.norm(gt[b][:3, 3] - gt[a][:3, 3]) for a, b in itertools.pairwise(stamps)]
+    odom_steps = [np.linalg.norm(odom[b][:3, 3] - odom[a][:3, 3]) for a, b in itertools.pairwise(stamps)]
+    assert gt_steps[jump - 1] > 10.0 and max(gt_steps[: jump - 1] + gt_steps[jump:]) < 1.0
+    assert max(odom_steps) < 1.0
+    poses = recorded_poses(reg.mcap)
+    statuses = [p.status for p in poses]
+    assert "lost" not in statuses[:jump] and "lost" in statuses[jump:jump + 6], status_runs(statuses)
+    lost = statuses.index("lost")
+    for i, p in enumerate(poses):  # the kidnapped scans before `lost` are the detection delay
+        if statuses[i] == "localised" and not jump <= i < lost:
+            assert p.T_map_base is not None
+            err = np.linalg.norm(p.T_map_base.matrix()[:3, 3] - gt[p.source_stamp_ns][:3, 3])
+            assert err < 0.75, f"scan {i}: localised {err:.2f} m from the truth"
+
+
+@pytest.mark.parametrize("reg", PIPELINE_REGRESSIONS, ids=lambda r: r.name)
+def test_system1_in_the_loop_gives_the_recorded_bevs_seeds_and_poses(reg: Regression, tmp_path: Path) -> None:
+    meta = json.loads(reg.sidecar.read_text())
+    out = tmp_path / "again.mcap"
+    run_through_pipeline(["mcap", str(reg.mcap), "--topics", *PIPELINE_INPUT_KEYS], out,
+                         ["--map", str(MAP), *meta["mcl_args"]], ["hyloc/*/bev", "hyloc/*/gp/seed", "hyloc/*/mcl/pose"],
+                         write_node_config(tmp_path / "node.json"),
+                         write_bev_config(tmp_path / "bev.json", meta["model"]["bev_config"]),
+                         reg.mcap.parent / meta["model"]["file"])
+    again = [m for m in read_recording(out)]
+    bevs = {b.source_stamp_ns: b for b in (BevImage.decode(m.payload) for m in again if m.key.endswith("/bev"))}
+    for bev in (BevImage.decode(x) for x in by_key(reg, topics.BEV)):
+        assert np.array_equal(bevs[bev.source_stamp_ns].image, bev.image), f"BEV of scan {bev.source_stamp_ns}"
+    seeds = {s.source_stamp_ns: s for s in (PoseSeed.decode(m.payload) for m in again if m.key.endswith("/gp/seed"))}
+    recorded_seeds = [PoseSeed.decode(x) for x in by_key(reg, topics.GP_SEED)]
+    assert sorted(seeds) == [s.source_stamp_ns for s in recorded_seeds]
+    for i, s in enumerate(recorded_seeds):
+        r = seeds[s.source_stamp_ns]
+        np.testing.assert_allclose(r.position, s.position, rtol=0, atol=SEED_POSITION_TOL_M, err_msg=f"seed {i}")
+        np.testing.assert_allclose(r.position_cov, s.position_cov, rtol=1e-5, atol=1e-9, err_msg=f"seed {i}")
+        np.testing.assert_allclose(r.quaternion, s.quaternion, rtol=0, atol=1e-6, err_msg=f"seed {i}")
+        np.testing.assert_array_equal(r.orientation_cov, s.orientation_cov, err_msg=f"seed {i}")
+    hint = f" (filter defaults changed since the recording: {config_changes(meta)})"
+    poses = {p.source_stamp_ns: p for p in (PoseEstimate.decode(m.payload) for m in again
+                                             if m.key.endswith("/mcl/pose"))}
+    recorded = recorded_poses(reg.mcap)
+    assert sorted(poses) == [p.source_stamp_ns for p in recorded]
+    got, want = [poses[p.source_stamp_ns].status for p in recorded], [p.status for p in recorded]
+    assert got == want, f"runs {status_runs(got)}, recorded {status_runs(want)}{hint}"
+    for i, p in enumerate(recorded):
+        q = poses[p.source_stamp_ns]
+        assert q.n_particles == p.n_particles, f"scan {i}: {q.n_particles} particles, recorded {p.n_particles}{hint}"
+        assert (p.T_map_base is None) == (q.T_map_base is None)
         if p.T_map_base is not None and q.T_map_base is not None:
             a, b = p.T_map_base.matrix(), q.T_map_base.matrix()
             dp = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))

@@ -17,6 +17,15 @@ What it writes, beside a sidecar .json per file saying how the file was made:
   scans keep 2 of every 3 points to keep the file small; the jump announced in replay/status) and plays it
   by `hyloc replay mcap --lockstep`.
 
+- `tiny_gp_kidnap.mcap` (+ `tiny_gp.pt`, the System 1 model it was made with): System 1 in the loop. A tiny
+  GP model trained for seconds on the test session's BEVs (tests.test_gp_synth's tiny network and 40 m BEV;
+  committed, about 0.3 MB), and an input MCAP written here of scans and odometry only (thinned near the
+  robot: see GP_NEAR_M), planned by the replayer's own kidnap plan (services.replayer.kidnap.play_sequence:
+  frames GP_START..GP_START+GP_BEFORE-1, then GP_TARGET..), played by `hyloc replay mcap --lockstep` through
+  `hyloc bev`, `hyloc gp serve` and `hyloc mcl --init gp`: the bev images, the seeds and the poses are
+  System 1's and System 2's own. Made alone (the committed map kept as it is) by
+  `python -m tests.support.make_regression --only tiny_gp_kidnap`.
+
 Each recording is what `hyloc record` captured while `hyloc mcl` ran: the inputs as received and the outputs
 (mcl/pose). tests/integration/test_regression.py replays the inputs through a fresh `hyloc mcl` with the
 committed map and compares the poses. Re-run this after an intentional change of the filter (with the
@@ -71,6 +80,22 @@ FILTER_RNG = 7
 KEEP_POINTS = (2, 3)  # keep 2 of every 3 points of a scan (size; the filter still localises on them)
 
 
+# ------------------------------------------------------------------ the System 1 in the loop recording's plan
+GP_MODEL = DIR / "tiny_gp.pt"
+GP_START = 40  # the first session frame played (the BEV window fills from there)
+GP_BEFORE = 20  # scans before the jump: frames 40..59 (`localised` from scan 7 on today's filter)
+GP_TARGET = 220  # the first frame after it (about 27 m from frame 59 on the route)
+GP_SCANS = 46  # scans in all (`lost` 3 scans after the jump, `localised` again 17 after it today)
+GP_FILTER_RNG = 11
+#: size (the recording and the model under 1.5 MB): points nearer than GP_NEAR_M (horizontally) are 60 % of a
+#: scan, mostly ground the NDT cells still get from 1 in GP_NEAR_KEEP of them; farther ones are all kept. A
+#: uniform 1 in 3 instead kept the filter `converging` for 50 scans.
+GP_NEAR_M, GP_NEAR_KEEP = 8.0, 6
+GP_TRAIN = {"stage1": {"epochs": 10, "lr": 3e-3}, "stage2": {"epochs": 4, "lr": 2e-2}, "max_rotation_deg": 0.0}
+#: the inputs a regression run replays when System 1 is in the loop: it computes the BEVs and seeds itself
+PIPELINE_INPUT_KEYS = ["hyloc/*/lidar/points", "hyloc/*/odom"]
+
+
 @dataclass(frozen=True)
 class Regression:
     """One committed recording: its file, what the regression run starts (mcl flags beyond --map and
@@ -91,6 +116,9 @@ class Regression:
 POSE = Regression("tiny_pose", ("localised",))
 KIDNAP = Regression("tiny_kidnap", ("initialising", "converging", "localised", "lost", "localised"))
 REGRESSIONS = (POSE, KIDNAP)
+#: recordings made through bev + gp serve + mcl (System 1 in the loop), replayed through the same three
+GP_KIDNAP = Regression("tiny_gp_kidnap", ("converging", "localised", "lost", "localised"))
+PIPELINE_REGRESSIONS = (GP_KIDNAP,)
 
 
 def sha256_file(p: Path) -> str:
@@ -138,6 +166,44 @@ def run_through_mcl(replay: Sequence[str], out: Path, mcl_args: Sequence[str], k
 
 def write_node_config(path: Path) -> Path:
     path.write_text(json.dumps(NODE_CONFIG) + "\n")
+    return path
+
+
+def run_through_pipeline(replay: Sequence[str], out: Path, mcl_args: Sequence[str], keys: Sequence[str],
+                         config: Path, bev_config: Path, model: Path, timeout_s: float = 300.0) -> None:
+    """run_through_mcl with System 1 in the loop: also `hyloc bev --config bev_config` and `hyloc gp serve
+    --model model --map MAP` between the replayer and `hyloc mcl --config config mcl_args`."""
+    port = free_port()
+    r = router(port)
+    rec = hyloc("record", "-o", str(out), "--keys", *keys, port=port)
+    bev = hyloc("bev", "--config", str(bev_config), port=port)
+    gp = hyloc("gp", "serve", "--model", str(model), "--map", str(MAP), port=port, name="gp serve")
+    mcl = hyloc("mcl", "--config", str(config), *mcl_args, port=port)
+    procs = [mcl, gp, bev, rec]
+    try:
+        rec.wait_for("recorder: recording", timeout=60)
+        bev.wait_for("bev: ", timeout=60)
+        gp.wait_for("gp serve: model", timeout=120)
+        mcl.wait_for("mcl: init", timeout=120)
+        # the first scan waits for three processes' first calls (torch, numba): longer than the default 10 s
+        # under load; a timeout would let the replayer move on and pair scans by arrival, never by stamp
+        rep = hyloc("replay", *replay, "--lockstep", "--lockstep-timeout", "60", "--no-progress", port=port)
+        rc = rep.wait(timeout_s)
+        assert rc == 0, f"replay exited {rc}:\n{rep.output()}\n--- gp:\n{gp.output()}\n--- mcl:\n{mcl.output()}"
+        assert "lockstep timeouts 0" in rep.output(), rep.output()
+        time.sleep(0.3)  # the last pose reaches the recorder
+        for p in procs:
+            assert p.stop(signal.SIGINT) == 0, p.output()
+        assert " 0 seeds of another world" in mcl.output(), mcl.output()
+    finally:
+        for p in procs:
+            p.kill()
+        r.stop()
+
+
+def write_bev_config(path: Path, bev_config: dict[str, object]) -> Path:
+    """The `hyloc bev --config` file of a BEV geometry (the model's `bev_config`)."""
+    path.write_text(json.dumps({"bev": bev_config}) + "\n")
     return path
 
 
@@ -239,6 +305,89 @@ def make_kidnap(root: Path, work: Path, common: dict[str, object], world_id: str
     finish(KIDNAP, {**common, "mcl_args": mcl_args, "inputs": plan})
 
 
+def write_pipeline_input(session: NcltSession, path: Path) -> dict[str, object]:
+    """The System 1 in the loop input MCAP: per scan of the replayer's kidnap plan, odometry at its stamp,
+    ground truth and the scan (1 of GP_KEEP_POINTS[1] points), log times 3, 2, 0 ns before the stamp; the
+    jump's replay/status event (the replayer's own) before the first scan after it. Returns the plan."""
+    from services.replayer.kidnap import Jump, play_sequence
+
+    jump = Jump(GP_START + GP_BEFORE - 1, GP_TARGET)
+    plan = play_sequence(session.stamps_ns, session.T_odom_base, session.T_map_base, (jump,))
+    robot = topics.DEFAULT_ROBOT
+    events = plan.events()
+    kept = 0
+    with RecordingWriter(path, metadata={"made_by": COMMAND, "session": SESSION}) as w:
+        for n, m in enumerate(range(GP_START, GP_START + GP_SCANS)):  # n: scan played, m: its place in the plan
+            t = int(plan.stamp_ns[m])
+            if n == GP_BEFORE:
+                st = ReplayStatus(stamp_ns=t, source="mcap", session=SESSION, progress=n / GP_SCANS,
+                                  sensor_stamp_ns=t, rate=None, state="playing", messages_published=3 * n,
+                                  events=tuple(events))
+                w.write(topics.key(topics.REPLAY_STATUS, robot), st.encode(), st.encoding(), t - 4)
+            sc = session.scan(int(plan.scan_index[m]))
+            p = sc.points_base
+            keep = (np.hypot(p[:, 0], p[:, 1]) >= GP_NEAR_M) | (np.arange(len(p)) % GP_NEAR_KEEP == 0)
+            kept += int(keep.sum())
+            msgs: list[tuple[str, int, PointCloud | Odometry | PoseStamped]] = [
+                (topics.ODOM, 3, Odometry(stamp_ns=t, seq=n, T_odom_base=Pose.from_matrix(plan.T_odom_base[m]),
+                                          covariance=None)),
+                (topics.GROUND_TRUTH, 2, PoseStamped(stamp_ns=t, seq=n,
+                                                     T_map_base=Pose.from_matrix(plan.T_map_base[m]))),
+                (topics.LIDAR_POINTS, 0, PointCloud(stamp_ns=t, seq=n, points=sc.points_base[keep],
+                                                    intensity=sc.intensity[keep], ring=sc.laser_id[keep]))]
+            for suffix, before, msg in msgs:
+                w.write(topics.key(suffix, robot), msg.encode(), msg.encoding(), t - before)
+    last = GP_TARGET + GP_SCANS - GP_BEFORE - 1
+    return {"session": SESSION, "frames": f"{GP_START}..{jump.before}, then {GP_TARGET}..{last}",
+            "kidnap_after_scans": GP_BEFORE, "kidnap": events[0], "points_per_scan": kept // GP_SCANS,
+            "points_kept": f"all from {GP_NEAR_M} m, 1 of every {GP_NEAR_KEEP} nearer", "odometry": "at scan stamps"}
+
+
+def train_gp_model(root: Path, world_id: str, out: Path) -> dict[str, object]:
+    """The tiny System 1 of the recording: tests.test_gp_synth's tiny network on its 40 m BEV, trained on the
+    test session's BEVs (seconds; it must be good enough to seed the filter, not to generalise)."""
+    import torch
+
+    from services.gp.dataset import build_frames
+    from services.gp.train import train
+    from tests.test_gp_serve import model_meta
+    from tests.test_gp_synth import BEV, tiny_config
+
+    torch.set_num_threads(1)
+    frames = build_frames(root, [SESSION], BEV, world_id)
+    train(frames, tiny_config(**GP_TRAIN), out, model_meta(world_id, BEV), progress=False)
+    return {"file": out.name, "sha256": sha256_file(out), "world_id": world_id, "bytes": out.stat().st_size,
+            "trained_on": f"{SESSION}: {len(frames)} BEVs", "train_config": GP_TRAIN,
+            "bev_config": json.loads(BEV.model_dump_json()),
+            "made_by": "tests.support.make_regression.train_gp_model (tests.test_gp_synth.tiny_config)"}
+
+
+def make_gp_kidnap(root: Path, work: Path, common: dict[str, object], world_id: str) -> None:
+    """The System 1 in the loop recording (module docstring): its model, its input, the run."""
+    model = train_gp_model(root, world_id, GP_MODEL)
+    inp = work / "gp_kidnap_input.mcap"
+    plan = write_pipeline_input(NcltSession.open(root, SESSION), inp)
+    mcl_args = ["--init", "gp", "--seed", str(GP_FILTER_RNG)]
+    keys = [*PIPELINE_INPUT_KEYS, "hyloc/*/ground_truth", "hyloc/*/replay/status", "hyloc/*/bev", "hyloc/*/gp/seed",
+            "hyloc/*/mcl/pose"]
+    bev_cfg = write_bev_config(work / "bev.json", model["bev_config"])  # type: ignore[arg-type]
+    run_through_pipeline(["mcap", str(inp)], GP_KIDNAP.mcap, ["--map", str(MAP), *mcl_args], keys,
+                         write_node_config(work / "node.json"), bev_cfg, GP_MODEL)
+    finish(GP_KIDNAP, {**common, "model": model, "mcl_args": mcl_args, "inputs": plan})
+    size = GP_KIDNAP.mcap.stat().st_size + GP_MODEL.stat().st_size
+    if size > MAP_MAX_BYTES:
+        raise SystemExit(f"{GP_KIDNAP.mcap.name} + {GP_MODEL.name}: {size / 1e6:.2f} MB, over "
+                         f"{MAP_MAX_BYTES / 1e6} MB; keep fewer points or scans")
+
+
+def committed_map_meta() -> dict[str, object]:
+    """The committed map's sidecar (SystemExit unless it is the committed map's): for a run that keeps it."""
+    meta = json.loads((DIR / "tiny_map.json").read_text())
+    if meta.get("sha256") != sha256_file(MAP):
+        raise SystemExit(f"{MAP}: not the map tiny_map.json names; regenerate all (without --only)")
+    return {k: v for k, v in meta.items() if k != "command"} | {"built_this_run": False}
+
+
 def finish(reg: Regression, meta: dict[str, object]) -> None:
     """Check the recording covers what it claims, then write its sidecar."""
     poses = recorded_poses(reg.mcap)
@@ -277,17 +426,24 @@ def make_map(work: Path) -> tuple[Path, dict[str, object]]:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog=COMMAND, description=__doc__.split("\n\n")[0])
     p.add_argument("--work", type=Path, help="work folder for the simulated world (default: a fresh temporary one)")
+    p.add_argument("--only", choices=[GP_KIDNAP.name],
+                   help="make this recording alone, with the committed map as it is (the others untouched)")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="hyloc_regression_") as tmp:
         work = args.work or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        root, map_meta = make_map(work)
+        if args.only is None:
+            root, map_meta = make_map(work)
+        else:
+            root, map_meta = make_tiny_sim(work).root, committed_map_meta()
         common = {"command": COMMAND, "map": map_meta, "node_config": NODE_CONFIG,
                   "filter_config": MclConfig().model_dump(mode="json"), **provenance(bool(map_meta["built_this_run"]))}
         if common["uncommitted"]:
             print(f"warning: uncommitted changes the recordings depend on: {common['uncommitted']}", file=sys.stderr)
-        make_pose(root, work, common)
-        make_kidnap(root, work, common, str(map_meta["world_id"]))
+        if args.only is None:
+            make_pose(root, work, common)
+            make_kidnap(root, work, common, str(map_meta["world_id"]))
+        make_gp_kidnap(root, work, common, str(map_meta["world_id"]))
     return 0
 
 
