@@ -10,6 +10,8 @@ Figures (the paper's Table II protocol, DESIGN §7 evaluate):
 - success: the estimate's 3D position error < 0.75 m within --updates updates (140); "held": it stays
   < 0.75 m for the next 10 updates too;
 - updates to success (median, mean, of the successes) and the filter's compute time to success;
+- declared `localised` within the updates: all, and with the first declaration right (< 0.75 m: what a
+  robot can act on);
 - false `localised`: per attempt (any update with status `localised` while the error > 0.75 m; also the
   attempts whose first declaration was wrong) and per update (such updates / `localised` updates); and the
   converse, the attempts that declared `lost` while the estimate was < 0.75 m off;
@@ -114,7 +116,7 @@ def run_attempt(ndt_map: NdtMap, cfg: MclConfig, frames: SessionFrames, start: i
     mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(rng_seed))
     seeder = NoisyGroundTruth(ndt_map.world_id, sigma_xy_m=sigma_xy, seed=rng_seed[0] * 1_000_003 + rng_seed[1])
     rows: dict[str, list[Any]] = {k: [] for k in ("err", "status", "score", "spread", "yaw_spread",
-                                                  "mode_weight", "ms")}
+                                                  "mode_weight", "prior_offset", "sharp", "ms")}
     for k in range(start, start + n_updates):
         G = frames.T_map_base[k]
         seed = seed_for(seeder, frames.stamps_ns[k], G) if cfg.init in ("gp", "fixed") else None
@@ -126,6 +128,8 @@ def run_attempt(ndt_map: NdtMap, cfg: MclConfig, frames: SessionFrames, start: i
         rows["spread"].append(est.spread_m)
         rows["yaw_spread"].append(est.yaw_spread_deg)
         rows["mode_weight"].append(est.mode_weight)
+        rows["prior_offset"].append(est.prior_offset_sigma if np.isfinite(est.prior_offset_sigma) else None)
+        rows["sharp"].append(est.sharp)
         rows["ms"].append(est.update_ms)
     return {"session": frames.date, "start": start, **rows}
 
@@ -189,6 +193,7 @@ def summarise(attempts: list[dict[str, Any]]) -> dict[str, Any]:
         "updates_to_held_median": float(np.median(held_updates)) if held_updates else None,
         "updates_to_held_mean": float(np.mean(held_updates)) if held_updates else None,
         "declared_localised_rate": declared / max(n, 1),
+        "declared_correctly_rate": (declared - false_first) / max(n, 1),
         "updates_to_localised_median": float(np.median(first_loc_updates)) if first_loc_updates else None,
         "false_localised_attempt_rate": false_att / max(n, 1),
         "false_first_declaration_rate": false_first / max(n, 1),
@@ -222,8 +227,9 @@ def print_table(name: str, s: dict[str, Any]) -> None:
           f"compute to success median {f(s['ms_to_success_median'], '.0f')} ms")
     print(f"  updates to a success that holds {HELD_UPDATES} more: median {f(s['updates_to_held_median'], '.0f')}, "
           f"mean {f(s['updates_to_held_mean'], '.1f')}")
-    print(f"  declared localised {100 * s['declared_localised_rate']:.1f} % of attempts "
-          f"(median after {f(s['updates_to_localised_median'], '.0f')} updates)")
+    print(f"  declared localised {100 * s['declared_localised_rate']:.1f} % of attempts, first declaration right "
+          f"{100 * s['declared_correctly_rate']:.1f} % (median after {f(s['updates_to_localised_median'], '.0f')} "
+          f"updates)")
     print(f"  false localised: {100 * s['false_localised_attempt_rate']:.1f} % of attempts "
           f"(first declaration wrong {100 * s['false_first_declaration_rate']:.1f} %), "
           f"{100 * s['false_localised_update_rate']:.2f} % of localised updates "

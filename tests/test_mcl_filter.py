@@ -312,3 +312,25 @@ def test_fixed_seeds_recover_from_a_wrong_tight_start(ndt_map: NdtMap, winter: D
     back = [i for i in range(lost_at, len(statuses)) if statuses[i] == "localised"]
     assert back, "never localised again"
     assert all(errors[i] < 0.75 for i in back), [(i, round(errors[i], 2)) for i in back if errors[i] >= 0.75]
+
+
+def test_prior_offset_sigma_carries_priors_by_odometry_and_finds_a_look_alike(ndt_map: NdtMap,
+                                                                              winter: Drive) -> None:
+    """System 1's agreement with a pose (MclConfig.localised_prior_sigma): priors at the truth agree exactly
+    with the truth over a window in which the robot drove metres (each prior carried back by odometry);
+    priors 10 m off in random directions agree within 1σ of the fixed covariance; a pose one container row
+    (21 m) beside the truth is > 2σ off."""
+    for offset_m, truth_below in ((0.0, 0.05), (10.0, 1.0)):
+        rng = np.random.default_rng(5)
+        mcl = NdtMcl(ndt_map, MclConfig(init="fixed"), np.random.default_rng(5))
+        ks = range(40, 40 + mcl.cfg.prior_window + 2)
+        for k in ks:
+            assert np.isnan(mcl.prior_offset_sigma(winter.T_map_base[k], winter.T_odom_base[k])) == (k < 43)
+            s = noisy_seed(winter, k, rng, offset_m, FIXED_POS, FIXED_ORI)
+            mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+        k = ks[-1]
+        driven = np.linalg.norm(winter.T_map_base[k][:3, 3] - winter.T_map_base[k - mcl.cfg.prior_window + 1][:3, 3])
+        assert driven > 2.0  # the window spans a drive: carrying priors by odometry matters
+        G = winter.T_map_base[k]
+        assert mcl.prior_offset_sigma(G, winter.T_odom_base[k]) < truth_below
+        assert mcl.prior_offset_sigma(side_offset(G, 21.0), winter.T_odom_base[k]) > 2.0

@@ -88,6 +88,12 @@ class MclConfig(ServiceConfig):
         description="once localised, resample only when n_eff < neff_gate·N (0: resample every update)")
     mode_radius_m: float = Field(default=1.5, gt=0,
                                  description="the estimate averages the particles this close to the dominant mode")
+    mode_keep: bool = Field(
+        default=False,
+        description="the estimate's mode is the heavier of the mode at the heaviest particle and the mode at the "
+                    "last estimate carried by odometry (False: the heaviest particle's, the original rule). Why: "
+                    "while converging one fresh seed on a look-alike can be the heaviest particle and the "
+                    "published estimate jumps there for an update though its mode holds little weight")
     localised_mode_weight: float = Field(default=0.85, gt=0, le=1,
                                          description="localised only if the dominant mode holds this weight")
     localised_after: int = Field(default=3, ge=1, description="... for this many consecutive updates")
@@ -100,6 +106,29 @@ class MclConfig(ServiceConfig):
                     "of the scan (Estimate.score; below it for lost_patience updates: lost; 0: off); hyloc's "
                     "choice: 0.8 x the median exact score at ground truth on the simulated worlds (0.75); "
                     "bench/localise.py prints that map-consistent score to calibrate it on other data")
+    localised_prior_sigma: float = Field(
+        default=0.0, ge=0,
+        description="declare `localised` only while the dominant mode agrees with System 1: the mean of the last "
+                    "prior_window priors' x/y offsets from the mode (carried to each prior's scan by odometry), "
+                    "whitened by the covariance the seeds are drawn from, is within this many σ (0: off). Why: "
+                    "among repeated structure (the yard's container rows, 21 m apart) a wrong but tight cluster "
+                    "explains the scan as well as the truth, so no spread or score test can tell them apart; only "
+                    "System 1's global information can. A tight mode that stays outside it for lost_patience "
+                    "updates is dropped (re-seeded from System 1)")
+    prior_window: int = Field(default=10, ge=1,
+                              description="priors (scans) the System 1 agreement averages over (needs >= 3)")
+    confirm_sharp: bool = Field(
+        default=False,
+        description="publish `localised` only once a sharp (exact) score of the tight mode reaches "
+                    "localised_min_score; meanwhile the filter tracks as localised but reports `converging`, and "
+                    "a candidate that stays under the floor is dropped quietly (re-seeded). Why: the declaring "
+                    "test sees the annealed score, which a wrong mode a few metres off passes as well as the "
+                    "right one; the exact score, a few updates later, tells them apart")
+    lost_min_score: float | None = Field(
+        default=None, ge=0, lt=1,
+        description="the floor to keep `localised` (None: localised_min_score, the floor to declare). Lower than "
+                    "the declaring floor: a hysteresis, so a right lock on a route the map saw only partly "
+                    "(the exact score sinks slowly there) is not thrown away")
     lost_score_ratio: float = Field(
         default=0.8, gt=0, lt=1,
         description="lost when the best score falls below this fraction of its running value while localised")

@@ -63,6 +63,7 @@ from) until `reset`.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -99,7 +100,8 @@ class Estimate:
     particle's normalised D2D score (fraction of the scan explained, 0..1); spread_m and yaw_spread_deg
     the dominant mode's 1σ spreads (largest position axis, yaw); mode_weight the share of the weight in
     that mode; n_scan_cells the cells scored; resampled whether the set was resampled;
-    timings_ms the compute time per phase (see PHASES).
+    timings_ms the compute time per phase (see PHASES); prior_offset_sigma System 1's disagreement with the mode
+    (NdtMcl.prior_offset_sigma, σ; nan without priors); sharp whether the score was exact (see status).
     """
 
     stamp_ns: int
@@ -116,6 +118,8 @@ class Estimate:
     resampled: bool
     n_seeds: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    prior_offset_sigma: float = float("nan")
+    sharp: bool = False
 
     @property
     def update_ms(self) -> float:
@@ -128,13 +132,16 @@ def _logsumexp(a: F64) -> float:
     return m + float(np.log(np.sum(np.exp(a - m))))
 
 
-def dominant_mode(t: F64, w: F64, radius: float, iters: int = 3) -> NDArray[np.bool_]:
-    """Mask of the particles in the dominant mode: start at the heaviest particle, then `iters` times take
-    the particles within `radius` m (horizontal) of the weighted mean of the current ones (mean shift)."""
-    c = t[int(np.argmax(w)), :2]
+def dominant_mode(t: F64, w: F64, radius: float, iters: int = 3, start_xy: F64 | None = None) -> NDArray[np.bool_]:
+    """Mask of the particles in the dominant mode: start at the heaviest particle (or at start_xy (2,), m),
+    then `iters` times take the particles within `radius` m (horizontal) of the weighted mean of the current
+    ones (mean shift). Empty when nothing lies within `radius` of start_xy."""
+    c = t[int(np.argmax(w)), :2] if start_xy is None else np.asarray(start_xy, float)
     r2 = radius * radius
     mask = np.sum((t[:, :2] - c) ** 2, axis=1) <= r2
     for _ in range(iters):
+        if not mask.any():
+            break
         ww = w[mask]
         c = (ww @ t[mask, :2]) / ww.sum()
         new = np.sum((t[:, :2] - c) ** 2, axis=1) <= r2
@@ -258,6 +265,9 @@ class NdtMcl:
         self.t = np.zeros((0, 3))
         self.log_w = np.zeros(0)
         self.status = "initialising"
+        # tracking: the filter works as localised (sharper score, n_eff gate); published as `localised` once
+        # confirmed (at once unless confirm_sharp: then after a sharp score >= localised_min_score)
+        self._tracking = False
         self._last_odom: F64 | None = None
         self._ref_score: float | None = None
         self._collapsed = 0
@@ -265,6 +275,11 @@ class NdtMcl:
         self._last_spread = (float("inf"), float("inf"))  # (position m, yaw rad) of the last update's mode
         self._reseed = False
         self._n_target = self.cfg.n_sys2
+        self._disagree = 0
+        self._last_mode: tuple[F64, F64] | None = None  # (T_map_base, T_odom_base) of the last estimate
+        # System 1's recent priors: (T_odom_base (4, 4) at their scan, x/y position (2,) in map, the (2, 2)
+        # whitening L⁻¹ of the x/y covariance seeds are drawn with); for the agreement test (prior_offset_sigma)
+        self._priors: deque[tuple[F64, F64, F64]] = deque(maxlen=self.cfg.prior_window)
 
     @property
     def n_particles(self) -> int:
@@ -283,6 +298,7 @@ class NdtMcl:
         self._set(*sample_gaussian(np.asarray(T_map_base, float), pc, oc, c.n_sys2, self.rng))
         self._n_target = c.n_sys2
         self.status = "localised"
+        self._tracking = True
         self._ref_score = None
 
     def initialise_uniform(self) -> None:
@@ -312,13 +328,14 @@ class NdtMcl:
         T_odom_base (4, 4) at that stamp and (gp/fixed) System 1's pose prior for this scan or None.
         The phases are Algorithm 1's, in its order (module docstring); each is timed."""
         clock = PhaseClock()
-        localised = self.status == "localised"
+        localised = self._tracking
         with clock("scan_cells"):
             scan = self._scan_cells(points_base, localised)
         with clock("motion"):
             self._propagate(np.asarray(T_odom_base, float), localised)
         with clock("seeds"):
             seeds = self._draw_seeds(prior, scan, localised)
+            self._remember_prior(prior, np.asarray(T_odom_base, float))
         with clock("likelihood"):
             weighed = self._weigh(scan, seeds, localised)
         self.updates += 1
@@ -328,16 +345,43 @@ class NdtMcl:
                             yaw_spread_deg=float("inf"), mode_weight=0.0, n_scan_cells=scan.n_cells,
                             resampled=False, n_seeds=0, timings_ms=clock.ms)
         with clock("estimate"):
-            mode = self._estimate(weighed)
+            mode = self._estimate(weighed, np.asarray(T_odom_base, float))
         with clock("resampling"):
             resampled = self._resample(weighed)
         self._last_spread = (mode.spread_m, float(np.sqrt(max(mode.covariance[5, 5], 0.0))))
-        self._update_status(mode, weighed.best, sharp=scan.smoothing_m <= SHARP_SMOOTHING_M)
+        sharp = scan.smoothing_m <= SHARP_SMOOTHING_M
+        offset = self.prior_offset_sigma(mode.T_map_base, np.asarray(T_odom_base, float))
+        self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset)
         return Estimate(stamp_ns=int(stamp_ns), status=self.status, T_map_base=mode.T_map_base,
                         covariance=mode.covariance, n_particles=len(weighed.t), n_eff=weighed.n_eff,
                         score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
                         mode_weight=mode.weight, n_scan_cells=scan.n_cells, resampled=resampled,
-                        n_seeds=weighed.n_seeds, timings_ms=clock.ms)
+                        n_seeds=weighed.n_seeds, timings_ms=clock.ms, prior_offset_sigma=offset, sharp=sharp)
+
+    def _remember_prior(self, prior: PosePrior | None, T_odom: F64) -> None:
+        """Keep this scan's prior (gp/fixed) for the System 1 agreement test, with the odometry pose at its
+        scan and the whitening of the x/y covariance the seeds are drawn from (fixed: the fixed one)."""
+        if prior is None or self.cfg.init not in ("gp", "fixed"):
+            return
+        cov = self.fixed_position_cov if self.cfg.init == "fixed" else prior.position_cov
+        c2 = 0.5 * (cov[:2, :2] + cov[:2, :2].T) + 1e-6 * np.eye(2)  # a degenerate prior stays invertible
+        self._priors.append((T_odom, prior.position[:2].copy(), np.linalg.inv(np.linalg.cholesky(c2))))
+
+    def prior_offset_sigma(self, T_map_base: F64, T_odom_base: F64) -> float:
+        """System 1's disagreement with a pose T_map_base (4, 4) at odometry pose T_odom_base (4, 4): the norm
+        (σ) of the mean whitened x/y offset of the last prior_window priors from that pose carried back to
+        each prior's scan by odometry (T_map_base · T_odom_base⁻¹ · T_odom_j). The mean, not each offset:
+        System 1's errors are large per scan but centred on the truth, a look-alike's offset is not. nan
+        with fewer than 3 priors (no evidence)."""
+        if len(self._priors) < 3:
+            return float("nan")
+        T_odom_j = np.stack([p[0] for p in self._priors])
+        xy = np.stack([p[1] for p in self._priors])
+        L_inv = np.stack([p[2] for p in self._priors])
+        T_map_odom = T_map_base @ np.linalg.inv(T_odom_base)
+        implied = T_odom_j[:, :3, 3] @ T_map_odom[:3, :3].T + T_map_odom[:3, 3]
+        z = np.einsum("nij,nj->ni", L_inv, xy - implied[:, :2])
+        return float(np.linalg.norm(z.mean(axis=0)))
 
     def _scan_cells(self, points_base: NDArray[np.floating], localised: bool) -> ScanCells:
         """1. The scan's NDT cells in the kernel's layout, smoothed by the particles' pose uncertainty: the
@@ -439,11 +483,19 @@ class NdtMcl:
         w = normalise_log_weights(log_prior + lik / tau)
         return WeighedSet(R, t, w, effective_sample_size(w), float(lik.max()), len(seeds), keep_weights)
 
-    def _estimate(self, s: WeighedSet) -> ModeEstimate:
-        """5. The estimate: weighted mean and 6x6 covariance of the dominant mode."""
+    def _estimate(self, s: WeighedSet, T_odom: F64) -> ModeEstimate:
+        """5. The estimate: weighted mean and 6x6 covariance of the dominant mode (mode_keep: the heavier of the
+        mode at the heaviest particle and the mode at the last estimate carried by odometry)."""
         mode = dominant_mode(s.t, s.w, self.cfg.mode_radius_m)
         weight = float(s.w[mode].sum())
+        if self.cfg.mode_keep and self._last_mode is not None:
+            T_last, odom_last = self._last_mode
+            carried = (T_last @ np.linalg.inv(odom_last) @ T_odom)[:2, 3]
+            kept = dominant_mode(s.t, s.w, self.cfg.mode_radius_m, start_xy=carried)
+            if float(s.w[kept].sum()) > weight:
+                mode, weight = kept, float(s.w[kept].sum())
         T, cov = weighted_pose_stats(s.R[mode], s.t[mode], s.w[mode] / weight)
+        self._last_mode = (T, T_odom)
         spread = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
         return ModeEstimate(T, cov, weight, spread, float(np.degrees(np.sqrt(max(cov[5, 5], 0.0)))))
 
@@ -463,34 +515,51 @@ class NdtMcl:
         self._set(s.R[idx], s.t[idx])
         return True
 
-    def _update_status(self, mode: ModeEstimate, best: float, sharp: bool) -> None:
-        """`localised` / `lost` / `converging` from this update's dominant mode and best score (module
-        docstring, Status)."""
+    def _update_status(self, mode: ModeEstimate, best: float, sharp: bool, prior_offset: float) -> None:
+        """`localised` / `lost` / `converging` from this update's dominant mode, best score and System 1's
+        disagreement with the mode (σ, nan: no evidence) (module docstring, Status)."""
         cfg = self.cfg
+        keep_floor = cfg.localised_min_score if cfg.lost_min_score is None else cfg.lost_min_score
         spread, yaw_spread, mode_weight = mode.spread_m, mode.yaw_spread_deg, mode.weight
         # The absolute floor (localised_min_score): a wrong but tight cluster sets its own running reference
         # (lost_score_ratio is relative), so only a floor that does not move with the cluster finds it out.
         # While converging `best` is the annealed score (higher than the exact one: a lenient check).
-        if self.status == "localised":
+        if self._tracking:
+            confirmed = self.status == "localised"
             if self._ref_score is None and sharp:  # the first sharp score since localising: the reference
                 self._ref_score = best  # (a smoothed one would set it too high, and the sharp ones "collapse")
             ref = self._ref_score
             dropped = ref is not None and best < cfg.lost_score_ratio * ref  # a sudden fall (kidnap)
-            collapsed = dropped or best < cfg.localised_min_score
+            # a candidate on probation must reach the declaring floor; a confirmed lock keeps the lower one
+            collapsed = dropped or best < (keep_floor if confirmed else cfg.localised_min_score)
             if ref is not None and not dropped:
                 self._ref_score = 0.9 * ref + 0.1 * best
             self._collapsed = self._collapsed + 1 if collapsed else 0
             if self._collapsed >= cfg.lost_patience or spread > cfg.lost_spread_m:
-                self.status = "lost"
+                # a candidate never published is rejected quietly (`converging`): there was no lock to lose
+                self.status = "lost" if confirmed else "converging"
+                self._tracking = False
                 self._reseed = cfg.init != "pose"
                 self._ref_score = None
                 self._collapsed = 0
+            elif not confirmed and sharp and best >= cfg.localised_min_score:
+                self.status = "localised"
             return
         tight = (spread < cfg.localised_spread_m and yaw_spread < cfg.localised_yaw_deg
                  and mode_weight >= cfg.localised_mode_weight and best >= cfg.localised_min_score)
+        if tight and cfg.localised_prior_sigma > 0 and prior_offset > cfg.localised_prior_sigma:
+            # tight but System 1 disagrees (a look-alike): not declared; persistently so: dropped, re-seeded
+            tight = False
+            self._disagree += 1
+            if self._disagree >= cfg.lost_patience:
+                self._reseed = cfg.init in ("gp", "fixed")
+                self._disagree = 0
+        else:
+            self._disagree = 0
         self._tight = self._tight + 1 if tight else 0
         if self._tight >= cfg.localised_after:
-            self.status = "localised"
+            self._tracking = True
+            self.status = "converging" if cfg.confirm_sharp else "localised"
             self._ref_score = None  # this update's score was annealed; the first sharp one sets the reference
             self._collapsed = 0
             self._tight = 0
