@@ -325,7 +325,7 @@ def test_prior_offset_sigma_carries_priors_by_odometry_and_finds_a_look_alike(nd
         mcl = NdtMcl(ndt_map, MclConfig(init="fixed"), np.random.default_rng(5))
         ks = range(40, 40 + mcl.cfg.prior_window + 2)
         for k in ks:
-            assert np.isnan(mcl.prior_offset_sigma(winter.T_map_base[k], winter.T_odom_base[k])) == (k < 43)
+            assert np.isnan(mcl.prior_offset_sigma(winter.T_map_base[k], winter.T_odom_base[k])) == (k < 45)
             s = noisy_seed(winter, k, rng, offset_m, FIXED_POS, FIXED_ORI)
             mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
         k = ks[-1]
@@ -334,3 +334,79 @@ def test_prior_offset_sigma_carries_priors_by_odometry_and_finds_a_look_alike(nd
         G = winter.T_map_base[k]
         assert mcl.prior_offset_sigma(G, winter.T_odom_base[k]) < truth_below
         assert mcl.prior_offset_sigma(side_offset(G, 21.0), winter.T_odom_base[k]) > 2.0
+
+
+def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: NdtMap, winter: Drive) -> None:
+    """A tight set 20 m behind the truth on the road (where the tiny world's scan matches well enough to be
+    trusted once the score floor is off): fixed-mode seeds around the truth (10 m off, random directions)
+    disagree with it; without the agreement gate it is declared `localised` there, with it nothing wrong is
+    declared and the filter re-seeds and localises at the truth."""
+    start = 160
+    T0 = winter.T_map_base[start]
+    T_behind = make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0])
+
+    def run(prior_sigma: float) -> list[tuple[str, float]]:
+        rng = np.random.default_rng(start)
+        cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=prior_sigma)
+        mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
+        mcl.reset(PosePrior.from_pose(T_behind, np.diag([0.01, 0.01, 0.0025]), np.diag([1e-5, 1e-5, 1e-4]), 0))
+        out = []
+        for k in range(start, start + 40):
+            s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+            out.append((est.status, winter.error(est.T_map_base, k)[0]))  # type: ignore[arg-type]
+        return out
+
+    without = run(0.0)
+    assert sum(st == "localised" and e > 15.0 for st, e in without) >= 20  # the look-alike is trusted
+    gated = run(1.75)
+    assert not [(i, round(e, 1)) for i, (st, e) in enumerate(gated) if st == "localised" and e > 0.75]
+    assert sum(st == "localised" for st, _ in gated[20:]) >= 15  # and it localised at the truth
+
+
+def test_a_right_lock_among_unmapped_structure_is_kept_above_lost_min_score(ndt_map: NdtMap, spring: Drive) -> None:
+    """Tracking at the truth while a third of the scan is structure the map never saw (a copy of everything
+    within 20 m raised 4 m: the exact score at the truth sinks to ~0.45, as on the held-out routes): the
+    declaring floor localised_min_score (0.6) as the keeping floor throws the right lock away (`lost`);
+    a lower lost_min_score keeps it, and it stays within 0.2 m."""
+
+    def run(keep_floor: float | None) -> tuple[list[str], list[float], list[float]]:
+        mcl = NdtMcl(ndt_map, MclConfig(init="pose", localised_min_score=0.6, lost_min_score=keep_floor),
+                     np.random.default_rng(0))
+        mcl.initialise_pose(spring.T_map_base[0])
+        st, sc, er = [], [], []
+        for k in range(30):
+            p = spring.scans[k]
+            p = np.concatenate([p, p[np.linalg.norm(p[:, :2], axis=1) < 20.0] + np.float32([0.0, 0.0, 4.0])])
+            est = mcl.update(p, int(spring.stamps_ns[k]), spring.T_odom_base[k])
+            st.append(est.status)
+            sc.append(est.score)
+            er.append(spring.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+        return st, sc, er
+
+    st, sc, er = run(None)
+    assert "lost" in st and max(er[: st.index("lost") + 1]) < 0.3 and np.median(sc) < 0.6
+    st, sc, er = run(0.35)
+    assert st == ["localised"] * 30 and max(er) < 0.2
+
+
+def test_confirm_sharp_publishes_localised_only_on_an_exact_score_over_the_floor(ndt_map: NdtMap,
+                                                                                 winter: Drive) -> None:
+    """confirm_sharp: the tight mode is tracked as localised but reported `converging` until an exact (sharp)
+    score reaches localised_min_score; without it the first `localised` is declared on the annealed score."""
+
+    def first_localised(confirm: bool) -> tuple[int, bool, float, float]:
+        rng = np.random.default_rng(3)
+        cfg = MclConfig(init="fixed", confirm_sharp=confirm)
+        mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(3))
+        for n, k in enumerate(range(20, 160)):
+            s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+            if est.status == "localised":
+                return n, est.sharp, est.score, winter.error(est.T_map_base, k)[0]  # type: ignore[arg-type]
+        raise AssertionError("never localised")
+
+    n0, sharp0, _, _ = first_localised(False)
+    n1, sharp1, score1, err1 = first_localised(True)
+    assert not sharp0  # declared on the annealed score
+    assert sharp1 and score1 >= MclConfig().localised_min_score and err1 < 0.75 and n1 > n0

@@ -115,8 +115,18 @@ class MclConfig(ServiceConfig):
                     "explains the scan as well as the truth, so no spread or score test can tell them apart; only "
                     "System 1's global information can. A tight mode that stays outside it for lost_patience "
                     "updates is dropped (re-seeded from System 1)")
-    prior_window: int = Field(default=10, ge=1,
-                              description="priors (scans) the System 1 agreement averages over (needs >= 3)")
+    prior_keep: bool = Field(
+        default=False,
+        description="also keep `localised` only while System 1 agrees (beyond localised_prior_sigma for "
+                    "lost_patience updates: lost, as a collapsed score). Why: a look-alike can pass the declaring "
+                    "test with few priors; System 1's disagreement grows as they accumulate")
+    prior_drop_after: int = Field(
+        default=0, ge=0,
+        description="drop (re-seed) a mode holding >= half the weight that stays beyond localised_prior_sigma "
+                    "for this many updates, tight or not (0: only tight ones, after lost_patience). Why: on the "
+                    "yard a look-alike row that never gets quite tight held the set for all 140 updates")
+    prior_window: int = Field(default=10, ge=5,
+                              description="priors (scans) the System 1 agreement averages over (>= core.PRIOR_MIN)")
     confirm_sharp: bool = Field(
         default=False,
         description="publish `localised` only once a sharp (exact) score of the tight mode reaches "

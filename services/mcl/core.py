@@ -88,6 +88,9 @@ PHASES = ("scan_cells", "motion", "seeds", "likelihood", "estimate", "resampling
 #: Once localised, the score counts as sharp (fit to set the lost reference) when its translation smoothing
 #: is at most this (m): the set has contracted to a 1σ spread of twice this.
 SHARP_SMOOTHING_M = 0.1
+#: The System 1 agreement test (MclConfig.localised_prior_sigma) needs at least this many priors: a mean of
+#: fewer 10 m-noisy offsets cannot tell a look-alike 20 m away from the truth (measured on the tiny world).
+PRIOR_MIN = 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -372,8 +375,8 @@ class NdtMcl:
         (σ) of the mean whitened x/y offset of the last prior_window priors from that pose carried back to
         each prior's scan by odometry (T_map_base · T_odom_base⁻¹ · T_odom_j). The mean, not each offset:
         System 1's errors are large per scan but centred on the truth, a look-alike's offset is not. nan
-        with fewer than 3 priors (no evidence)."""
-        if len(self._priors) < 3:
+        with fewer than PRIOR_MIN priors (no evidence)."""
+        if len(self._priors) < PRIOR_MIN:
             return float("nan")
         T_odom_j = np.stack([p[0] for p in self._priors])
         xy = np.stack([p[1] for p in self._priors])
@@ -520,7 +523,7 @@ class NdtMcl:
         disagreement with the mode (σ, nan: no evidence) (module docstring, Status)."""
         cfg = self.cfg
         keep_floor = cfg.localised_min_score if cfg.lost_min_score is None else cfg.lost_min_score
-        spread, yaw_spread, mode_weight = mode.spread_m, mode.yaw_spread_deg, mode.weight
+        spread, mode_weight = mode.spread_m, mode.weight
         # The absolute floor (localised_min_score): a wrong but tight cluster sets its own running reference
         # (lost_score_ratio is relative), so only a floor that does not move with the cluster finds it out.
         # While converging `best` is the annealed score (higher than the exact one: a lenient check).
@@ -532,6 +535,9 @@ class NdtMcl:
             dropped = ref is not None and best < cfg.lost_score_ratio * ref  # a sudden fall (kidnap)
             # a candidate on probation must reach the declaring floor; a confirmed lock keeps the lower one
             collapsed = dropped or best < (keep_floor if confirmed else cfg.localised_min_score)
+            # System 1 disagrees with the lock (prior_keep): a look-alike that passed the declaring test
+            collapsed = collapsed or (cfg.prior_keep and cfg.localised_prior_sigma > 0
+                                      and prior_offset > cfg.localised_prior_sigma)
             if ref is not None and not dropped:
                 self._ref_score = 0.9 * ref + 0.1 * best
             self._collapsed = self._collapsed + 1 if collapsed else 0
@@ -545,16 +551,17 @@ class NdtMcl:
             elif not confirmed and sharp and best >= cfg.localised_min_score:
                 self.status = "localised"
             return
-        tight = (spread < cfg.localised_spread_m and yaw_spread < cfg.localised_yaw_deg
-                 and mode_weight >= cfg.localised_mode_weight and best >= cfg.localised_min_score)
-        if tight and cfg.localised_prior_sigma > 0 and prior_offset > cfg.localised_prior_sigma:
-            # tight but System 1 disagrees (a look-alike): not declared; persistently so: dropped, re-seeded
-            tight = False
-            self._disagree += 1
-            if self._disagree >= cfg.lost_patience:
-                self._reseed = cfg.init in ("gp", "fixed")
-                self._disagree = 0
-        else:
+        shape = self._tight_shape(mode, best)
+        # without evidence (too few priors, nan) nothing is declared: the comparison is False for nan
+        disagrees = cfg.localised_prior_sigma > 0 and not prior_offset <= cfg.localised_prior_sigma
+        tight = shape and not disagrees  # tight but System 1 disagrees (a look-alike): not declared
+        # a mode System 1 persistently disagrees with is dropped (re-seeded): tight, after lost_patience
+        # updates; any mode holding half the weight, after prior_drop_after (0: off)
+        heavy = cfg.prior_drop_after > 0 and mode_weight >= 0.5
+        self._disagree = self._disagree + 1 if disagrees and (shape or heavy) else 0
+        patience = cfg.lost_patience if shape else cfg.prior_drop_after
+        if self._disagree >= patience > 0:
+            self._reseed = cfg.init in ("gp", "fixed")
             self._disagree = 0
         self._tight = self._tight + 1 if tight else 0
         if self._tight >= cfg.localised_after:
@@ -565,6 +572,12 @@ class NdtMcl:
             self._tight = 0
         else:
             self.status = "converging"
+
+    def _tight_shape(self, mode: ModeEstimate, best: float) -> bool:
+        """The declaring test without System 1: spread, yaw spread, mode weight and (annealed) score."""
+        cfg = self.cfg
+        return (mode.spread_m < cfg.localised_spread_m and mode.yaw_spread_deg < cfg.localised_yaw_deg
+                and mode.weight >= cfg.localised_mode_weight and best >= cfg.localised_min_score)
 
     # ------------------------------------------------------------------ views
 
