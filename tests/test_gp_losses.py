@@ -11,6 +11,8 @@ from common.geometry import invert_transform, matrix_to_quat, quat_to_matrix
 from services.gp.losses import (
     angular_loss,
     consistency_loss,
+    global_batch,
+    kernel_alignment_loss,
     pose_loss,
     quat_mul,
     quat_rotate,
@@ -86,7 +88,7 @@ def _batch(b: int = 4, crop: int = 32) -> tuple[tuple[torch.Tensor, torch.Tensor
 
 
 def test_each_stage_trains_its_parameters_and_no_others() -> None:
-    cfg = tiny_config()
+    cfg = tiny_config(stage2_fc_lr_scale=0.1, stage2_context_lr_scale=0.01)  # the paper's stage 2
     net = build_model(cfg.model, torch.tensor([20.0, 20.0, 0.0]), torch.tensor([10.0, 10.0, 1.0]), seed=0)
     imgs, p, q = _batch()
     named = dict(net.named_parameters())
@@ -115,3 +117,35 @@ def test_each_stage_trains_its_parameters_and_no_others() -> None:
             assert lrs[cfg.stage2_fc_lr_scale] == {"mlp", "pos_branch", "quat_branch"}
             assert lrs[cfg.stage2_context_lr_scale] == {"context"}
             assert lrs[1.0] == {"gp", "likelihood"}
+
+
+def test_kernel_alignment_matches_the_pairwise_reference() -> None:
+    """The vectorised term equals a loop over pairs: near (< 3 sigma) and far means, summed."""
+    g = torch.Generator().manual_seed(3)
+    f = torch.randn(9, 4, generator=g)
+    p = torch.cat([torch.rand(9, 2, generator=g) * 30, torch.zeros(9, 1)], dim=1)
+    sigma = 5.0
+    near, far = [], []
+    for i in range(9):
+        for j in range(i + 1, 9):
+            kf = math.exp(-0.5 * float((f[i] - f[j]).square().sum()))
+            dp = float((p[i] - p[j]).norm())
+            kp = math.exp(-0.5 * dp**2 / sigma**2)
+            (near if dp < 3 * sigma else far).append((kf - kp) ** 2)
+    assert near and far
+    ref = sum(near) / len(near) + sum(far) / len(far)
+    assert math.isclose(float(kernel_alignment_loss(f, p, sigma)), ref, rel_tol=1e-5)
+    # features that reproduce the position kernel cost nothing: f = p / sigma
+    assert float(kernel_alignment_loss(p / sigma, p, sigma)) < 1e-12
+    assert global_batch(f, p)[0] is f  # one process: the batch as given
+
+
+def test_stage2_with_zero_scales_trains_the_gp_head_alone() -> None:
+    """The `small` preset's stage 2 (FC and context scales 0): only the GP and its likelihood are trained."""
+    cfg = tiny_config(stage2_fc_lr_scale=0.0, stage2_context_lr_scale=0.0)
+    net = build_model(cfg.model, torch.tensor([20.0, 20.0, 0.0]), torch.tensor([10.0, 10.0, 1.0]), seed=0)
+    groups = stage_param_groups(net, 2, cfg)
+    trained = {id(t) for g in groups for t in g["params"]}
+    prefixes = {n.split(".")[0] for n, t in net.named_parameters() if id(t) in trained}
+    assert prefixes == {"gp", "likelihood"}
+    assert all(not t.requires_grad for n, t in net.named_parameters() if n.split(".")[0] not in prefixes)

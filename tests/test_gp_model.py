@@ -11,14 +11,22 @@ from services.gp.model import Bottleneck, PoseNet
 torch.set_num_threads(1)
 
 
-def test_small_preset_is_a_50_to_100_mflop_network() -> None:
+def test_small_preset_cost_and_the_input_pool() -> None:
+    """The `small` network is 57 MFLOP on the full 0.5 m/px crop; the preset max-pools its input to 1 m/px
+    first (bench/RESULTS.md: 4x faster epochs, lower error in the same minutes), a quarter of that cost."""
     cfg = preset("small")
-    net = PoseNet(cfg.model).eval()
-    with FlopCounterMode(display=False) as fc, torch.no_grad():
-        f, q = net.features(torch.zeros(1, 1, cfg.crop_px, cfg.crop_px, dtype=torch.uint8))
-    mflop = fc.get_total_flops() / 1e6
-    assert 50 <= mflop <= 100, f"small preset: {mflop:.1f} MFLOP per {cfg.crop_px} px crop"
-    assert f.shape == (1, cfg.model.feature_dim) and q.shape == (1, 4)
+
+    def mflop(input_pool: int) -> float:
+        net = PoseNet(cfg.model.model_copy(update={"input_pool": input_pool})).eval()
+        with FlopCounterMode(display=False) as fc, torch.no_grad():
+            f, q = net.features(torch.zeros(1, 1, cfg.crop_px, cfg.crop_px, dtype=torch.uint8))
+        assert f.shape == (1, cfg.model.feature_dim) and q.shape == (1, 4)
+        return float(fc.get_total_flops()) / 1e6
+
+    assert cfg.model.input_pool == 2
+    full, pooled = mflop(1), mflop(2)
+    assert 50 <= full <= 100, f"small network: {full:.1f} MFLOP per {cfg.crop_px} px crop"
+    assert 0.2 * full <= pooled <= 0.35 * full, f"pooled input: {pooled:.1f} MFLOP against {full:.1f}"
 
 
 def test_paper_preset_smoke() -> None:

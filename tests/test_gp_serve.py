@@ -77,7 +77,10 @@ def test_seed_fields_equal_the_models_prediction(trained: tuple[PoseNet, dict[st
         stamp = int(frames.stamps_ns[i]) + 1
         f = sp.predict_bev(bev_of(frames.images[i], stamp))
         assert f.source_stamp_ns == stamp and f.world_id == WORLD
-        np.testing.assert_allclose(f.position, want.position[n].double().numpy(), rtol=0, atol=1e-5)
+        # float32 convolutions at batch 1 and batch 13 differ in the last bits of the features, and a GP
+        # interpolating its training labels (gp_init: labels, a short lengthscale) scales that up: measured
+        # 2.7e-5 m. Bound: 0.1 mm, ten times tighter than DESIGN §6's 1 mm for "the same pose"
+        np.testing.assert_allclose(f.position, want.position[n].double().numpy(), rtol=0, atol=1e-4)
         var = want.variance[n].double().numpy()
         np.testing.assert_allclose(np.diag(f.position_cov), var, rtol=1e-5, atol=1e-9)
         assert np.count_nonzero(f.position_cov - np.diag(np.diag(f.position_cov))) == 0 and var.min() > 0

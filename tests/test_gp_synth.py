@@ -76,7 +76,8 @@ def tiny_config(**over: object) -> GpTrainConfig:
     """A network of a few thousand parameters on 32 x 32 crops of the 40 x 40 px synthetic BEV."""
     model = ModelConfig(backbone=BackboneConfig(stem_width=8, stem_kernel=3, stem_pool=False, widths=[8, 16, 32],
                                                 blocks=[1, 1, 1], norm_groups=4),
-                        context_layers=1, context_width=16, pool=2, mlp=[64], feature_dim=8, inducing_points=32)
+                        context_layers=1, context_width=16, pool=2, mlp=[64], feature_dim=8, inducing_points=32,
+                        input_pool=1)  # 32 px crops: no room to pool
     data: dict[str, object] = dict(model=model, crop_px=32, max_rotation_deg=20.0, batch_size=16, val_every=10,
                 stage1={"epochs": 12, "lr": 3e-3}, stage2={"epochs": 6, "lr": 2e-2},
                 seed=0)

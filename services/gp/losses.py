@@ -14,6 +14,8 @@ from typing import Any
 import gpytorch
 import torch
 from torch import Tensor
+from torch import distributed as dist
+from torch.distributed import nn as dist_nn
 
 from services.gp.config import GpTrainConfig
 from services.gp.model import PoseNet
@@ -83,6 +85,18 @@ def kernel_alignment_loss(f: Tensor, p: Tensor, sigma_m: float) -> Tensor:
     return torch.stack(terms).sum() if terms else f.sum() * 0.0
 
 
+def global_batch(feats: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
+    """Under DDP, this process's rows joined with every other's (gradients flow back to each), else as given.
+
+    A pairwise term over a batch is not a mean of per-frame terms: on shards it would miss every pair across
+    processes. On the gathered batch each process computes the same term; the all-gather's backward sums its W
+    copies of the gradient and DDP's average divides by W, so the step equals the single-process one.
+    """
+    if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+        return feats, p
+    return (torch.cat(dist_nn.all_gather(feats)), torch.cat(dist_nn.all_gather(p.contiguous())))
+
+
 def stage1_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tensor], q: tuple[Tensor, Tensor],
                 cfg: GpTrainConfig, net: PoseNet) -> tuple[Tensor, dict[str, float]]:
     """Stage-1 loss of a batch of pairs. `model` is the net or its DDP wrapper (called), `net` the net itself.
@@ -100,7 +114,7 @@ def stage1_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tens
     loss = l_abs + cfg.consistency_weight * l_con
     stats = {"abs": float(l_abs.detach()), "cons": float(l_con.detach())}
     if cfg.metric_weight > 0:
-        l_met = kernel_alignment_loss(feats, p_all, cfg.metric_sigma_m)
+        l_met = kernel_alignment_loss(*global_batch(feats, p_all), cfg.metric_sigma_m)
         loss = loss + cfg.metric_weight * l_met
         stats["metric"] = float(l_met.detach())
     return loss, {"loss": float(loss.detach()), **stats}
@@ -118,12 +132,21 @@ def stage2_loss(model: Any, images: tuple[Tensor, Tensor], p: tuple[Tensor, Tens
     return loss, {"loss": float(loss.detach()), "elbo": float(-l_elbo.detach()), "ang": float(l_ang.detach())}
 
 
+def stage2_feature_loss(net: PoseNet, feats: Tensor, y: Tensor, num_data: int) -> tuple[Tensor, dict[str, float]]:
+    """Stage-2 loss of the GP head alone: -ELBO (per frame) at fixed features (B, D), normalised positions (B, 3)
+    (the network frozen: the angular term has nothing left to train)."""
+    mll = gpytorch.mlls.VariationalELBO(net.likelihood, net.gp, num_data=num_data)
+    loss = -mll(net.gp(feats), y)
+    return loss, {"loss": float(loss.detach()), "elbo": float(-loss.detach())}
+
+
 def stage_param_groups(net: PoseNet, stage: int, cfg: GpTrainConfig) -> list[dict[str, Any]]:
     """Set requires_grad for `stage` and return the optimiser's parameter groups (lr = the stage's base lr x scale).
 
     Stage 1 trains backbone, context stack, MLP, both branches and the linear position head; the GP and
     its likelihood are frozen. Stage 2 freezes the backbone and the stage-1 position head and trains the
-    GP and likelihood (x1), the FC layers (x stage2_fc_lr_scale) and the context stack (x stage2_context_lr_scale).
+    GP and likelihood (x1), the FC layers (x stage2_fc_lr_scale) and the context stack (x stage2_context_lr_scale);
+    a scale of 0 leaves that group frozen.
     """
     for p in net.parameters():
         p.requires_grad_(False)
@@ -136,6 +159,7 @@ def stage_param_groups(net: PoseNet, stage: int, cfg: GpTrainConfig) -> list[dic
             {"params": [p for m in net.fc_modules() for p in m.parameters()], "lr_scale": cfg.stage2_fc_lr_scale},
             {"params": list(net.context.parameters()), "lr_scale": cfg.stage2_context_lr_scale},
         ]
+    groups = [g for g in groups if g["lr_scale"] > 0]  # scale 0: frozen in this stage
     base = cfg.stage1.lr if stage == 1 else cfg.stage2.lr
     for g in groups:
         for p in g["params"]:

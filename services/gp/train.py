@@ -7,9 +7,9 @@ parameters as an uninterrupted run: the data order (DistributedSampler, seeded b
 epoch), the augmentation (a pure function of seed, stage, epoch, index), the optimiser state and
 the learning rate (a function of the epoch) all restart where they were.
 
-Distributed: `cfg.batch_size` is the GLOBAL batch; each of the W processes takes batch_size / W
-pairs and DistributedDataParallel averages the gradients (losses are per-frame means, so the
-average over equal shards is the full-batch gradient). GroupNorm, not BatchNorm, keeps a step
+Distributed: `cfg.batch_size` (or the stage's own batch_size) is the GLOBAL batch; each of the W
+processes takes batch_size / W pairs and DistributedDataParallel averages the gradients (losses are
+per-frame means, so the average over equal shards is the full-batch gradient). GroupNorm, not BatchNorm, keeps a step
 independent of the split.
 """
 
@@ -36,7 +36,7 @@ from common.gp_checkpoint import load_checkpoint, save_checkpoint
 from common.log import get_logger
 from services.gp.config import GpTrainConfig, ModelConfig
 from services.gp.dataset import FrameSet, PairDataset, centre_crop, split_train_val
-from services.gp.losses import lr_at, stage1_loss, stage2_loss, stage_param_groups
+from services.gp.losses import lr_at, stage1_loss, stage2_feature_loss, stage2_loss, stage_param_groups
 from services.gp.model import PoseNet, Prediction
 
 log = get_logger("gp.train")
@@ -163,6 +163,43 @@ def pose_errors(pred: Prediction, T_map_base: NDArray[np.float64]) -> tuple[NDAr
 
 
 @torch.no_grad()
+def frame_features(net: PoseNet, frames: FrameSet, idx: NDArray[np.int64], crop_px: int, device: torch.device,
+                   batch: int = 64) -> torch.Tensor:
+    """GP features (N, feature_dim) of the centre crops of frames[idx], eval mode."""
+    was_training = net.training
+    net.eval()
+    feats = []
+    for a in range(0, len(idx), batch):
+        imgs = torch.from_numpy(np.ascontiguousarray(centre_crop(frames.images[idx[a:a + batch]], crop_px)))
+        feats.append(net.features(imgs[:, None].to(device))[0])
+    net.train(was_training)
+    return torch.cat(feats) if feats else torch.zeros(0, net.cfg.feature_dim, device=device)
+
+
+def network_frozen_in_stage2(cfg: GpTrainConfig) -> bool:
+    """Both stage-2 lr scales 0: the network is a fixed function in stage 2, so its features are computed once."""
+    return cfg.stage2_fc_lr_scale == 0 and cfg.stage2_context_lr_scale == 0
+
+
+def feature_batches(n: int, batch: int, seed: int, epoch: int) -> list[torch.Tensor]:
+    """A shuffled partition of range(n) into batches of `batch` rows, a pure function of (seed, epoch)."""
+    g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, 2, epoch]).generate_state(1)[0]))
+    return list(torch.randperm(n, generator=g).split(batch))
+
+
+def feature_step(net: PoseNet, opt: torch.optim.Optimizer, feats: torch.Tensor, targets: torch.Tensor,
+                 rows: torch.Tensor, cfg: GpTrainConfig) -> dict[str, float]:
+    """One stage-2 step of the GP head alone on cached features (N, D) and normalised positions (N, 3)."""
+    opt.zero_grad(set_to_none=True)
+    loss, stats = stage2_feature_loss(net, feats[rows], targets[rows], len(feats))
+    loss.backward()
+    if cfg.stage2.grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], cfg.stage2.grad_clip)
+    opt.step()
+    return stats
+
+
+@torch.no_grad()
 def init_inducing_points(net: PoseNet, frames: FrameSet, train_idx: NDArray[np.int64], crop_px: int,
                          device: torch.device, labels: bool = False) -> None:
     """Stage 2 starts with the inducing points at features of training frames (candidates: up to 4 M evenly
@@ -171,13 +208,7 @@ def init_inducing_points(net: PoseNet, frames: FrameSet, train_idx: NDArray[np.i
     n = min(len(train_idx), 4 * net.cfg.inducing_points)
     pick = train_idx[np.linspace(0, len(train_idx) - 1, n).round().astype(np.int64)]
     positions = torch.from_numpy(frames.T_map_base[pick, :3, 3]) if labels else None
-    feats = []
-    net.eval()
-    for a in range(0, len(pick), 64):
-        imgs = torch.from_numpy(np.ascontiguousarray(centre_crop(frames.images[pick[a:a + 64]], crop_px)))
-        feats.append(net.features(imgs[:, None].to(device))[0])
-    net.train()
-    net.init_gp(torch.cat(feats), positions_m=positions)
+    net.init_gp(frame_features(net, frames, pick, crop_px, device), positions_m=positions)
 
 
 def run_meta(cfg: GpTrainConfig, extra: dict[str, Any], net: PoseNet, stage: int, epoch: int, complete: bool,
@@ -221,15 +252,16 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
         log.info("resuming %s at stage %d after epoch %d", out, stage0, epoch0)
     dataset = PairDataset(frames, train_idx, cfg.crop_px, cfg.max_pair_gap, math.radians(cfg.max_rotation_deg),
                           cfg.seed)
-    per_rank = max(1, cfg.batch_size // di.world)
     sampler: DistributedSampler[int] = DistributedSampler(dataset, num_replicas=di.world, rank=di.rank,
                                                           shuffle=True, seed=cfg.seed)
-    loader = DataLoader(dataset, batch_size=per_rank, sampler=sampler, num_workers=0)
     t0 = time.perf_counter()
     done_this_call = 0
     minutes0 = history[-1]["minutes"] if history else 0.0
     for stage in (1, 2):
-        n_ep = (cfg.stage1 if stage == 1 else cfg.stage2).epochs
+        scfg = cfg.stage1 if stage == 1 else cfg.stage2
+        n_ep = scfg.epochs
+        per_rank = max(1, (scfg.batch_size or cfg.batch_size) // di.world)
+        loader = DataLoader(dataset, batch_size=per_rank, sampler=sampler, num_workers=0)
         start = epoch0 if stage == stage0 else (0 if stage > stage0 else n_ep)
         if start >= n_ep:
             continue
@@ -239,19 +271,31 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
         opt = make_optimizer(net, stage, cfg)
         if opt_state is not None and stage == stage0 and start > 0:
             opt.load_state_dict(opt_state)
-        model = wrap(net, di)
+        cached = stage == 2 and network_frozen_in_stage2(cfg)
+        if cached:
+            # The network is fixed: the GP head trains on the centre-crop features of every training frame,
+            # computed once. Every DDP process takes the same full batches (a few ms each), so the processes
+            # stay equal without a gradient exchange and the result does not depend on their number.
+            feats = frame_features(net, frames, train_idx, cfg.crop_px, di.device)
+            targets = net.to_norm(torch.from_numpy(frames.T_map_base[train_idx, :3, 3]).float().to(di.device))
+            rows_per_step = 2 * (scfg.batch_size or cfg.batch_size)  # a pair is two frames
+            steps_per_epoch = math.ceil(len(feats) / rows_per_step)
+        model = net if cached else wrap(net, di)
         bar = None
         if progress and di.rank == 0:
             from common.progress import progress_bar
-            bar = progress_bar(total=(n_ep - start) * len(loader), desc=f"stage {stage}", unit="batch")
+            per_epoch = steps_per_epoch if cached else len(loader)
+            bar = progress_bar(total=(n_ep - start) * per_epoch, desc=f"stage {stage}", unit="batch")
         for epoch in range(start, n_ep):
             set_lr(opt, cfg, stage, epoch)
             sampler.set_epoch(epoch + 1000 * (stage - 1))
             dataset.set_epoch(stage, epoch)
             net.train()
             losses = []
-            for batch in loader:
-                s = train_step(model, net, opt, batch, stage, cfg, len(train_idx), di.device)
+            steps: Any = feature_batches(len(feats), rows_per_step, cfg.seed, epoch) if cached else loader
+            for batch in steps:
+                s = (feature_step(net, opt, feats, targets, batch, cfg) if cached
+                     else train_step(model, net, opt, batch, stage, cfg, len(train_idx), di.device))
                 losses.append(s["loss"])
                 if bar is not None:
                     bar.update(1)
