@@ -60,6 +60,26 @@ def test_table1_per_session_overall_and_bins_equal_a_slow_reference() -> None:
     assert "| overall | 500 |" in md and "paper (NCLT)" in md and ">= 50" in md
 
 
+def test_latent_quartiles_equal_a_slow_reference() -> None:
+    pos, quat, T, sessions, var = random_problem(403, 3)
+    latent = var * np.random.default_rng(4).uniform(0.1, 1.0, size=var.shape)
+    doc = table1(pos, quat, T, sessions, var, latent)
+    trans, _ = frame_errors(pos, quat, T)
+    mag = [math.sqrt(sum(v * v for v in row)) for row in latent]
+    ranked = sorted(range(403), key=lambda i: mag[i])
+    sizes = [101, 101, 101, 100]  # numpy's array_split: the first parts take the remainder
+    start = 0
+    assert [q["frames"] for q in doc["latent_quartiles"]] == sizes
+    for q, n in zip(doc["latent_quartiles"], sizes, strict=True):
+        rows = ranked[start:start + n]
+        start += n
+        assert q["lo_m2"] == pytest.approx(mag[rows[0]]) and q["hi_m2"] == pytest.approx(mag[rows[-1]])
+        assert q["median_trans_m"] == pytest.approx(float(np.median([trans[i] for i in rows])))
+        assert q["within_5m"] == pytest.approx(sum(trans[i] < 5.0 for i in rows) / n)
+    assert "Fig. 4 by rank" in table1_markdown(doc)
+    assert table1(pos, quat, T, sessions, var)["latent_quartiles"] == []
+
+
 def test_perfect_predictions_score_zero_and_mismatched_inputs_are_refused() -> None:
     _, _, T, sessions, var = random_problem(20, 2)
     doc = table1(T[:, :3, 3], matrix_to_quat(T[:, :3, :3]), T, sessions, var)

@@ -122,7 +122,8 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
     sessions = np.array([frames.dates[i] for i in frames.session])
     pos, quat = pred.position.double().numpy(), pred.quaternion.double().numpy()
     var = None if pred.variance is None else pred.variance.double().numpy()
-    doc = table1(pos, quat, frames.T_map_base, sessions.tolist(), var)
+    latent = None if pred.latent_variance is None else pred.latent_variance.double().numpy()
+    doc = table1(pos, quat, frames.T_map_base, sessions.tolist(), var, latent)
     doc["config"] = {"evaluate": cfg.model_dump(mode="json"), "world_id": world, "model_stage": int(meta["stage"]),
                      "model_epoch": meta.get("epoch"), "bev_config": meta["bev_config"], "crop_px": crop_px,
                      "seconds": {"bev_frames": round(t_frames, 2), "prediction": round(t_pred, 2)},

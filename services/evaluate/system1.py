@@ -67,17 +67,36 @@ def uncertainty_bins(trans: F64, variance: F64) -> list[dict[str, Any]]:
     return out
 
 
+def latent_quartiles(trans: F64, latent_variance: F64) -> list[dict[str, Any]]:
+    """Fig. 4 by rank: the frames split into quarters by ‖latent σ²xyz‖₂ (the GP's uncertainty about its mean,
+    without the learned noise that is the same for every frame), each quarter's range, errors and share within
+    5 m. Fixed m² bins say nothing when the noise puts every frame above the last edge; quarters always do."""
+    mag = np.linalg.norm(np.asarray(latent_variance, np.float64).reshape(-1, 3), axis=1)
+    order = np.argsort(mag, kind="stable")
+    out = []
+    for part in np.array_split(order, 4):
+        if len(part) == 0:
+            continue
+        e = trans[part]
+        out.append({"lo_m2": float(mag[part].min()), "hi_m2": float(mag[part].max()), "frames": len(part),
+                    "mean_trans_m": float(e.mean()), "median_trans_m": float(np.median(e)),
+                    "within_5m": float(np.mean(e < WITHIN_M))})
+    return out
+
+
 def table1(position: F64, quaternion: F64, T_true: F64, sessions: Sequence[str],
-           variance: F64 | None = None) -> dict[str, Any]:
+           variance: F64 | None = None, latent_variance: F64 | None = None) -> dict[str, Any]:
     """Table I (and Fig. 4 when the predicted variances (N, 3) are given) as the table1.json document:
-    {"sessions": {date: stats}, "overall": stats, "bins": [...]}; sessions (N,) names each frame's session."""
+    {"sessions": {date: stats}, "overall": stats, "bins": [...], "latent_quartiles": [...]}; sessions (N,)
+    names each frame's session; latent_variance (N, 3) m², the GP's latent part of `variance`."""
     trans, rot = frame_errors(position, quaternion, T_true)
     labels = np.asarray(list(sessions))
     if len(labels) != len(trans):
         raise ValueError(f"table1: expected a session per frame ({len(trans)}), found {len(labels)}")
     per = {str(d): error_stats(trans[labels == d], rot[labels == d]) for d in sorted(set(labels.tolist()))}
     return {"sessions": per, "overall": error_stats(trans, rot),
-            "bins": uncertainty_bins(trans, variance) if variance is not None else []}
+            "bins": uncertainty_bins(trans, variance) if variance is not None else [],
+            "latent_quartiles": latent_quartiles(trans, latent_variance) if latent_variance is not None else []}
 
 
 def table1_markdown(doc: dict[str, Any], title: str = "System 1 (Table I)",
@@ -104,6 +123,13 @@ def table1_markdown(doc: dict[str, Any], title: str = "System 1 (Table I)",
             name = f"[{b['lo_m2']:g}, {b['hi_m2']:g})" if b["hi_m2"] is not None else f">= {b['lo_m2']:g}"
             lines.append(f"| {name} | {b['frames']} | {100 * b['share']:.1f} % | {f(b['mean_trans_m'], '.2f')} "
                          f"| {f(b['median_trans_m'], '.2f')} |")
+    if doc.get("latent_quartiles"):
+        lines += ["", "Fig. 4 by rank: quarters of the frames by the GP's latent variance ‖σ²xyz‖₂ (m²)", "",
+                  "| quarter | latent σ² m² | frames | mean m | median m | within 5 m |",
+                  "|---|---|---:|---:|---:|---:|"]
+        for i, b in enumerate(doc["latent_quartiles"], start=1):
+            lines.append(f"| {i} | {b['lo_m2']:.3g}–{b['hi_m2']:.3g} | {b['frames']} | {b['mean_trans_m']:.2f} "
+                         f"| {b['median_trans_m']:.2f} | {100 * b['within_5m']:.1f} % |")
     return "\n".join(lines) + "\n"
 
 
