@@ -325,7 +325,8 @@ def test_a_message_on_the_wrong_key_is_counted_not_drawn() -> None:
 def test_bridge_on_a_taken_port_is_a_config_error() -> None:
     import socket
 
-    import foxglove  # isort files it as first-party: the repo has a foxglove/ (layout) folder
+    import foxglove
+
     from common.errors import ConfigError
     from services.foxglove.config import FoxgloveBridgeConfig
     from services.foxglove.node import start_server
