@@ -160,7 +160,7 @@ def test_gp_seeds_localise_and_weigh_500_plus_500(ndt_map: NdtMap, winter: Drive
                                G[:3, 3] + rng.normal(0, 2.0, 3) * [1, 1, 0.2])
         s = PosePrior.from_pose(noisy, np.diag([4.0, 4.0, 0.2]), np.diag([0.0025, 0.0025, 0.01]),
                                 int(winter.stamps_ns[k]))
-        was_localised = mcl.status == "localised"
+        was_localised = mcl.tracking  # localised, or on probation (confirm_sharp): the n_eff gate applies
         est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
         weighed = scored.take()
         expected = {1000} if n == 0 else ({1000, 500} if was_localised else {1000})
@@ -278,7 +278,8 @@ def side_offset(T: np.ndarray, lateral_m: float) -> np.ndarray:
 def test_a_tight_cluster_5m_off_the_truth_is_found_out_and_lost(ndt_map: NdtMap, winter: Drive, start: int,
                                                                    lateral_m: float) -> None:
     """A tight set beside the truth (what a wrong convergence leaves) is trusted as `localised`: its own
-    score sets the running reference, so only the absolute floor localised_min_score finds it out."""
+    score sets the running reference, so only the absolute floor localised_min_score finds it out (it never
+    scores over it, so the lower keeping floor lost_min_score, for proven locks, does not apply)."""
 
     def statuses(min_score: float) -> list[str]:
         mcl = NdtMcl(ndt_map, MclConfig(init="pose", localised_min_score=min_score), np.random.default_rng(start))
@@ -347,7 +348,9 @@ def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: Ndt
 
     def run(prior_sigma: float) -> list[tuple[str, float]]:
         rng = np.random.default_rng(start)
-        cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=prior_sigma)
+        # the score floor and confirm_sharp off, the estimate by the heaviest particle: the agreement alone decides
+        cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=prior_sigma, confirm_sharp=False,
+                        mode_keep=False)
         mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
         mcl.reset(PosePrior.from_pose(T_behind, np.diag([0.01, 0.01, 0.0025]), np.diag([1e-5, 1e-5, 1e-4]), 0))
         out = []
@@ -365,19 +368,22 @@ def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: Ndt
 
 
 def test_a_right_lock_among_unmapped_structure_is_kept_above_lost_min_score(ndt_map: NdtMap, spring: Drive) -> None:
-    """Tracking at the truth while a third of the scan is structure the map never saw (a copy of everything
-    within 20 m raised 4 m: the exact score at the truth sinks to ~0.45, as on the held-out routes): the
-    declaring floor localised_min_score (0.6) as the keeping floor throws the right lock away (`lost`);
-    a lower lost_min_score keeps it, and it stays within 0.2 m."""
+    """Tracking at the truth, a proven lock (10 updates of clean scans, exact score ~0.75), then more and more
+    of the scan is structure the map never saw (a copy of everything within r raised 4 m, r growing to 20 m
+    over 20 updates: the exact score at the truth sinks to ~0.45, as on the held-out routes; the relative
+    fall that detects a kidnap is relaxed here, lost_score_ratio 0.3, so that the floors alone decide): the
+    declaring floor localised_min_score (0.6) as the keeping floor throws the right lock away (`lost`); a
+    lower lost_min_score keeps it within 0.2 m."""
 
     def run(keep_floor: float | None) -> tuple[list[str], list[float], list[float]]:
-        mcl = NdtMcl(ndt_map, MclConfig(init="pose", localised_min_score=0.6, lost_min_score=keep_floor),
-                     np.random.default_rng(0))
+        cfg = MclConfig(init="pose", localised_min_score=0.6, lost_min_score=keep_floor, lost_score_ratio=0.3)
+        mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(0))
         mcl.initialise_pose(spring.T_map_base[0])
         st, sc, er = [], [], []
-        for k in range(30):
+        for k in range(40):
             p = spring.scans[k]
-            p = np.concatenate([p, p[np.linalg.norm(p[:, :2], axis=1) < 20.0] + np.float32([0.0, 0.0, 4.0])])
+            r = 20.0 * min(1.0, max(0, k - 10) / 20)
+            p = np.concatenate([p, p[np.linalg.norm(p[:, :2], axis=1) < r] + np.float32([0.0, 0.0, 4.0])])
             est = mcl.update(p, int(spring.stamps_ns[k]), spring.T_odom_base[k])
             st.append(est.status)
             sc.append(est.score)
@@ -385,9 +391,10 @@ def test_a_right_lock_among_unmapped_structure_is_kept_above_lost_min_score(ndt_
         return st, sc, er
 
     st, sc, er = run(None)
-    assert "lost" in st and max(er[: st.index("lost") + 1]) < 0.3 and np.median(sc) < 0.6
+    assert st[:10] == ["localised"] * 10 and min(sc[:10]) > 0.6 and np.median(sc[30:]) < 0.5
+    assert "lost" in st and max(er[: st.index("lost") + 1]) < 0.3
     st, sc, er = run(0.35)
-    assert st == ["localised"] * 30 and max(er) < 0.2
+    assert st == ["localised"] * 40 and max(er) < 0.2
 
 
 def test_confirm_sharp_publishes_localised_only_on_an_exact_score_over_the_floor(ndt_map: NdtMap,
@@ -410,3 +417,53 @@ def test_confirm_sharp_publishes_localised_only_on_an_exact_score_over_the_floor
     n1, sharp1, score1, err1 = first_localised(True)
     assert not sharp0  # declared on the annealed score
     assert sharp1 and score1 >= MclConfig().localised_min_score and err1 < 0.75 and n1 > n0
+
+
+def test_mode_keep_stays_with_the_heavier_mode_not_the_heaviest_particle(ndt_map: NdtMap) -> None:
+    """The estimate's mode: one heavy particle 20 m away (a fresh seed on a look-alike) against a cluster
+    holding most of the weight where the last estimate was. By the heaviest particle (the original rule)
+    the estimate jumps to the lone particle; with mode_keep it stays with the cluster carried by odometry."""
+    from services.mcl.core import WeighedSet
+
+    rng = np.random.default_rng(0)
+    n = 400
+    t = np.concatenate([rng.normal(0.0, 0.2, (n, 3)), [[20.0, 0.0, 0.0]]])
+    R = np.repeat(np.eye(3)[None], n + 1, axis=0)
+    w_first = np.full(n + 1, 1.0 / (n + 1))
+    w = np.concatenate([np.full(n, 0.8 / n), [0.2]])  # the lone particle is the heaviest single one
+    odom0, odom1 = np.eye(4), make_transform(np.eye(3), np.array([0.5, 0.0, 0.0]))
+    t1 = t + np.array([0.5, 0.0, 0.0]) * (np.arange(n + 1) < n)[:, None]  # the cluster drove 0.5 m
+    for keep, expect_x in ((False, 20.0), (True, 0.5)):
+        mcl = NdtMcl(ndt_map, MclConfig(init="fixed", mode_keep=keep), np.random.default_rng(0))
+        mcl._estimate(WeighedSet(R, t, w_first, float(n), 0.7, 0, False), odom0)
+        mode = mcl._estimate(WeighedSet(R, t1, w, 10.0, 0.7, 0, False), odom1)
+        assert abs(mode.T_map_base[0, 3] - expect_x) < 0.1, (keep, mode.T_map_base[:3, 3])
+
+
+def test_prior_keep_loses_a_lock_on_a_look_alike_system_1_disagrees_with(ndt_map: NdtMap, winter: Drive) -> None:
+    """Started `localised` on the look-alike 20 m behind the truth (score floor off): without prior_keep the
+    wrong lock is kept throughout; with it System 1's disagreement grows as priors accumulate and makes it
+    `lost`, and nothing wrong is `localised` after that."""
+    start = 160
+    T0 = winter.T_map_base[start]
+
+    def run(keep: bool) -> tuple[list[str], list[float]]:
+        rng = np.random.default_rng(start)
+        cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=1.75, prior_keep=keep)
+        mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
+        mcl.initialise_pose(make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0]))
+        st, er = [], []
+        for k in range(start, start + 30):
+            s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+            st.append(est.status)
+            er.append(winter.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+        return st, er
+
+    st, er = run(False)
+    assert st == ["localised"] * 30 and sum(e > 15.0 for e in er) >= 25
+    st, er = run(True)
+    assert "lost" in st[:20], st
+    lost_at = st.index("lost")
+    assert not [(i, round(e, 1)) for i, (s, e) in enumerate(zip(st, er, strict=True))
+                if i > lost_at and s == "localised" and e > 0.75]

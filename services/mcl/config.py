@@ -89,7 +89,7 @@ class MclConfig(ServiceConfig):
     mode_radius_m: float = Field(default=1.5, gt=0,
                                  description="the estimate averages the particles this close to the dominant mode")
     mode_keep: bool = Field(
-        default=False,
+        default=True,
         description="the estimate's mode is the heavier of the mode at the heaviest particle and the mode at the "
                     "last estimate carried by odometry (False: the heaviest particle's, the original rule). Why: "
                     "while converging one fresh seed on a look-alike can be the heaviest particle and the "
@@ -102,43 +102,46 @@ class MclConfig(ServiceConfig):
     localised_yaw_deg: float = Field(default=8.0, gt=0, description="... and the yaw spread (1σ) < this")
     localised_min_score: float = Field(
         default=0.6, ge=0, lt=1,
-        description="declare and keep `localised` only while the best particle explains at least this fraction "
-                    "of the scan (Estimate.score; below it for lost_patience updates: lost; 0: off); hyloc's "
+        description="declare `localised` only while the best particle explains at least this fraction "
+                    "of the scan (Estimate.score; keeping it: lost_min_score; 0: off); hyloc's "
                     "choice: 0.8 x the median exact score at ground truth on the simulated worlds (0.75); "
                     "bench/localise.py prints that map-consistent score to calibrate it on other data")
     localised_prior_sigma: float = Field(
-        default=0.0, ge=0,
+        default=1.75, ge=0,
         description="declare `localised` only while the dominant mode agrees with System 1: the mean of the last "
                     "prior_window priors' x/y offsets from the mode (carried to each prior's scan by odometry), "
                     "whitened by the covariance the seeds are drawn from, is within this many σ (0: off). Why: "
                     "among repeated structure (the yard's container rows, 21 m apart) a wrong but tight cluster "
                     "explains the scan as well as the truth, so no spread or score test can tell them apart; only "
                     "System 1's global information can. A tight mode that stays outside it for lost_patience "
-                    "updates is dropped (re-seeded from System 1)")
+                    "updates is dropped (re-seeded from System 1). hyloc's choice, bench/localise.py: right "
+                    "declarations <= 1.3σ, the yard's wrong ones >= 2.3σ")
     prior_keep: bool = Field(
-        default=False,
+        default=True,
         description="also keep `localised` only while System 1 agrees (beyond localised_prior_sigma for "
                     "lost_patience updates: lost, as a collapsed score). Why: a look-alike can pass the declaring "
                     "test with few priors; System 1's disagreement grows as they accumulate")
     prior_drop_after: int = Field(
-        default=0, ge=0,
+        default=10, ge=0,
         description="drop (re-seed) a mode holding >= half the weight that stays beyond localised_prior_sigma "
                     "for this many updates, tight or not (0: only tight ones, after lost_patience). Why: on the "
                     "yard a look-alike row that never gets quite tight held the set for all 140 updates")
     prior_window: int = Field(default=10, ge=5,
                               description="priors (scans) the System 1 agreement averages over (>= core.PRIOR_MIN)")
     confirm_sharp: bool = Field(
-        default=False,
+        default=True,
         description="publish `localised` only once a sharp (exact) score of the tight mode reaches "
                     "localised_min_score; meanwhile the filter tracks as localised but reports `converging`, and "
                     "a candidate that stays under the floor is dropped quietly (re-seeded). Why: the declaring "
                     "test sees the annealed score, which a wrong mode a few metres off passes as well as the "
                     "right one; the exact score, a few updates later, tells them apart")
     lost_min_score: float | None = Field(
-        default=None, ge=0, lt=1,
-        description="the floor to keep `localised` (None: localised_min_score, the floor to declare). Lower than "
-                    "the declaring floor: a hysteresis, so a right lock on a route the map saw only partly "
-                    "(the exact score sinks slowly there) is not thrown away")
+        default=0.35, ge=0, lt=1,
+        description="the floor to keep `localised` once the lock has shown a sharp score over localised_min_score "
+                    "(None: localised_min_score throughout). Lower than the declaring floor: a hysteresis (a "
+                    "given pose must prove itself first), so a right lock on a route the map saw only partly "
+                    "(the exact score sinks slowly there, to 0.40-0.46 on the small world) is not thrown away; the "
+                    "kidnap is the relative fall's (lost_score_ratio) job")
     lost_score_ratio: float = Field(
         default=0.8, gt=0, lt=1,
         description="lost when the best score falls below this fraction of its running value while localised")

@@ -50,11 +50,27 @@ dominant mode's position spread, 1σ along its largest axis, < localised_spread_
 localised_yaw_deg, it holds >= localised_mode_weight of the weight and the best particle explains at least
 localised_min_score of the scan, for localised_after updates in a row; `initialise_pose` starts localised),
 `lost` (while localised, for lost_patience updates in a row: the best particle's score fell below
-lost_score_ratio × its running value (a sudden fall: kidnap) or below localised_min_score (a wrong but tight
-cluster: its own score sets its running value, so the relative test cannot see it, an absolute floor can);
-or the mode spread beyond lost_spread_m). The running value starts at the first sharp score after localising
-(smoothing <= SHARP_SMOOTHING_M; a smoothed one starts it too high and the sharp ones then look like a fall)
-and follows the score (×0.9 + 0.1 per update) unless it fell.
+lost_score_ratio × its running value (a sudden fall: kidnap) or below the keeping floor lost_min_score (a
+wrong but tight cluster: its own score sets its running value, so the relative test cannot see it, an
+absolute floor can); or the mode spread beyond lost_spread_m). The running value starts at the first sharp
+score after localising (smoothing <= SHARP_SMOOTHING_M; a smoothed one starts it too high and the sharp ones
+then look like a fall) and follows the score (×0.9 + 0.1 per update) unless it fell.
+
+What makes `localised` a flag a robot can act on (bench/localise.py on the small and the yard worlds,
+bench/RESULTS.md; each an MclConfig option):
+- System 1 agreement (localised_prior_sigma, prior_window): the mean of the last priors' x/y offsets from the
+  mode, each prior carried to its own scan by odometry and whitened by the covariance seeds are drawn with,
+  must lie within localised_prior_sigma σ to declare (and, prior_keep, to keep) `localised`; a mode System 1
+  keeps disagreeing with is dropped and re-seeded (prior_drop_after). Among repeated structure (container
+  rows 21 m apart) a wrong cluster explains the scan as well as the truth: no score or spread test can tell,
+  System 1's global view can, averaged over scans (its per-scan error is large, its mean is not);
+- confirm_sharp: a tight mode is tracked as localised at once (sharper score) but published only when an exact
+  score reaches localised_min_score (the declaring test saw the annealed score, which a mode metres off
+  passes too); a candidate that stays below it is dropped quietly (`converging`, re-seeded);
+- a lower floor to keep than to declare (lost_min_score): a right lock on a route the map saw only in part
+  scores 0.40-0.46 exact, under the declaring floor; the kidnap is the relative fall's job;
+- mode_keep: the estimate follows the heavier of the heaviest particle's mode and the last estimate's mode
+  carried by odometry, so one fresh seed on a look-alike does not move the published pose for an update.
 Lost triggers re-seeding: in `gp`/`fixed` the next update starts from its seed alone; `uniform`
 re-initialises over the explored positions; `pose` goes on converging from its set (nothing to re-seed
 from) until `reset`.
@@ -271,6 +287,9 @@ class NdtMcl:
         # tracking: the filter works as localised (sharper score, n_eff gate); published as `localised` once
         # confirmed (at once unless confirm_sharp: then after a sharp score >= localised_min_score)
         self._tracking = False
+        # proven: this lock has shown a sharp score >= localised_min_score; only then does the lower keeping
+        # floor lost_min_score apply (a hysteresis: in above the upper floor, out below the lower one)
+        self._proven = False
         self._last_odom: F64 | None = None
         self._ref_score: float | None = None
         self._collapsed = 0
@@ -283,6 +302,12 @@ class NdtMcl:
         # System 1's recent priors: (T_odom_base (4, 4) at their scan, x/y position (2,) in map, the (2, 2)
         # whitening L⁻¹ of the x/y covariance seeds are drawn with); for the agreement test (prior_offset_sigma)
         self._priors: deque[tuple[F64, F64, F64]] = deque(maxlen=self.cfg.prior_window)
+
+    @property
+    def tracking(self) -> bool:
+        """Whether the filter works as localised (sharper score, n_eff gate, no screening): `localised`, or a
+        candidate on probation (MclConfig.confirm_sharp) that is still reported `converging`."""
+        return self._tracking
 
     @property
     def n_particles(self) -> int:
@@ -301,7 +326,7 @@ class NdtMcl:
         self._set(*sample_gaussian(np.asarray(T_map_base, float), pc, oc, c.n_sys2, self.rng))
         self._n_target = c.n_sys2
         self.status = "localised"
-        self._tracking = True
+        self._tracking, self._proven = True, False
         self._ref_score = None
 
     def initialise_uniform(self) -> None:
@@ -533,8 +558,10 @@ class NdtMcl:
                 self._ref_score = best  # (a smoothed one would set it too high, and the sharp ones "collapse")
             ref = self._ref_score
             dropped = ref is not None and best < cfg.lost_score_ratio * ref  # a sudden fall (kidnap)
-            # a candidate on probation must reach the declaring floor; a confirmed lock keeps the lower one
-            collapsed = dropped or best < (keep_floor if confirmed else cfg.localised_min_score)
+            # a lock keeps the lower floor only once proven (a sharp score over the declaring floor): a candidate
+            # on probation, or a given pose (initialise_pose) that never scored that well, keeps the upper one
+            collapsed = dropped or best < (keep_floor if self._proven else cfg.localised_min_score)
+            self._proven = self._proven or (sharp and best >= cfg.localised_min_score)
             # System 1 disagrees with the lock (prior_keep): a look-alike that passed the declaring test
             collapsed = collapsed or (cfg.prior_keep and cfg.localised_prior_sigma > 0
                                       and prior_offset > cfg.localised_prior_sigma)
@@ -544,7 +571,7 @@ class NdtMcl:
             if self._collapsed >= cfg.lost_patience or spread > cfg.lost_spread_m:
                 # a candidate never published is rejected quietly (`converging`): there was no lock to lose
                 self.status = "lost" if confirmed else "converging"
-                self._tracking = False
+                self._tracking = self._proven = False
                 self._reseed = cfg.init != "pose"
                 self._ref_score = None
                 self._collapsed = 0
@@ -565,7 +592,7 @@ class NdtMcl:
             self._disagree = 0
         self._tight = self._tight + 1 if tight else 0
         if self._tight >= cfg.localised_after:
-            self._tracking = True
+            self._tracking, self._proven = True, False
             self.status = "converging" if cfg.confirm_sharp else "localised"
             self._ref_score = None  # this update's score was annealed; the first sharp one sets the reference
             self._collapsed = 0
