@@ -579,8 +579,10 @@ class NdtMcl:
                 self.status = "localised"
             return
         shape = self._tight_shape(mode, best)
-        # without evidence (too few priors, nan) nothing is declared: the comparison is False for nan
-        disagrees = cfg.localised_prior_sigma > 0 and not prior_offset <= cfg.localised_prior_sigma
+        # gp/fixed (the modes with System 1): without evidence (too few priors, nan) nothing is declared (the
+        # comparison is False for nan); `pose` and `uniform` have no System 1 to agree with
+        gated = cfg.localised_prior_sigma > 0 and cfg.init in ("gp", "fixed")
+        disagrees = gated and not prior_offset <= cfg.localised_prior_sigma
         tight = shape and not disagrees  # tight but System 1 disagrees (a look-alike): not declared
         # a mode System 1 persistently disagrees with is dropped (re-seeded): tight, after lost_patience
         # updates; any mode holding half the weight, after prior_drop_after (0: off)
