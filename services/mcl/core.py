@@ -572,6 +572,8 @@ class NdtMcl:
                 # a candidate never published is rejected quietly (`converging`): there was no lock to lose
                 self.status = "lost" if confirmed else "converging"
                 self._tracking = self._proven = False
+                if confirmed:  # a lock lost (a kidnap): odometry no longer links the past priors to the present
+                    self._priors.clear()
                 self._reseed = cfg.init != "pose"
                 self._ref_score = None
                 self._collapsed = 0
