@@ -72,7 +72,7 @@ REPLAYED_KEYS = ["hyloc/*/lidar/points", "hyloc/*/odom", "hyloc/*/gp/seed"]
 # ------------------------------------------------------------------ the kidnap recording's plan
 KIDNAP_FRAMES_BEFORE = 32  # session frames 0..31, then the jump
 KIDNAP_SKIP = 108  # frames skipped at the jump (frame 32 -> 140: about 17 m ahead on the route)
-KIDNAP_SCANS = 60  # scans in all
+KIDNAP_SCANS = 90  # scans in all (the localised flag waits for an exact score and System 1: re-localising takes ~30)
 SEEDLESS = 2  # scans without a seed at the start: `initialising`
 SEED_RNG = 5  # the seeds' noise
 SEED_SIGMA_XY_M, SEED_SIGMA_Z_M, SEED_SIGMA_YAW_RAD = 10.0, 0.5, 0.3
