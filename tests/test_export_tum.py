@@ -51,6 +51,19 @@ def own_errors() -> dict[int, float]:
     return dict(zip(stamps, trans.tolist(), strict=True))
 
 
+def recorded_counts() -> tuple[int, int, int]:
+    """(ground-truth poses, estimates with a pose, estimates without one) in the recording, counted from it
+    (the regression set is regenerated after filter changes: its length is not a constant of this test)."""
+    n_gt = n_pose = n_none = 0
+    for rec in read_recording(RECORDING, keys=[topics.key(topics.GROUND_TRUTH), topics.key(topics.MCL_POSE)]):
+        m = decode_message(rec.payload)
+        if isinstance(m, PoseStamped):
+            n_gt += 1
+        elif isinstance(m, PoseEstimate):
+            n_pose, n_none = (n_pose + 1, n_none) if m.T_map_base is not None else (n_pose, n_none + 1)
+    return n_gt, n_pose, n_none
+
+
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     d = tmp_path_factory.mktemp("tum")
@@ -63,10 +76,12 @@ def exports(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 def test_tum_files_hold_the_recorded_poses(exports: tuple[Path, Path]) -> None:
     gt_path, est_path = exports
     errors = own_errors()
+    n_gt, n_pose, n_none = recorded_counts()
+    assert n_none >= 1 and n_pose > 20  # the initialising estimates have no pose and are left out
     stamps, rows = read_tum(est_path)
-    assert list(stamps) == sorted(errors) and len(stamps) == 58  # the 2 initialising estimates have no pose
+    assert list(stamps) == sorted(errors) and len(stamps) == n_pose
     gt_stamps, gt_rows = read_tum(gt_path)
-    assert len(gt_stamps) == 60 and np.all(np.diff(gt_stamps) > 0)
+    assert len(gt_stamps) == n_gt and np.all(np.diff(gt_stamps) > 0)
     at = {int(t): r for t, r in zip(gt_stamps, gt_rows, strict=True)}
     got = np.array([np.linalg.norm(r[:3] - at[int(t)][:3]) for t, r in zip(stamps, rows, strict=True)])
     np.testing.assert_allclose(got, [errors[t] for t in sorted(errors)], atol=1e-8)
@@ -123,8 +138,8 @@ def test_a_message_on_the_wrong_key_is_not_exported(tmp_path: Path, capsys: pyte
         w.write(key, stray.encode(), stray.encoding(), rec.log_time_ns + 1)
     assert export_main(["tum", str(src), "--key", "mcl/pose", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "export tum: 58 poses" in printed and "failed to decode 1)" in printed, printed
+    assert f"export tum: {recorded_counts()[1]} poses" in printed and "failed to decode 1)" in printed, printed
     assert (f"in.mcap: {key}: 1 message(s) failed to decode, first: PoseEstimate.schema: expected 'PoseEstimate', "
             "found 'PoseStamped'") in caplog.text, caplog.text  # the warning names the file, the key and why
     stamps, _ = read_tum(out)
-    assert list(stamps) == sorted(own_errors())  # the 58 estimates with a pose, not the stray ground truth
+    assert list(stamps) == sorted(own_errors())  # the estimates with a pose, not the stray ground truth
