@@ -201,14 +201,18 @@ def feature_step(net: PoseNet, opt: torch.optim.Optimizer, feats: torch.Tensor, 
 
 @torch.no_grad()
 def init_inducing_points(net: PoseNet, frames: FrameSet, train_idx: NDArray[np.int64], crop_px: int,
-                         device: torch.device, labels: bool = False) -> None:
+                         device: torch.device, labels: bool = False, train_feats: torch.Tensor | None = None) -> None:
     """Stage 2 starts with the inducing points at features of training frames (candidates: up to 4 M evenly
     spaced ones; `PoseNet.init_gp` spreads M of them by farthest-point sampling); labels: their outputs start
-    at the frames' true positions, else at the stage-1 head's predictions."""
+    at the frames' true positions, else at the stage-1 head's predictions. train_feats: the features of every
+    frame of train_idx when the caller has them already (stage 2 on cached features), so none is computed twice."""
     n = min(len(train_idx), 4 * net.cfg.inducing_points)
-    pick = train_idx[np.linspace(0, len(train_idx) - 1, n).round().astype(np.int64)]
+    rows = np.linspace(0, len(train_idx) - 1, n).round().astype(np.int64)
+    pick = train_idx[rows]
     positions = torch.from_numpy(frames.T_map_base[pick, :3, 3]) if labels else None
-    net.init_gp(frame_features(net, frames, pick, crop_px, device), positions_m=positions)
+    feats = train_feats[torch.from_numpy(rows)] if train_feats is not None else frame_features(
+        net, frames, pick, crop_px, device)
+    net.init_gp(feats, positions_m=positions)
 
 
 def run_meta(cfg: GpTrainConfig, extra: dict[str, Any], net: PoseNet, stage: int, epoch: int, complete: bool,
@@ -265,18 +269,20 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
         start = epoch0 if stage == stage0 else (0 if stage > stage0 else n_ep)
         if start >= n_ep:
             continue
-        if stage == 2 and start == 0:
-            stage_param_groups(net, 2, cfg)
-            init_inducing_points(net, frames, train_idx, cfg.crop_px, di.device, labels=cfg.gp_init == "labels")
-        opt = make_optimizer(net, stage, cfg)
-        if opt_state is not None and stage == stage0 and start > 0:
-            opt.load_state_dict(opt_state)
         cached = stage == 2 and network_frozen_in_stage2(cfg)
         if cached:
             # The network is fixed: the GP head trains on the centre-crop features of every training frame,
             # computed once. Every DDP process takes the same full batches (a few ms each), so the processes
             # stay equal without a gradient exchange and the result does not depend on their number.
             feats = frame_features(net, frames, train_idx, cfg.crop_px, di.device)
+        if stage == 2 and start == 0:
+            stage_param_groups(net, 2, cfg)
+            init_inducing_points(net, frames, train_idx, cfg.crop_px, di.device, labels=cfg.gp_init == "labels",
+                                 train_feats=feats if cached else None)
+        opt = make_optimizer(net, stage, cfg)
+        if opt_state is not None and stage == stage0 and start > 0:
+            opt.load_state_dict(opt_state)
+        if cached:
             targets = net.to_norm(torch.from_numpy(frames.T_map_base[train_idx, :3, 3]).float().to(di.device))
             rows_per_step = 2 * (scfg.batch_size or cfg.batch_size)  # a pair is two frames
             steps_per_epoch = math.ceil(len(feats) / rows_per_step)
