@@ -40,6 +40,9 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 BAD_LOG_PERIOD_S = 10.0  # a flood of bad messages on one key logs once per this, with the count
+# The largest legitimate message is a scan: an HDL-32E revolution (NCLT's lidar) is <= ~70 000 points at 14 bytes
+# on the wire, ~1 MB; 8 MiB leaves 8x margin (a 128-beam lidar's 262 144-point scan is 3.7 MB).
+DEFAULT_MAX_MESSAGE_BYTES = 8 * 2**20
 
 T = TypeVar("T")
 
@@ -53,6 +56,8 @@ class BusConfig(BaseModel):
     bus_config: str | None = Field(None, description="Zenoh JSON5 config file replacing the defaults")
     cfg: list[str] = Field(default_factory=list, description="KEY:VALUE overrides, VALUE in JSON5")
     robot: str = topics.DEFAULT_ROBOT
+    max_message_bytes: int = Field(DEFAULT_MAX_MESSAGE_BYTES, gt=0, description=(
+        "a typed subscription refuses (counts bad, logs) a larger payload before decoding it"))
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -331,11 +336,14 @@ class Subscription:
 class TypedDecoder(Generic[T]):
     """Decodes payloads with `decode` (e.g. `Odometry.decode`); a DecodeError is counted in the service's
     `bad` counter and logged, once per key and at most every `period_s` (with how many were not logged),
-    and gives None: a node logs a bad message, counts it, and goes on (DESIGN §4)."""
+    and gives None: a node logs a bad message, counts it, and goes on (DESIGN §4). A payload over
+    `max_bytes` (None: no limit) is refused the same way before it is decoded, so a flood of huge
+    messages costs no decoding."""
 
     def __init__(self, decode: Callable[[bytes], T], stats: ServiceStats, *, period_s: float = BAD_LOG_PERIOD_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, max_bytes: int | None = None) -> None:
         self._decode = decode
+        self.max_bytes = max_bytes
         self._stats = stats
         self._period_s = period_s
         self._clock = clock
@@ -344,6 +352,11 @@ class TypedDecoder(Generic[T]):
         self._lock = threading.Lock()
 
     def __call__(self, rec: Received) -> T | None:
+        if self.max_bytes is not None and len(rec.payload) > self.max_bytes:
+            self._stats.count_bad()
+            self._log(rec.key, DecodeError(f"oversize: {len(rec.payload)} bytes > limit {self.max_bytes} bytes "
+                                           "(bus max_message_bytes), not decoded"))
+            return None
         try:
             return self._decode(rec.payload)
         except DecodeError as e:
@@ -485,9 +498,11 @@ class Bus:
 
         With `handler`: called as handler(msg, rec) for every good message on the Zenoh thread (capacity
         defaults to 0: no queue). Without: messages queue (capacity default 1024) for `get()`. Either way
-        a payload that does not decode is counted in `stats.bad`, logged rate-limited per key, and skipped.
+        a payload that does not decode, or is over the bus config's max_message_bytes, is counted in
+        `stats.bad`, logged rate-limited per key, and skipped.
         """
-        decoder: TypedDecoder[T] = TypedDecoder(_decoder_of(schema), self.stats)
+        decoder: TypedDecoder[T] = TypedDecoder(_decoder_of(schema), self.stats,
+                                                max_bytes=self.config.max_message_bytes)
         if handler is None:
             sub = self.subscribe(key_expr, capacity=1024 if capacity is None else capacity, **kwargs)
             return TypedSubscription(sub, decoder)

@@ -11,6 +11,11 @@ Decoding validates everything: garbage, a wrong schema, a wrong version, a missi
 dtype or shape raise `DecodeError` naming the schema and field. Keys the decoder does not know are
 ignored, so a later minor addition of a field does not break old readers (fields are added, never
 renamed; a breaking change bumps the version).
+
+Values a decoded message guarantees (tests/test_decoder_fuzz.py fuzzes every type for them): integers
+in int64 (stamps and counts >= 0); float scalars, poses and float arrays finite — except the points of
+a PointCloud, where a non-finite point is a lidar's "no return" that the consumers drop and count (bev,
+mcl); checking them here would cost a pass over every scan and drop the whole scan for one point.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from common.errors import DecodeError
 from common.geometry import Pose
 
 HEADER_KEYS = ("schema", "version", "stamp_ns", "seq", "frame_id")
+INT64_LIMIT = 2**63
 STATUS_VALUES = ("initialising", "converging", "localised", "lost")
 
 M = TypeVar("M", bound="Message")
@@ -46,6 +52,7 @@ class ArraySpec:
     dtype: str
     shape: tuple[int | str, ...]
     optional: bool = False
+    finite: bool = True  # float arrays: reject NaN/inf on decode (PointCloud.points opts out, see above)
 
 
 @dataclass(frozen=True)
@@ -68,8 +75,8 @@ class EventsSpec:
 Spec = ArraySpec | ScalarSpec | PoseSpec | EventsSpec
 
 
-def _arr(dtype: str, *shape: int | str, optional: bool = False) -> Any:
-    return field(metadata={"spec": ArraySpec(dtype, tuple(shape), optional)})
+def _arr(dtype: str, *shape: int | str, optional: bool = False, finite: bool = True) -> Any:
+    return field(metadata={"spec": ArraySpec(dtype, tuple(shape), optional, finite)})
 
 
 def _scalar(kind: type, default: Any = dataclasses.MISSING, choices: tuple[Any, ...] | None = None,
@@ -108,13 +115,18 @@ def decode_array(obj: Any, where: str) -> NDArray[Any]:
         raise DecodeError(f"{where}: unknown dtype {dt!r}") from e
     if dtype.kind not in "biuf" or dtype.byteorder == ">":
         raise DecodeError(f"{where}: expected a little-endian numeric dtype, found {dt!r}")
-    if not all(isinstance(s, int) and s >= 0 for s in shape):
-        raise DecodeError(f"{where}: shape must be non-negative ints, found {shape!r}")
+    # bool is an int to Python but not a size; numpy refuses more than 64 dims and sizes past intp
+    if len(shape) > 32 or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**62
+                                  for s in shape):
+        raise DecodeError(f"{where}: shape must be at most 32 non-negative ints, found {shape!r}")
     n = math.prod(shape)
     if len(data) != n * dtype.itemsize:
         raise DecodeError(f"{where}: shape {tuple(shape)} of {dt} needs {n * dtype.itemsize} bytes, "
                           f"found {len(data)}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    except ValueError as e:  # an empty array with a dimension numpy cannot index, e.g. (0, 2**61, 2**61)
+        raise DecodeError(f"{where}: shape {tuple(shape)} is not a numpy array shape ({e})") from e
 
 
 def encode_pose(p: Pose) -> dict[str, Any]:
@@ -129,11 +141,13 @@ def decode_pose(obj: Any, where: str) -> Pose:
             or not all(isinstance(v, float | int) and not isinstance(v, bool) for v in pos + ori)):
         raise DecodeError(f"{where}: expected position [3 floats] and orientation [4 floats x, y, z, w], "
                           f"found {pos!r} and {ori!r}")
-    q = np.asarray(ori, dtype=np.float64)
-    norm = float(np.linalg.norm(q))
-    if not math.isfinite(norm) or abs(norm - 1.0) > 1e-3 or not all(math.isfinite(v) for v in pos):
+    norm = math.hypot(*(float(v) for v in ori))  # hypot: no overflow warning on 1e200s
+    if not math.isfinite(norm) or abs(norm - 1.0) > 1e-3:
         raise DecodeError(f"{where}: orientation must be a finite unit quaternion, found norm {norm:.6g}")
-    return Pose(np.asarray(pos, dtype=np.float64), q)
+    position = np.asarray(pos, dtype=np.float64)
+    if not np.all(np.isfinite(position)):
+        raise DecodeError(f"{where}: position must be finite, found {pos!r}")
+    return Pose(position, np.asarray(ori, dtype=np.float64))
 
 
 def _describe(obj: Any) -> str:
@@ -256,6 +270,9 @@ class Message:
                 if arr.dtype != np.dtype(spec.dtype):
                     raise DecodeError(f"{where}: expected dtype {np.dtype(spec.dtype).str}, found {arr.dtype.str}")
                 _check_shape(arr, spec, sizes, where, DecodeError)
+                if spec.finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+                    bad = int(arr.size - np.count_nonzero(np.isfinite(arr)))
+                    raise DecodeError(f"{where}: expected finite values, found {bad} NaN/inf of {arr.size}")
                 kwargs[f.name] = arr
             elif isinstance(spec, PoseSpec):
                 kwargs[f.name] = None if raw is None and spec.optional else decode_pose(raw, where)
@@ -295,6 +312,12 @@ def _check_scalar(value: Any, spec: ScalarSpec, where: str, exc: type[Exception]
         if kind is float else isinstance(value, kind)
     if not ok:
         raise exc(f"{where}: expected {kind.__name__}, found {type(value).__name__} {value!r}")
+    # on decode only (a publisher is not made to crash on its own message; its subscribers refuse it):
+    # counts and stamps are int64 downstream (numpy, MCAP), float scalars finite
+    if exc is DecodeError and kind is int and not 0 <= value < INT64_LIMIT:
+        raise exc(f"{where}: expected an int in [0, 2**63), found {value!r}")
+    if exc is DecodeError and kind is float and value is not None and not math.isfinite(value):
+        raise exc(f"{where}: expected a finite float, found {value!r}")
     if spec.choices is not None and value not in spec.choices:
         raise exc(f"{where}: expected one of {list(spec.choices)}, found {value!r}")
 
@@ -307,8 +330,10 @@ def _check_header(obj: Any, name: str) -> dict[str, Any]:
             raise DecodeError(f"{name}.{key}: missing header field")
         if not isinstance(obj[key], kind) or isinstance(obj[key], bool):
             raise DecodeError(f"{name}.{key}: expected {kind.__name__}, found {type(obj[key]).__name__}")
-    if obj["stamp_ns"] < 0:
-        raise DecodeError(f"{name}.stamp_ns: expected a non-negative int, found {obj['stamp_ns']}")
+    if not 0 <= obj["stamp_ns"] < INT64_LIMIT:
+        raise DecodeError(f"{name}.stamp_ns: expected an int in [0, 2**63), found {obj['stamp_ns']}")
+    if not -INT64_LIMIT <= obj["seq"] < INT64_LIMIT:
+        raise DecodeError(f"{name}.seq: expected an int64, found {obj['seq']}")
     return obj
 
 
@@ -346,7 +371,7 @@ class PointCloud(Message):
 
     SCHEMA = "PointCloud"
     DEFAULT_FRAME = "base_link"
-    points: NDArray[np.float32] = _arr("<f4", "N", 3)
+    points: NDArray[np.float32] = _arr("<f4", "N", 3, finite=False)  # NaN: no return (consumers drop it)
     intensity: NDArray[np.uint8] = _arr("|u1", "N")
     ring: NDArray[np.uint8] = _arr("|u1", "N")
 
