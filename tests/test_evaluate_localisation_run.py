@@ -123,7 +123,7 @@ def test_a_kidnap_is_detected_and_relocalised(tiny: TinySim) -> None:
 
 
 #: keys of table2.json / attempts.jsonl that say how the run went (workers, folder), not what it found
-RUN_KEYS = ("cpu_s", "seconds", "workers", "out")
+RUN_KEYS = ("cpu_s", "seconds", "workers", "out", "resume")
 
 
 def strip_timings(doc: Any) -> Any:
@@ -182,6 +182,54 @@ def test_the_command_writes_table2(two_runs: tuple[Path, Path], tiny: TinySim) -
     for png in ("table2_time_per_session.png", "table2_time_cdf.png"):
         assert (out / png).stat().st_size > 5_000
     assert doc["config"]["world_id"] == world_id(tiny.root, load_split(tiny.split))
+
+
+def test_an_interrupted_run_resumes_to_the_same_table(two_runs: tuple[Path, Path], tiny: TinySim, model: Path,
+                                                      monkeypatch: pytest.MonkeyPatch,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """Killed after 5 of 13 runs (Ctrl-C in the middle of the 6th), the journal holds the 5; `--resume` runs
+    only the other 8 and the table equals the uninterrupted one's; a journal of another run is refused."""
+    import services.evaluate.localisation as loc
+
+    out = two_runs[0].parent / "resumed"
+    args = ["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map", str(tiny.map_path),
+            "--model", str(model), "--methods", "gp,fixed,uniform,sc", "--attempts", "3", "--uniform-attempts", "1",
+            "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers", "1", "--seed", "4", "-o",
+            str(out), "--config", str(two_runs[0].parent / "cfg.json"), "--no-progress"]
+    real_run_task, ran = loc.run_task, []
+
+    def interrupted_after_5(spec: Any, max_updates: int) -> Any:
+        if len(ran) == 5:
+            raise KeyboardInterrupt
+        ran.append((spec.index, spec.method))
+        return real_run_task(spec, max_updates)
+
+    monkeypatch.setattr(loc, "run_task", interrupted_after_5)
+    assert evaluate_main(args) == 130  # Ctrl-C's exit status
+    journal = out / "attempts.partial.jsonl"
+    lines = journal.read_text().splitlines()
+    assert len(lines) == 1 + 5 and not (out / "table2.json").exists()
+    with journal.open("a") as f:
+        f.write(lines[-1][: len(lines[-1]) // 2])  # a line torn by the kill: dropped, its attempt runs again
+
+    def counted(spec: Any, max_updates: int) -> Any:
+        ran.append((spec.index, spec.method))
+        return real_run_task(spec, max_updates)
+
+    monkeypatch.setattr(loc, "run_task", counted)
+    assert evaluate_main([*args, "--resume"]) == 0
+    assert len(ran) == 13 and len(set(ran)) == 13  # 5 before the interruption, the other 8 after it
+    a, b = (json.loads((p / "table2.json").read_text()) for p in (two_runs[0], out))
+    assert strip_timings(a) == strip_timings(b) and b["config"]["seconds"]["runs_resumed"] == 5
+    assert not journal.exists()  # attempts.jsonl holds them all now
+
+    journal.write_text(lines[0] + "\n")
+    seed5 = [*args, "--resume"]
+    seed5[seed5.index("--seed") + 1] = "5"
+    capsys.readouterr()
+    assert evaluate_main(seed5) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(journal) in err[0] and "another run" in err[0]
 
 
 def test_another_worlds_map_or_model_is_refused(tiny: TinySim, tmp_path: Path,

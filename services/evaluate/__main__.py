@@ -42,6 +42,8 @@ optionally on the first --uniform-attempts), sc (fixed mode seeded by Scan Conte
 Times are CPU seconds on one thread per worker; results do not depend on --workers. OUTDIR gets table2.json
 (DESIGN §8), table2.md (the paper's rows beside), attempts.jsonl and PNGs (time per session, time CDF with
 failures censored). --kidnaps N adds N attempts that jump within the session after --kidnap-after updates.
+Every finished attempt is appended to OUTDIR/attempts.partial.jsonl at once: after an interruption, the same
+command with --resume runs only the rest (a journal of another config, map or model is refused).
 A map or model of another world is refused.
 """
 
@@ -78,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--max-updates", type=int, metavar="U", help="updates per attempt (default 140)")
     loc.add_argument("--kidnaps", type=int, metavar="N", help="extra attempts with a kidnap (default 0)")
     loc.add_argument("--kidnap-after", type=int, metavar="U", help="updates before the kidnap's jump (default 70)")
+    loc.add_argument("--resume", action="store_true", default=None,
+                     help="continue an interrupted run from OUTDIR/attempts.partial.jsonl (same config, map, model)")
     loc.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress")
     add_common_arguments(loc)
     return p
@@ -145,7 +149,7 @@ def _localisation(args: argparse.Namespace) -> int:
 
     overrides = {k: getattr(args, k) for k in ("data", "split", "map", "model", "methods", "attempts",
                                                 "uniform_attempts", "out", "workers", "seed", "max_updates",
-                                                "kidnaps", "kidnap_after", "progress")}
+                                                "kidnaps", "kidnap_after", "progress", "resume")}
     cfg = resolve_config(LocalisationEvalConfig, args, overrides)
     if maybe_dump(cfg, args):
         return 0

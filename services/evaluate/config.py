@@ -52,3 +52,5 @@ class LocalisationEvalConfig(ServiceConfig):
     sc: dict[str, Any] = Field(default_factory=dict,
                                description="ScanContextConfig overrides for method sc (bench/scancontext.py)")
     progress: bool = Field(True, description="show progress")
+    resume: bool = Field(False, description="continue an interrupted run from OUT/attempts.partial.jsonl (the "
+                         "same config, map and model; else refused)")

@@ -45,6 +45,7 @@ from services.evaluate.attempt import (
     outcome,
 )
 from services.evaluate.config import LocalisationEvalConfig
+from services.evaluate.journal import Journal, fingerprint, open_journal
 
 log = get_logger("evaluate")
 
@@ -197,27 +198,37 @@ def run_task(spec: AttemptSpec, max_updates: int) -> Outcome:
 
 
 def run_tasks(setup: WorkerSetup, tasks: Sequence[AttemptSpec], max_updates: int, workers: int,
-              progress: bool = True) -> list[Outcome]:
-    """Run every task (in this process when workers == 1, else in a spawned pool); the outcomes in task order."""
+              progress: bool = True, done: dict[int, Outcome] | None = None,
+              journal: Journal | None = None) -> list[Outcome]:
+    """Run every task not in `done` (in this process when workers == 1, else in a spawned pool), each finished
+    one appended to `journal`; the outcomes in task order."""
     from common.progress import progress_bar
 
-    out: dict[int, Outcome] = {}
-    with progress_bar(total=len(tasks), desc="attempts", unit="attempt", disable=not progress) as bar:
-        if workers == 1:
+    out: dict[int, Outcome] = dict(done or {})
+    todo = [k for k in range(len(tasks)) if k not in out]
+
+    def finished(k: int, o: Outcome) -> None:
+        out[k] = o
+        if journal is not None:
+            journal.add(k, o)
+        bar.set_postfix_str(tasks[k].method, refresh=False)
+        bar.update(1)
+
+    with progress_bar(total=len(tasks), initial=len(tasks) - len(todo), desc="attempts", unit="attempt",
+                      disable=not progress) as bar:
+        if not todo:
+            pass
+        elif workers == 1:
             init_worker(setup)
-            for k, t in enumerate(tasks):
-                out[k] = run_task(t, max_updates)
-                bar.set_postfix_str(t.method, refresh=False)
-                bar.update(1)
+            for k in todo:
+                finished(k, run_task(tasks[k], max_updates))
         else:
             # spawn: a fork would copy torch's and numba's thread pools mid-state
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_worker,
                                      initargs=(setup,)) as pool:
-                futs = {pool.submit(run_task, t, max_updates): k for k, t in enumerate(tasks)}
+                futs = {pool.submit(run_task, tasks[k], max_updates): k for k in todo}
                 for f in as_completed(futs):
-                    out[futs[f]] = f.result()
-                    bar.set_postfix_str(tasks[futs[f]].method, refresh=False)
-                    bar.update(1)
+                    finished(futs[f], f.result())
     return [out[k] for k in range(len(tasks))]
 
 
@@ -416,8 +427,16 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
                         retriever)
     log.info("evaluate localisation: %d attempts (%d kidnapped) x %s = %d runs on %d worker(s)", cfg.attempts,
              cfg.kidnaps, ",".join(cfg.methods), len(tasks), cfg.workers)
+    out = Path(cfg.out)
+    fp = fingerprint(cfg.model_dump(mode="json"), world, cfg.map, cfg.model if needs_model else None)
+    journal, done = open_journal(out, fp, tasks, cfg.resume)
+    if done:
+        log.info("evaluate localisation: resuming: %d of %d runs done in %s", len(done), len(tasks), journal.path)
     t_run = time.perf_counter()
-    outs = run_tasks(setup, tasks, cfg.max_updates, cfg.workers, cfg.progress)
+    try:
+        outs = run_tasks(setup, tasks, cfg.max_updates, cfg.workers, cfg.progress, done, journal)
+    finally:
+        journal.close(remove=False)
     t_run = time.perf_counter() - t_run
     dates = list(split.test)
     doc: dict[str, Any] = {"methods": table2(outs, cfg.methods, dates), "config": {
@@ -427,14 +446,14 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
         "model_stage": meta.get("stage"), "model_epoch": meta.get("epoch"), "bev_config": meta.get("bev_config"),
         "machine": {"cpus": os.cpu_count()},
         "seconds": {"attempts_wall": round(t_run, 2), "total_wall": round(time.perf_counter() - t_wall, 2),
-                    "attempts_cpu": round(sum(o.cpu_s for o in outs), 2)}}}
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+                    "attempts_cpu": round(sum(o.cpu_s for o in outs), 2),
+                    "runs_resumed": len(done)}}}
     (out / "table2.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out / "table2.md").write_text(table2_markdown(doc))
     with (out / "attempts.jsonl").open("w") as f:
         for o in outs:
             f.write(json.dumps(o.as_json()) + "\n")
+    journal.path.unlink()  # attempts.jsonl now holds every outcome
     main = [o for o in outs if not o.kidnapped]
     time_per_session_png(main, cfg.methods, dates, out / "table2_time_per_session.png",
                          f"Time to localise per session ({Path(cfg.data).name})")
