@@ -39,6 +39,8 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
         raise ConfigError(f"{p}: not valid {'TOML' if p.suffix == '.toml' else 'JSON'}: {e}") from e
+    except RecursionError as e:  # e.g. [[[[...: the parsers recurse per nesting level
+        raise ConfigError(f"{p}: nested too deeply to be a config file ({e})") from e
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a JSON/TOML object at the top level, found {type(data).__name__}")
     return data

@@ -87,9 +87,28 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, Any], dict[
     tensors, meta_json, sha = raw.get("tensors"), raw.get("meta_json"), raw.get("sha256")
     if not isinstance(tensors, dict) or not isinstance(meta_json, str) or not isinstance(sha, str):
         raise ModelError(f"{p}: expected tensors, meta_json and sha256 entries, found {sorted(raw)}")
+    not_tensors = sorted(str(k) for k, v in tensors.items()
+                         if not isinstance(k, str) or not isinstance(v, torch.Tensor))
+    if not_tensors:
+        raise ModelError(f"{p}: expected tensors named by strings, found other entries {not_tensors[:5]}")
     actual = digest(tensors, meta_json)
     if actual != sha:
         raise ModelError(f"{p}: SHA-256 mismatch (expected {sha} as recorded, found {actual}): "
                          "the file was modified or damaged")
-    doc = json.loads(meta_json)
-    return doc["meta"], join_tensors(doc["state"], tensors)
+    # a matching checksum proves integrity, not authorship: a file re-hashed after tampering must still
+    # have the structure save_checkpoint writes, or it is refused here rather than failing deep in a caller
+    try:
+        doc = json.loads(meta_json)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise ModelError(f"{p}: meta_json is not JSON ({type(e).__name__}: {e})") from e
+    if not isinstance(doc, dict) or not isinstance(doc.get("meta"), dict) or "state" not in doc:
+        found = {k: type(v).__name__ for k, v in doc.items()} if isinstance(doc, dict) else type(doc).__name__
+        raise ModelError(f"{p}: meta_json: expected an object with a 'meta' object and a 'state' skeleton, "
+                         f"found {found}")
+    try:
+        state = join_tensors(doc["state"], tensors)
+    except (KeyError, TypeError, ValueError, RecursionError) as e:
+        raise ModelError(f"{p}: the state skeleton does not match the tensors ({type(e).__name__}: {e})") from e
+    if not isinstance(state, dict):
+        raise ModelError(f"{p}: expected the state to be an object of named tensors, found {type(state).__name__}")
+    return doc["meta"], state

@@ -192,6 +192,7 @@ def iter_velodyne_hits(
     except OSError as e:
         raise DatasetError(f"{path}: cannot open velodyne_hits: {e.strerror or e}") from e
     try:
+        size = os.fstat(f.fileno()).st_size
         offset = 0
         while True:
             head = f.read(HITS_HEADER.size)
@@ -203,7 +204,10 @@ def iter_velodyne_hits(
             if any(m != HITS_MAGIC for m in magic):
                 raise DatasetError(f"{path}: bad packet magic at byte {offset}: expected 4 x {HITS_MAGIC}, "
                                    f"found {magic}")
-            body = f.read(n * RECORD_SIZE)
+            # checked against the file size before reading: a damaged count (up to 2**32 hits) must not make
+            # read() allocate 32 GiB (MemoryError) before the short read is noticed
+            left = size - offset - HITS_HEADER.size
+            body = f.read(n * RECORD_SIZE) if n * RECORD_SIZE <= left else f.read(max(left, 0))
             if len(body) < n * RECORD_SIZE:
                 raise DatasetError(f"{path}: truncated packet at byte {offset}: header says {n} hits, "
                                    f"found {len(body)} bytes")

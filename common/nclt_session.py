@@ -151,7 +151,7 @@ def read_pose_track(path: Path, frame_id: str, cov_path: Path | None = None
         differ = np.flatnonzero(cu[:n] != utime[:n])
         if len(cu) != len(utime) or differ.size:
             bad = int(differ[0]) if differ.size else n
-            raise DatasetError(f"{cov_path}: rows must match {path.name} ({len(utime)} rows); found "
+            raise DatasetError(f"{cov_path}: rows must match {path} ({len(utime)} rows); found "
                                f"{len(cu)} rows, first mismatch at row {bad + 1}")
         keep &= _finite_rows(cov_ned)
         cov = cov_ned_to_rep103(cov_ned[keep])

@@ -23,7 +23,6 @@ import hashlib
 import io
 import json
 import os
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -219,14 +218,15 @@ class NdtMap:
         try:
             npz = np.load(io.BytesIO(raw), allow_pickle=False)
             names = set(npz.files)
-        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
-            raise MapError(f"{p}: not an NDT map file (expected a {FORMAT} .npz archive): {e}") from e
+        except Exception as e:  # zipfile and numpy raise many types on damaged bytes (see _read)
+            raise MapError(f"{p}: not an NDT map file (expected a {FORMAT} .npz archive): "
+                           f"{type(e).__name__}: {e}") from e
         if "header" not in names:
             raise MapError(f"{p}: not an NDT map file: no 'header' array (found {sorted(names)[:6]})")
         try:
             header = json.loads(bytes(_read(npz, "header", p)).decode())
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise MapError(f"{p}: corrupt NDT map header (not JSON): {e}") from e
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError, TypeError) as e:
+            raise MapError(f"{p}: corrupt NDT map header (not JSON): {type(e).__name__}: {e}") from e
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             found = header.get("format") if isinstance(header, dict) else type(header).__name__
             raise MapError(f"{p}: expected format {FORMAT!r}, found {found!r}")
@@ -255,11 +255,14 @@ class NdtMap:
                 ijk, means = arrays[f"L{i}_ijk"], arrays[f"L{i}_means"]
                 covs, counts = arrays[f"L{i}_covs"], arrays[f"L{i}_counts"]
                 res = float(meta["resolution"])
-            except (KeyError, TypeError, ValueError) as e:
-                raise MapError(f"{p}: level {i} incomplete: missing {e}") from e
-            m = int(meta.get("n_cells", -1))
+                m = int(meta.get("n_cells", -1))
+            except (KeyError, TypeError, ValueError, AttributeError) as e:
+                raise MapError(f"{p}: level {i} incomplete or malformed: {type(e).__name__}: {e}") from e
+            if not (np.isfinite(res) and res > 0):
+                raise MapError(f"{p}: level {i}: expected a resolution > 0 m, found {res}")
             if (ijk.shape != (m, 3) or means.shape != (m, 3) or covs.shape != (m, 6) or counts.shape != (m,)
-                    or ijk.dtype != np.int32 or means.dtype != np.float64 or covs.dtype != np.float64):
+                    or ijk.dtype != np.int32 or means.dtype != np.float64 or covs.dtype != np.float64
+                    or counts.dtype != np.int32):
                 raise MapError(f"{p}: level {i}: expected {m} cells as ijk (M,3) int32, means (M,3) f8, "
                                f"covs (M,6) f8, counts (M,); found {ijk.shape} {ijk.dtype}, {means.shape} "
                                f"{means.dtype}, {covs.shape} {covs.dtype}, {counts.shape}")
@@ -267,9 +270,9 @@ class NdtMap:
         if not levels:
             raise MapError(f"{p}: the map has no levels")
         explored = arrays.get("explored_positions")
-        if explored is None or explored.ndim != 2 or explored.shape[1] != 3:
-            raise MapError(f"{p}: expected explored_positions (K, 3), found "
-                           f"{None if explored is None else explored.shape}")
+        if explored is None or explored.ndim != 2 or explored.shape[1] != 3 or explored.dtype != np.float64:
+            raise MapError(f"{p}: expected explored_positions (K, 3) f8, found "
+                           f"{None if explored is None else (explored.shape, explored.dtype.str)}")
         if expected_world_id is not None and wid != expected_world_id:
             raise MapError(f"{p}: map of world {wid!r}, expected world {expected_world_id!r} "
                            "(built from another dataset or split)")
@@ -285,5 +288,6 @@ def _digest(a: np.ndarray) -> str:
 def _read(npz: Any, name: str, p: Path) -> np.ndarray:
     try:
         return np.asarray(npz[name])
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as e:
+    except Exception as e:  # damaged bytes: BadZipFile, zlib.error, NotImplementedError (a flipped compression
+        # method), tokenize.TokenError / SyntaxError (a flipped .npy header), ValueError (pickled data), EOFError
         raise MapError(f"{p}: array {name!r} cannot be read (corrupt file): {e}") from e

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -159,6 +158,8 @@ def read_recording(path: str | Path, *, keys: Iterable[str] | None = None, start
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"{p}: recording not found")
+    if p.stat().st_size == 0:
+        raise RecordingError(f"{p}: empty file (0 bytes), expected an MCAP recording")
     with open(p, "rb") as f:
         try:
             reader = make_reader(f, validate_crcs=True)
@@ -178,11 +179,14 @@ def recording_summary(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"{p}: recording not found")
+    if p.stat().st_size == 0:
+        raise RecordingError(f"{p}: empty file (0 bytes), expected an MCAP recording")
     with open(p, "rb") as f:
         try:
             summary = make_reader(f).get_summary()
-        except (McapError, ValueError, EOFError, OSError, struct.error) as e:
-            raise RecordingError(f"{p}: cannot read MCAP summary ({e})") from e
+        except Exception as e:  # as in read_recording: the mcap library raises many types on damaged bytes
+            raise RecordingError(f"{p}: cannot read MCAP summary ({type(e).__name__}: {e}); if its writer was "
+                                 "killed, try `hyloc recording recover`") from e
     if summary is None or summary.statistics is None:
         raise RecordingError(f"{p}: MCAP has no summary statistics (unfinished? try `hyloc recording recover`)")
     st = summary.statistics
