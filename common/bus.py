@@ -4,7 +4,10 @@ subscribers, liveliness tokens, and per-service message counters.
 Config precedence: built-in defaults (peer mode, multicast scouting off, connect
 tcp/127.0.0.1:7447, listen on an ephemeral loopback port) are used when no Zenoh config file is
 given; a file (`--bus-config` or $ZENOH_CONFIG) replaces them; then $HYLOC_CONNECT / $HYLOC_LISTEN,
-then `--mode/--connect/--listen`, then `--cfg KEY:VALUE` (JSON5 values) override.
+then `--mode/--connect/--listen`, then `--cfg KEY:VALUE` (JSON5 values) override. Authentication (user/password,
+Zenoh's transport/auth/usrpwd) is applied last: `user` and `password_file` (flags or $HYLOC_ZENOH_USER /
+$HYLOC_ZENOH_PASSWORD_FILE), else the password in $HYLOC_ZENOH_PASSWORD; `dictionary_file` makes every listener
+require a login. README "Deployment and security" and config/zenoh/ show the secured deployment.
 
 Subscriptions never block the Zenoh callback thread: samples go into a bounded in-process queue;
 when it is full the sample is dropped and counted (the recorder reports those counts).
@@ -38,6 +41,7 @@ log = get_logger("bus")
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+PASSWORD_ENV = "HYLOC_ZENOH_PASSWORD"  # the password of BusConfig.user, when no password_file is given
 MODES = ("peer", "client", "router")
 BAD_LOG_PERIOD_S = 10.0  # a flood of bad messages on one key logs once per this, with the count
 # The largest legitimate message is a scan: an HDL-32E revolution (NCLT's lidar) is <= ~70 000 points at 14 bytes
@@ -58,6 +62,12 @@ class BusConfig(BaseModel):
     robot: str = topics.DEFAULT_ROBOT
     max_message_bytes: int = Field(DEFAULT_MAX_MESSAGE_BYTES, gt=0, description=(
         "a typed subscription refuses (counts bad, logs) a larger payload before decoding it"))
+    user: str | None = Field(None, description="Zenoh user/password authentication: the user this process logs in "
+                             "as (env HYLOC_ZENOH_USER); its password from password_file or $HYLOC_ZENOH_PASSWORD")
+    password_file: str | None = Field(None, description="file whose first line is the password of `user` "
+                                      "(env HYLOC_ZENOH_PASSWORD_FILE); never a flag value: ps shows those")
+    dictionary_file: str | None = Field(None, description="`user:password` lines: every listener of this process "
+                                        "then requires one of them (the secured router)")
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +82,12 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--cfg", action="append", metavar="KEY:VALUE", default=None,
                    help="Zenoh config override, e.g. --cfg 'scouting/multicast/enabled:true'")
     g.add_argument("--robot", help=f"robot name, the key prefix hyloc/<robot>/ (default {topics.DEFAULT_ROBOT})")
+    g.add_argument("--user", help="authenticate as this Zenoh user (env HYLOC_ZENOH_USER); the password comes from "
+                                  "--password-file or $HYLOC_ZENOH_PASSWORD, never from the command line")
+    g.add_argument("--password-file", metavar="FILE", help="file holding the password of --user "
+                                                         "(env HYLOC_ZENOH_PASSWORD_FILE)")
+    g.add_argument("--dictionary-file", metavar="FILE",
+                   help="user:password file; every listener of this process then requires authentication (router)")
 
 
 def _split_env(name: str) -> list[str] | None:
@@ -100,7 +116,10 @@ def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
             for ep in v:
                 _check_endpoint(ep, f"${env}")
             data[k] = v
-    for k in ("mode", "connect", "listen", "bus_config", "cfg", "robot"):
+    for env, k in (("HYLOC_ZENOH_USER", "user"), ("HYLOC_ZENOH_PASSWORD_FILE", "password_file")):
+        if os.environ.get(env):
+            data[k] = os.environ[env]
+    for k in ("mode", "connect", "listen", "bus_config", "cfg", "robot", "user", "password_file", "dictionary_file"):
         v = getattr(args, k, None)
         if v is not None:
             data[k] = v
@@ -114,6 +133,11 @@ def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
         for ep in eps:
             _check_endpoint(ep, flag)
     topics.check_name(bc.robot, "--robot")
+    for item in bc.cfg:  # a password in --cfg would show in ps and in --dump-config
+        if "password" in item.partition(":")[0].lower():
+            raise ConfigError(f"--cfg {item.partition(':')[0]}: expected no password on the command line or in the "
+                              "config (ps and --dump-config show them), found one: use --password-file or "
+                              f"${PASSWORD_ENV}")
     return bc
 
 
@@ -154,7 +178,65 @@ def zenoh_config(bc: BusConfig) -> zenoh.Config:
             conf.insert_json5(k, v)
         except Exception as e:
             raise ConfigError(f"--cfg {k}: Zenoh rejected value {v!r}: {e}") from e
+    _apply_auth(conf, bc)
     return conf
+
+
+def _config_value(conf: zenoh.Config, key: str) -> Any:
+    return json.loads(conf.get_json(key))
+
+
+def _read_password(bc: BusConfig) -> str | None:
+    """The password of `bc.user`: password_file, else $HYLOC_ZENOH_PASSWORD (it never goes through BusConfig, so
+    --dump-config cannot print it)."""
+    if bc.password_file:
+        path = Path(bc.password_file)
+        try:
+            lines = path.read_text().splitlines()
+        except OSError as e:
+            raise ConfigError(f"{path}: cannot read the Zenoh password file (password_file): {e}") from e
+        if not lines or not lines[0]:
+            raise ConfigError(f"{path}: expected the password on the first line (password_file), found nothing")
+        return lines[0]
+    return os.environ.get(PASSWORD_ENV) or None
+
+
+def _apply_auth(conf: zenoh.Config, bc: BusConfig) -> None:
+    """User/password authentication (Zenoh transport/auth/usrpwd). The user may also come from the Zenoh file.
+
+    A secured process that listens as a peer without a dictionary would let anyone who reaches its port in (peers
+    link to each other directly, around the router): refused; secured services run in client mode (no listener,
+    config/zenoh/service_secure.json5) or every listener has a dictionary."""
+    try:
+        if bc.user:
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(bc.user))
+        if bc.dictionary_file:
+            if not Path(bc.dictionary_file).is_file():
+                raise ConfigError(f"{bc.dictionary_file}: Zenoh user dictionary not found (dictionary_file)")
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(bc.dictionary_file))
+        user = _config_value(conf, "transport/auth/usrpwd/user")
+        if bc.password_file and not user:
+            raise ConfigError(f"password_file {bc.password_file}: expected a user to go with it (--user, "
+                              "$HYLOC_ZENOH_USER or transport/auth/usrpwd/user), found none")
+        if user and not _config_value(conf, "transport/auth/usrpwd/password"):
+            password = _read_password(bc)
+            if password is None:
+                raise ConfigError(f"Zenoh user {user!r}: expected a password from --password-file or "
+                                  f"${PASSWORD_ENV}, found neither")
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+        mode = _config_value(conf, "mode") or "peer"
+        if user and mode != "client" and not _config_value(conf, "transport/auth/usrpwd/dictionary_file"):
+            listen = _config_value(conf, "listen/endpoints")
+            if isinstance(listen, dict):  # Zenoh's per-mode form
+                listen = listen.get(mode)
+            if listen:
+                raise ConfigError(f"Zenoh user {user!r} in {mode} mode listening on {listen} without a "
+                                  "dictionary_file: other sessions could link to it unauthenticated; expected mode "
+                                  "client (config/zenoh/service_secure.json5) or a dictionary_file")
+    except ConfigError:
+        raise
+    except Exception as e:
+        raise ConfigError(f"bus authentication settings: Zenoh rejected them: {e}") from e
 
 
 # ---------------------------------------------------------------- counters

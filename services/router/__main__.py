@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -17,7 +18,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hyloc router",
         description="Run a Zenoh session in router mode: the rendezvous every hyloc service connects to "
                     "on this machine (default tcp/127.0.0.1:7447, loopback only). Services may start "
-                    "before or after it; they connect when it appears. Stop with Ctrl-C.")
+                    "before or after it; they connect when it appears. Stop with Ctrl-C. Secured: --bus-config "
+                    "config/zenoh/router_secure.json5 --dictionary-file USERS (README, Deployment and security).")
     add_bus_arguments(p)
     add_common_arguments(p)
     return p
@@ -25,7 +27,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    bus_cfg = resolve_bus(args, mode="router", listen=DEFAULT_ROUTER_LISTEN, connect=[])
+    # a Zenoh file (the secured router's) says where to listen; only without one the loopback default applies
+    own = {} if args.bus_config or os.environ.get("ZENOH_CONFIG") else {"listen": DEFAULT_ROUTER_LISTEN,
+                                                                        "connect": []}
+    bus_cfg = resolve_bus(args, mode="router", **own)
     if maybe_dump(None, args, bus_cfg):  # the router has no settings beyond its bus section
         return 0
     return run_router(bus_cfg)

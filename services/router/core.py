@@ -7,8 +7,18 @@ machines, real zenohd routers take its place (DESIGN §5).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 DEFAULT_ROUTER_LISTEN = ["tcp/127.0.0.1:7447"]
+ZENOH_ROUTER_LISTEN = ["tcp/[::]:7447"]  # Zenoh's own default for a router: every interface
+
+
+def listen_endpoints(value: Any) -> list[str]:
+    """The router's listen endpoints from Zenoh's `listen/endpoints` value: a list, or Zenoh's per-mode map
+    (`{router: [...], peer: [...]}`), or null (Zenoh's default)."""
+    if isinstance(value, dict):
+        value = value.get("router")
+    return list(ZENOH_ROUTER_LISTEN) if value is None else [str(v) for v in value]
 
 
 @dataclass

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from common.bus import Bus, BusConfig
+import json
+
+from common.bus import Bus, BusConfig, zenoh_config
 from common.log import get_logger
-from services.router.core import ConnectionTracker
+from services.router.core import ConnectionTracker, listen_endpoints
 
 log = get_logger("router")
 
@@ -13,7 +15,12 @@ def run_router(bus_cfg: BusConfig) -> int:
     """Serve until SIGINT/SIGTERM."""
     tracker = ConnectionTracker()
     with Bus("router", bus_cfg) as bus:
-        print(f"router: listening on {', '.join(bus_cfg.listen)} ({bus.endpoints()})", flush=True)
+        conf = zenoh_config(bus_cfg)
+        listen = listen_endpoints(json.loads(conf.get_json("listen/endpoints")))
+        auth = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+        acl = json.loads(conf.get_json("access_control/enabled"))
+        print(f"router: listening on {', '.join(listen)} (zid {bus.session.info.zid()}; authentication "
+              f"{'on' if auth else 'off'}, access control {'on' if acl else 'off'})", flush=True)
         while not bus.wait(0.5):
             info = bus.session.info
             joined, left = tracker.update([str(z) for z in info.peers_zid()] + [str(z) for z in info.routers_zid()])
