@@ -340,6 +340,14 @@ def test_secured_settings_refuse_what_would_leak(tmp_path: Path, creds: Creds, m
     assert creds.password["hyloc"] not in dump.stdout and creds.password["viewer"] not in dump.stdout
 
 
+def test_shipped_router_configs_share_one_access_control_list() -> None:
+    """router_tls.json5 repeats router_secure.json5's ACL (JSON5 has no include): they must not drift apart."""
+    acl = {f: zenoh.Config.from_file(str(ZENOH_DIR / f)).get_json("access_control")
+           for f in ("router_secure.json5", "router_tls.json5")}
+    assert acl["router_secure.json5"] == acl["router_tls.json5"]
+    assert json.loads(acl["router_secure.json5"])["default_permission"] == "deny"
+
+
 # ------------------------------------------------------------------ TLS
 def _openssl(*args: str, cwd: Path) -> None:
     r = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True, timeout=60)
