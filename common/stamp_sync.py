@@ -24,18 +24,30 @@ S = TypeVar("S")
 
 
 class OdometryBuffer:
-    """The last `capacity` odometry samples (stamp_ns, T_odom_base), in stamp order."""
+    """The last `capacity` odometry samples (stamp_ns, T_odom_base), in stamp order.
 
-    def __init__(self, capacity: int = 4096) -> None:
+    A sample older than the newest is out of order: dropped and counted. One more than `jump_back_s` older
+    is a time jump backwards (a restarted clock or replay): the buffer starts again from it (counted in
+    time_jumps_back), else the new timeline's scans would be paired with the old one's poses at their stamps,
+    or with none at all."""
+
+    def __init__(self, capacity: int = 4096, jump_back_s: float = 1.0) -> None:
         self._stamps: deque[int] = deque(maxlen=capacity)
         self._T: deque[F64] = deque(maxlen=capacity)
         self._lock = threading.Condition()
+        self._jump_back_ns = int(jump_back_s * 1e9)
         self.out_of_order = 0
+        self.time_jumps_back = 0
         self.scans_without_odometry = 0
 
     def add(self, stamp_ns: int, T_odom_base: F64) -> bool:
-        """Append a sample; False (and counted) if it is older than the newest one."""
+        """Append a sample; False (and counted) if it is older than the newest one (a time jump backwards
+        restarts the buffer instead: see the class)."""
         with self._lock:
+            if self._stamps and stamp_ns < self._stamps[-1] - self._jump_back_ns:
+                self.time_jumps_back += 1
+                self._stamps.clear()
+                self._T.clear()
             if self._stamps and stamp_ns < self._stamps[-1]:
                 self.out_of_order += 1
                 return False

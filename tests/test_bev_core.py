@@ -14,7 +14,7 @@ from pydantic import ValidationError
 from common.errors import HylocError
 from common.geometry import euler_to_matrix, make_transform
 from services.bev.config import BevConfig, Preset
-from services.bev.core import BevAccumulator, crop_scan, render_bev, render_window
+from services.bev.core import BevAccumulator, StaleScanError, crop_scan, render_bev, render_window
 
 STEP_NS = 100_000_000  # 10 Hz
 
@@ -202,14 +202,14 @@ def test_gap_jump_backwards_and_nonfinite_reset_the_window() -> None:
     assert step(STEP_NS, 0.5)[2] == 2
     reset, why, n = step(STEP_NS, 2.5)
     assert reset and n == 1 and "jump of 2.50 m" in why
-    reset, why, n = step(0, 0.1)
-    assert reset and n == 1 and "not after the previous" in why
+    with pytest.raises(StaleScanError, match="duplicate"):  # the same stamp again: rejected, window kept
+        step(0, 0.1)
     t += STEP_NS
     r = acc.update(t, pts, np.full((4, 4), np.nan))
     assert r.window_reset and r.n_scans == 1 and "non-finite" in r.reset_reason
     r = acc.update(t + STEP_NS, pts, np.eye(4))  # relative to a non-finite pose: reset again
     assert r.window_reset and "non-finite" in r.reset_reason
-    assert acc.update(t + 2 * STEP_NS, pts, np.eye(4)).n_scans == 2 and acc.resets == 5
+    assert acc.update(t + 2 * STEP_NS, pts, np.eye(4)).n_scans == 2 and acc.resets == 4
 
 
 def test_capacity_grows_and_empty_scans_count() -> None:

@@ -7,8 +7,17 @@ the window is re-expressed by ONE relative motion T_base_cur⁻¹·T_base_prev, 
 Because the window is moved step by step in float32, it drifts from a from-scratch render by float32
 rounding (≈ 1e-5 m after 10 steps at 60 m): see tests/test_bev_core.py for the bound.
 
-An odometry gap (> max_gap_s), a stamp not after the previous one, a jump (relative translation
-> max_jump_m) or a non-finite pose resets the window to the new scan alone, and the result says why.
+An odometry gap (> max_gap_s), a jump (relative translation > max_jump_m), a non-finite pose or a time
+jump backwards (a stamp more than max_gap_s before the previous scan's: a restarted clock or replay)
+resets the window to the new scan alone, and the result says why.
+
+Bad input (issue 11; counted on the accumulator, see BevCounters):
+- a scan stamped the same as the previous one (a duplicate) or at most max_gap_s before it (out of order)
+  is rejected with StaleScanError: the window is not touched (superimposing it would draw the past into the
+  present frame; resetting for it would throw away k good scans);
+- non-finite points are never drawn (the crop drops them) and are counted;
+- an empty scan (no points, or none left after the crop) takes its slot like any scan, so the window still
+  covers the last k scan times, and the image of the others is rendered; it is counted.
 """
 
 from __future__ import annotations
@@ -32,7 +41,23 @@ from services.bev.render import (
     render_window,
 )
 
-__all__ = ["BevAccumulator", "BevResult", "crop_scan", "render_bev", "render_window"]
+__all__ = ["BevAccumulator", "BevCounters", "BevResult", "StaleScanError", "crop_scan", "render_bev", "render_window"]
+
+
+class StaleScanError(HylocError):
+    """A scan whose stamp is not after the previous scan's (a duplicate, or out of order): rejected, the
+    window untouched."""
+
+
+@dataclass
+class BevCounters:
+    """Bad input seen by one accumulator: scans rejected as stale (duplicate or out of order), scans with no
+    point kept, non-finite points dropped, time jumps backwards (window resets)."""
+
+    stale_scans: int = 0
+    empty_scans: int = 0
+    nonfinite_points: int = 0
+    time_jumps_back: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,6 +85,7 @@ class BevAccumulator:
         self._last_stamp_ns: int | None = None
         self._last_T: NDArray[np.float64] | None = None
         self.resets = 0
+        self.counters = BevCounters()
 
     @property
     def n_scans(self) -> int:
@@ -94,11 +120,17 @@ class BevAccumulator:
         """('' and T_base_cur⁻¹·T_base_prev) to move the window, or (why, None) to reset it."""
         if self._last_stamp_ns is None or self._last_T is None:
             return "", None
+        dt_s = (stamp_ns - self._last_stamp_ns) * 1e-9
+        if dt_s < -self.cfg.max_gap_s:
+            self.counters.time_jumps_back += 1
+            return f"time jump backwards of {-dt_s:.3f} s > max_gap_s {self.cfg.max_gap_s:g}", None
+        if dt_s <= 0:
+            self.counters.stale_scans += 1
+            kind = "duplicate" if dt_s == 0 else "out of order"
+            raise StaleScanError(f"scan {stamp_ns}: {kind}, not after the previous scan's {self._last_stamp_ns} "
+                                 f"(expected a later stamp; rejected, the window kept)")
         if not np.all(np.isfinite(T)):
             return "non-finite odometry pose", None
-        dt_s = (stamp_ns - self._last_stamp_ns) * 1e-9
-        if dt_s <= 0:
-            return f"stamp {stamp_ns} not after the previous scan's {self._last_stamp_ns}", None
         if dt_s > self.cfg.max_gap_s:
             return f"odometry gap of {dt_s:.3f} s between scans > max_gap_s {self.cfg.max_gap_s:g}", None
         T_rel = invert_transform(T) @ self._last_T
@@ -118,7 +150,8 @@ class BevAccumulator:
 
     def update(self, stamp_ns: int, points_base: np.ndarray, T_odom_base: np.ndarray) -> BevResult:
         """Add one scan: points (N, 3) f4 in base_link at stamp_ns (int ns), T_odom_base (4, 4) at that
-        stamp. Returns the image of the newest k scans in this scan's base_link."""
+        stamp. Returns the image of the newest k scans in this scan's base_link. StaleScanError (the window
+        untouched) for a stamp not after the previous scan's but within max_gap_s of it."""
         pts = check_points(points_base, "BevAccumulator.update")
         T = np.asarray(T_odom_base, np.float64)
         if T.shape != (4, 4):
@@ -136,6 +169,12 @@ class BevAccumulator:
         g = self._grid
         X, Y, Z = self._buf
         self._counts[slot] = crop_kernel(pts, g.r2_min, g.r2_max, X[slot], Y[slot], Z[slot])
+        if self._counts[slot] == 0:
+            self.counters.empty_scans += 1
+            if pts.shape[0]:  # a scan of points all out of range or non-finite: count the non-finite ones
+                self.counters.nonfinite_points += int(pts.shape[0] - np.count_nonzero(np.isfinite(pts).all(axis=1)))
+        elif self._counts[slot] < pts.shape[0]:  # only then can any be non-finite (the crop drops them)
+            self.counters.nonfinite_points += int(pts.shape[0] - np.count_nonzero(np.isfinite(pts).all(axis=1)))
         self._used[slot] = True
         self._newest = slot
         if T_rel is not None:

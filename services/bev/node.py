@@ -18,7 +18,7 @@ from common.log import get_logger
 from common.messages import BevImage, Odometry, PointCloud
 from common.stamp_sync import OdometryBuffer
 from services.bev.config import BevServiceConfig
-from services.bev.core import BevAccumulator, BevResult
+from services.bev.core import BevAccumulator, BevResult, StaleScanError
 
 log = get_logger("bev")
 
@@ -54,7 +54,13 @@ class BevNode:
         if T_odom is None:
             return None
         t0 = time.perf_counter()
-        res = self.acc.update(t, scan.points, T_odom)
+        try:
+            res = self.acc.update(t, scan.points, T_odom)
+        except StaleScanError as e:  # a duplicate or out-of-order scan: counted bad, logged 1 in 100, skipped
+            self.bus.stats.count_bad()
+            if self.acc.counters.stale_scans % 100 == 1:
+                log.warning("%s (%d stale so far)", e, self.acc.counters.stale_scans)
+            return None
         self.update_ms.append(1e3 * (time.perf_counter() - t0))
         if res.window_reset:
             log.warning("scan %d: BEV window reset: %s", t, res.reset_reason)
@@ -72,7 +78,9 @@ class BevNode:
         ms = f", update median {np.median(self.update_ms):.2f} ms" if self.update_ms else ""
         return (self.bus.stats.summary("bev") + "; "
                 f"{self.images} images, {self.acc.resets} window resets, "
-                f"{self.odom.scans_without_odometry} scans without odometry{ms}")
+                f"{self.odom.scans_without_odometry} scans without odometry{ms}; bad input: "
+                f"{self.acc.counters.stale_scans} stale scans, {self.acc.counters.empty_scans} empty scans, "
+                f"{self.acc.counters.nonfinite_points} non-finite points")
 
 
 def run_bev(cfg: BevServiceConfig, bus_cfg: BusConfig) -> int:

@@ -12,6 +12,12 @@ torch threads, times each call and publishes; this module only turns an image in
 - position_cov = diag of the GP's per-axis predictive variance (m²). The model predicts no rotation
   variance, so orientation_cov = diag of the configured roll/pitch/yaw σ² (default DESIGN §7's
   0.0225, 0.0225, 0.25 rad²).
+
+Bad input (issue 11): serving is stateless, one BEV -> one seed. A BEV of another geometry (a NaN or infinite
+geometry field never decodes) and a prediction that is not finite (a NaN position or variance, a zero
+quaternion: no seed would be valid) are refused with ModelError, which the node counts and logs. An empty BEV
+(all 0: an empty window) is served: the GP's variance says how little it shows. Duplicate and out-of-order BEVs
+are served like any (the same BEV gives the same seed again; mcl keeps one seed per scan stamp).
 """
 
 from __future__ import annotations
@@ -157,9 +163,15 @@ class SeedPredictor:
         if pred.variance is None:  # a stage-2 net always has one; this guards a net changed after __init__
             raise ModelError(f"{self.name}: the model gave no GP variance (expected a stage-2 model)")
         q = pred.quaternion[0].double().numpy()
-        return SeedFields(source_stamp_ns=int(source_stamp_ns), position=pred.position[0].double().numpy(),
-                          position_cov=np.diag(pred.variance[0].double().numpy()),
-                          quaternion=q / np.linalg.norm(q), orientation_cov=self.orientation_cov.copy(),
+        position, variance = pred.position[0].double().numpy(), pred.variance[0].double().numpy()
+        q_norm = float(np.linalg.norm(q))
+        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(variance)) and np.all(variance >= 0)
+                and math.isfinite(q_norm) and q_norm > 1e-9):
+            raise ModelError(f"{self.name}: the prediction for the BEV of scan {source_stamp_ns} is not a valid seed "
+                             f"(expected finite position and variance >= 0 and a non-zero quaternion, found position "
+                             f"{position}, variance {variance}, quaternion norm {q_norm:.3g})")
+        return SeedFields(source_stamp_ns=int(source_stamp_ns), position=position, position_cov=np.diag(variance),
+                          quaternion=q / q_norm, orientation_cov=self.orientation_cov.copy(),
                           world_id=self.world_id)
 
     def predict_bev(self, msg: BevImage) -> SeedFields:

@@ -74,6 +74,19 @@ bench/RESULTS.md; each an MclConfig option):
 Lost triggers re-seeding: in `gp`/`fixed` the next update starts from its seed alone; `uniform`
 re-initialises over the explored positions; `pose` goes on converging from its set (nothing to re-seed
 from) until `reset`.
+
+Bad input (issue 11; counted in NdtMcl.counters, the state untouched where rejected):
+- a scan stamped the same as the last update's (a duplicate) or at most TIME_JUMP_BACK_S before it (out of
+  order) is rejected with StaleScanError: weighing one scan twice would make the set overconfident, and odometry
+  cannot carry the set back in time;
+- a stamp more than TIME_JUMP_BACK_S before the last one is a time jump backwards (a restarted clock or replay):
+  odometry no longer links the set to the present, so the update applies no motion, and System 1's prior window
+  is cleared (as after a lost lock); the lost test then finds out if the robot is elsewhere;
+- a non-finite or malformed odometry pose is rejected with BadInputError (the set would turn to NaN);
+- non-finite points are dropped by the voxeliser and counted;
+- an empty scan (no NDT cell: no points, or none finite or in range) is no measurement: the update only
+  propagates the set by odometry (no seeds, no weighing, no resampling, status unchanged) and still gives the
+  estimate (the lockstep replayer waits for it); a scan that explains nothing must not count as a collapse.
 """
 
 from __future__ import annotations
@@ -87,6 +100,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import HylocError
 from common.geometry import make_transform, matrix_to_euler, matrix_to_quat
 from common.ndt_cells import ScanVoxeliser
 from common.ndt_map import NdtMap
@@ -107,6 +121,28 @@ SHARP_SMOOTHING_M = 0.1
 #: The System 1 agreement test (MclConfig.localised_prior_sigma) needs at least this many priors: a mean of
 #: fewer 10 m-noisy offsets cannot tell a look-alike 20 m away from the truth (measured on the tiny world).
 PRIOR_MIN = 5
+#: A scan stamped more than this before the last update's is a time jump backwards, not an out-of-order scan (s).
+TIME_JUMP_BACK_S = 1.0
+
+
+class BadInputError(HylocError):
+    """An update's input the filter refuses (e.g. a non-finite odometry pose); the filter is left as it was."""
+
+
+class StaleScanError(BadInputError):
+    """A scan not after the last update's (a duplicate, or out of order): refused, the filter left as it was."""
+
+
+@dataclass
+class MclCounters:
+    """Bad input seen by one filter (see the module docstring): rejected stale scans and odometry poses, empty
+    scans (predict-only updates), non-finite points dropped, time jumps backwards."""
+
+    stale_scans: int = 0
+    rejected_odometry: int = 0
+    empty_scans: int = 0
+    nonfinite_points: int = 0
+    time_jumps_back: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,6 +311,8 @@ class NdtMcl:
         self.orientation_cov = np.diag(cfg.orientation_var)
         self.updates = 0  # counters survive resets
         self.seedless_updates = 0  # gp/fixed updates that had no seed
+        self.counters = MclCounters()
+        self._last_stamp_ns: int | None = None  # of the last update: the stream's order, across resets
         self._clear()
 
     # ------------------------------------------------------------------ state
@@ -354,11 +392,15 @@ class NdtMcl:
                prior: PosePrior | None = None) -> Estimate:
         """One filter update for a scan (N, 3) in base_link at stamp_ns, with the odometry pose
         T_odom_base (4, 4) at that stamp and (gp/fixed) System 1's pose prior for this scan or None.
-        The phases are Algorithm 1's, in its order (module docstring); each is timed."""
+        The phases are Algorithm 1's, in its order (module docstring); each is timed. Bad input (module
+        docstring): StaleScanError / BadInputError with the filter untouched; an empty scan predicts only."""
         clock = PhaseClock()
+        self._check_input(int(stamp_ns), T_odom_base, points_base)
         localised = self._tracking
         with clock("scan_cells"):
             scan = self._scan_cells(points_base, localised)
+        if scan.n_cells == 0:
+            return self._predict_only(int(stamp_ns), np.asarray(T_odom_base, float), prior, clock)
         with clock("motion"):
             self._propagate(np.asarray(T_odom_base, float), localised)
         with clock("seeds"):
@@ -385,6 +427,53 @@ class NdtMcl:
                         score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
                         mode_weight=mode.weight, n_scan_cells=scan.n_cells, resampled=resampled,
                         n_seeds=weighed.n_seeds, timings_ms=clock.ms, prior_offset_sigma=offset, sharp=sharp)
+
+    def _check_input(self, stamp_ns: int, T_odom_base: F64, points_base: NDArray[np.floating]) -> None:
+        """Refuse a stale scan or a bad odometry pose before anything changes; note a time jump backwards
+        (no motion this update, System 1's window cleared) and count non-finite points."""
+        T = np.asarray(T_odom_base)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            self.counters.rejected_odometry += 1
+            raise BadInputError(f"scan {stamp_ns}: expected a finite (4, 4) odometry pose T_odom_base, found "
+                                f"shape {T.shape}{' with NaN/inf' if T.shape == (4, 4) else ''}; scan refused")
+        last = self._last_stamp_ns
+        if last is not None and stamp_ns < last - int(TIME_JUMP_BACK_S * 1e9):
+            self.counters.time_jumps_back += 1
+            self._last_odom = None  # odometry of another timeline: no motion from it
+            self._priors.clear()
+            self._last_mode = None
+        elif last is not None and stamp_ns <= last:
+            self.counters.stale_scans += 1
+            raise StaleScanError(f"scan {stamp_ns}: {'duplicate' if stamp_ns == last else 'out of order'}, not "
+                                 f"after the last update's {last} (expected a later stamp; refused)")
+        self._last_stamp_ns = stamp_ns
+        pts = np.asarray(points_base)
+        if pts.ndim == 2 and pts.dtype.kind == "f":
+            self.counters.nonfinite_points += int(len(pts) - np.count_nonzero(np.isfinite(pts).all(axis=1)))
+
+    def _predict_only(self, stamp_ns: int, T_odom: F64, prior: PosePrior | None, clock: PhaseClock) -> Estimate:
+        """An empty scan: propagate the set by odometry and give its estimate with its weights as they are
+        (no seeds, no weighing, no resampling, status unchanged; module docstring)."""
+        self.counters.empty_scans += 1
+        self.updates += 1
+        with clock("motion"):
+            self._propagate(T_odom, self._tracking)
+        self._remember_prior(prior, T_odom)  # System 1 still saw the BEV window
+        if self.n_particles == 0:
+            return Estimate(stamp_ns=stamp_ns, status="initialising", T_map_base=None, covariance=None,
+                            n_particles=0, n_eff=0.0, score=0.0, spread_m=float("inf"),
+                            yaw_spread_deg=float("inf"), mode_weight=0.0, n_scan_cells=0, resampled=False,
+                            n_seeds=0, timings_ms=clock.ms)
+        w = normalise_log_weights(self.log_w)
+        held = WeighedSet(self.R, self.t, w, effective_sample_size(w), 0.0, 0, keep_weights=True)
+        with clock("estimate"):
+            mode = self._estimate(held, T_odom)
+        self._last_spread = (mode.spread_m, float(np.sqrt(max(mode.covariance[5, 5], 0.0))))
+        return Estimate(stamp_ns=stamp_ns, status=self.status, T_map_base=mode.T_map_base,
+                        covariance=mode.covariance, n_particles=self.n_particles, n_eff=held.n_eff, score=0.0,
+                        spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg, mode_weight=mode.weight,
+                        n_scan_cells=0, resampled=False, n_seeds=0, timings_ms=clock.ms,
+                        prior_offset_sigma=self.prior_offset_sigma(mode.T_map_base, T_odom))
 
     def _remember_prior(self, prior: PosePrior | None, T_odom: F64) -> None:
         """Keep this scan's prior (gp/fixed) for the System 1 agreement test, with the odometry pose at its

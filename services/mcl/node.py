@@ -23,7 +23,7 @@ from common.log import get_logger
 from common.messages import Odometry, ParticleSet, PointCloud, PoseEstimate, PoseSeed, Transform
 from common.ndt_map import NdtMap
 from common.stamp_sync import OdometryBuffer, SeedBuffer
-from services.mcl.core import Estimate, NdtMcl
+from services.mcl.core import BadInputError, Estimate, NdtMcl
 from services.mcl.node_config import MclServiceConfig
 from services.mcl.seeding import PosePrior
 
@@ -124,7 +124,14 @@ class MclNode:
         T_odom = self.odom.for_scan(t, self.cfg.odom_wait_s, log)
         if T_odom is None:
             return None
-        est = self.core.update(scan.points, t, T_odom, self._seed_for(t))
+        try:
+            est = self.core.update(scan.points, t, T_odom, self._seed_for(t))
+        except BadInputError as e:  # a stale scan or a bad odometry pose: counted bad, logged 1 in 100, skipped
+            self.bus.stats.count_bad()
+            c = self.core.counters
+            if (c.stale_scans + c.rejected_odometry) % 100 == 1:
+                log.warning("%s (%d refused so far)", e, c.stale_scans + c.rejected_odometry)
+            return None
         self.updates += 1
         self.status_counts[est.status] = self.status_counts.get(est.status, 0) + 1
         self.pub_pose.publish(estimate_message(est, t))
@@ -144,10 +151,13 @@ class MclNode:
                 self.process(got[0])
 
     def summary(self) -> str:
+        c = self.core.counters
         return (self.bus.stats.summary("mcl") + "; "
                 f"{self.updates} updates {self.status_counts}, "
                 f"{self.odom.scans_without_odometry} scans without odometry, "
-                f"{self.seeds_of_other_world} seeds of another world")
+                f"{self.seeds_of_other_world} seeds of another world; bad input: {c.stale_scans} stale scans, "
+                f"{c.rejected_odometry} refused odometry poses, {c.empty_scans} empty scans, "
+                f"{c.nonfinite_points} non-finite points, {c.time_jumps_back} time jumps back")
 
 
 def run_mcl(cfg: MclServiceConfig, bus_cfg: BusConfig, expected_world_id: str | None = None) -> int:

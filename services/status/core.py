@@ -1,4 +1,10 @@
-"""Status core: message rates and bandwidth per key over a time window, from receive events."""
+"""Status core: message rates and bandwidth per key over a time window, from receive events.
+
+Bad input (issue 11): every message on a key counts for its rate, whatever its payload (a payload whose
+header does not decode is counted bad by the node and has no seq here). From the header seq: a forward gap
+counts as lost; the same seq again as a duplicate; a lower seq as a restart of the publisher (its counter
+started again: nothing is counted lost, the sequence goes on from there).
+"""
 
 from __future__ import annotations
 
@@ -15,6 +21,8 @@ class KeyRate:
     bytes_per_s: float
     last_seq: int | None
     lost: int  # gaps in the header seq counter seen within the window
+    duplicates: int = 0  # the same seq twice in a row
+    restarts: int = 0  # the seq went back (a restarted publisher)
 
 
 class RateTracker:
@@ -25,6 +33,8 @@ class RateTracker:
         self._counts: dict[str, list[int]] = {}
         self._seq: dict[str, int] = {}
         self._lost: dict[str, int] = {}
+        self._dup: dict[str, int] = {}
+        self._restarts: dict[str, int] = {}
 
     def add(self, key: str, nbytes: int, seq: int | None = None) -> None:
         c = self._counts.setdefault(key, [0, 0])
@@ -34,11 +44,16 @@ class RateTracker:
             prev = self._seq.get(key)
             if prev is not None and seq > prev + 1:
                 self._lost[key] = self._lost.get(key, 0) + seq - prev - 1
+            elif prev is not None and seq == prev:
+                self._dup[key] = self._dup.get(key, 0) + 1
+            elif prev is not None and seq < prev:
+                self._restarts[key] = self._restarts.get(key, 0) + 1
             self._seq[key] = seq
 
     def report(self, now_ns: int) -> list[KeyRate]:
         span = max((now_ns - self.start_ns) / 1e9, 1e-9)
-        return [KeyRate(k, n, b, n / span, b / span, self._seq.get(k), self._lost.get(k, 0))
+        return [KeyRate(k, n, b, n / span, b / span, self._seq.get(k), self._lost.get(k, 0), self._dup.get(k, 0),
+                        self._restarts.get(k, 0))
                 for k, (n, b) in sorted(self._counts.items())]
 
 
@@ -80,7 +95,8 @@ def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s
         lines.append("  (no messages)")
     width = max((len(r.key) for r in rates), default=0)
     for r in rates:
-        lost = f", {r.lost} lost" if r.lost else ""
+        lost = (f", {r.lost} lost" if r.lost else "") + (f", {r.duplicates} duplicate" if r.duplicates else "") \
+            + (f", {r.restarts} restarts" if r.restarts else "")
         lines.append(f"  {r.key.ljust(width)}  {r.hz:8.1f} Hz  {format_rate(r.bytes_per_s):>10}  "
                      f"({r.messages} msgs{lost})")
     return "\n".join(lines)
