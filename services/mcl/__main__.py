@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "covariance), uniform (the paper's baseline over the explored training positions), "
                     "pose (a known start pose).")
     p.add_argument("--map", help="NDT map file from `hyloc map build`")
+    p.add_argument("--expect-world", metavar="WORLD_ID",
+                   help="refuse to start (exit 1) unless the map is of this world_id (e.g. System 1's model's)")
     p.add_argument("--init", choices=["gp", "fixed", "uniform", "pose"], help="initialisation mode (default gp)")
     p.add_argument("--pose", type=_pose, metavar="X,Y,Z,YAW", help="start pose for --init pose (m, rad)")
     p.add_argument("--seed", type=int, dest="rng_seed", metavar="N", help="random seed of the filter (default 0)")
@@ -44,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    cfg = resolve_config(MclServiceConfig, args, {"map": args.map, "rng_seed": args.rng_seed, "pose": args.pose,
+    cfg = resolve_config(MclServiceConfig, args, {"map": args.map, "expected_world_id": args.expect_world,
+                                                  "rng_seed": args.rng_seed, "pose": args.pose,
                                                   "filter": {"init": args.init, "n_sys2": args.particles}})
     bus_cfg = resolve_bus(args)
     if maybe_dump(cfg, args, bus_cfg):

@@ -161,7 +161,7 @@ class MclNode:
 
 
 def run_mcl(cfg: MclServiceConfig, bus_cfg: BusConfig, expected_world_id: str | None = None) -> int:
-    ndt_map = NdtMap.load(cfg.map, expected_world_id)
+    ndt_map = NdtMap.load(cfg.map, expected_world_id or cfg.expected_world_id)  # before the bus: refuse early
     with Bus("mcl", bus_cfg) as bus:
         node = MclNode(bus, cfg, ndt_map)
         print(f"mcl: init {cfg.filter.init}, map {cfg.map} ({len(ndt_map.fine)} cells at "

@@ -10,6 +10,8 @@ from services.mcl.config import MclConfig
 
 class MclServiceConfig(ServiceConfig):
     map: str = Field("", description="NDT map file (hyloc map build)")
+    expected_world_id: str | None = Field(None, description="refuse at start a map of another world_id (e.g. "
+                                          "System 1's model's); None: any world")
     rng_seed: int = Field(0, description="seed of the filter's random generator (same seed, same poses)")
     pose: list[float] | None = Field(None, description="pose mode: x, y, z (m), yaw (rad) in map")
     seed_wait_s: float = Field(1.0, ge=0, description="gp/fixed: wait this long for the seed of each scan")
