@@ -186,6 +186,19 @@ def _config_value(conf: zenoh.Config, key: str) -> Any:
     return json.loads(conf.get_json(key))
 
 
+def effective_endpoints(conf: zenoh.Config) -> tuple[str, list[str], list[str]]:
+    """(mode, connect, listen) as the session will use them: a Zenoh file may set them, per mode or not; a
+    listen left to Zenoh ("default") means its own default, every interface."""
+    mode = _config_value(conf, "mode") or "peer"
+    out = []
+    for key in ("connect/endpoints", "listen/endpoints"):
+        v = _config_value(conf, key)
+        if isinstance(v, dict):  # Zenoh's per-mode form
+            v = v.get(mode, [])
+        out.append(["default"] if v is None else [str(e) for e in v])
+    return mode, out[0], out[1]
+
+
 def _read_password(bc: BusConfig) -> str | None:
     """The password of `bc.user`: password_file, else $HYLOC_ZENOH_PASSWORD (it never goes through BusConfig, so
     --dump-config cannot print it)."""
@@ -224,15 +237,11 @@ def _apply_auth(conf: zenoh.Config, bc: BusConfig) -> None:
                 raise ConfigError(f"Zenoh user {user!r}: expected a password from --password-file or "
                                   f"${PASSWORD_ENV}, found neither")
             conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
-        mode = _config_value(conf, "mode") or "peer"
-        if user and mode != "client" and not _config_value(conf, "transport/auth/usrpwd/dictionary_file"):
-            listen = _config_value(conf, "listen/endpoints")
-            if isinstance(listen, dict):  # Zenoh's per-mode form
-                listen = listen.get(mode)
-            if listen:
-                raise ConfigError(f"Zenoh user {user!r} in {mode} mode listening on {listen} without a "
-                                  "dictionary_file: other sessions could link to it unauthenticated; expected mode "
-                                  "client (config/zenoh/service_secure.json5) or a dictionary_file")
+        mode, _, listen = effective_endpoints(conf)
+        if user and mode != "client" and listen and not _config_value(conf, "transport/auth/usrpwd/dictionary_file"):
+            raise ConfigError(f"Zenoh user {user!r} in {mode} mode listening on {listen} without a "
+                              "dictionary_file: other sessions could link to it unauthenticated; expected mode "
+                              "client (config/zenoh/service_secure.json5) or a dictionary_file")
     except ConfigError:
         raise
     except Exception as e:
@@ -522,8 +531,9 @@ class Bus:
         self.stop = threading.Event()
         self._closables: list[Any] = []
         self._old_handlers: dict[int, Any] = {}
+        self._conf = zenoh_config(config)
         try:
-            self.session = zenoh.open(zenoh_config(config))
+            self.session = zenoh.open(self._conf)
         except ConfigError:
             raise
         except Exception as e:
@@ -626,8 +636,10 @@ class Bus:
 
     def endpoints(self) -> str:
         """A short description of how this session is attached (for start-up status lines)."""
-        return (f"zid {self.session.info.zid()} mode {self.config.mode} "
-                f"connect {','.join(self.config.connect) or '-'} listen {','.join(self.config.listen)}")
+        mode, connect, listen = effective_endpoints(self._conf)  # a Zenoh file may have set them
+        user = _config_value(self._conf, "transport/auth/usrpwd/user")
+        return (f"zid {self.session.info.zid()} mode {mode} connect {','.join(connect) or '-'} "
+                f"listen {','.join(listen) or '-'}" + (f" user {user}" if user else ""))
 
     def wait(self, timeout: float) -> bool:
         """Sleep up to `timeout` s; True when asked to stop."""
