@@ -9,6 +9,7 @@ BLOCK. Window resets (odometry gap or jump) are logged and carried in the messag
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from services.bev.config import BevServiceConfig
 from services.bev.core import BevAccumulator, BevResult, StaleScanError
 
 log = get_logger("bev")
+TIMING_WINDOW = 10_000  # update times kept for the summary median (issue 11: bounded)
 
 
 def bev_message(res: BevResult, node_cfg: BevServiceConfig) -> BevImage:
@@ -36,7 +38,8 @@ class BevNode:
         self.acc = BevAccumulator(cfg.bev)
         self.odom = OdometryBuffer()
         self.images = 0
-        self.update_ms: list[float] = []
+        # the newest TIMING_WINDOW update times only (for the exit median): a list grew by one per scan forever
+        self.update_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
         # scans queue (never block Zenoh's thread); odometry goes straight into the buffer
         # scans queue, decoded off Zenoh's thread; odometry goes straight into the buffer (bad ones counted)
         self.scans = bus.subscribe_typed(bus.key(topics.LIDAR_POINTS), PointCloud, capacity=64)

@@ -11,6 +11,7 @@ The model is loaded and checked (corrupt file, stage, world of --map) before the
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from services.gp.train import load_model
 log = get_logger("gp")
 #: log a refused BEV the first time and then every this many
 REFUSED_LOG_EVERY = 100
+TIMING_WINDOW = 10_000  # latencies kept for the summary median (issue 11: bounded)
 
 
 def load_predictor(cfg: GpServeConfig) -> SeedPredictor:
@@ -43,9 +45,11 @@ class GpNode:
         self.bus, self.cfg, self.predictor = bus, cfg, predictor
         self.seeds = 0
         self.refused = 0
-        self.latency_ms: list[float] = []
+        # the newest TIMING_WINDOW latencies only (for the exit median): a list grew by one per BEV forever
+        self.latency_ms: deque[float] = deque(maxlen=TIMING_WINDOW)
         self.bevs = bus.subscribe_typed(bus.key(topics.BEV), BevImage, capacity=cfg.queue)
-        self.pub = bus.publisher(bus.key(topics.GP_SEED))
+        # BLOCK: under load a DROP seed was lost silently on the way to a busy mcl (issue 11, test_load)
+        self.pub = bus.publisher(bus.key(topics.GP_SEED), block=True)
 
     def process(self, bev: BevImage) -> bool:
         """One BEV -> one published seed; False (counted, logged) when the model refuses the BEV."""

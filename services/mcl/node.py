@@ -68,9 +68,10 @@ class MclNode:
         self.scans = bus.subscribe_typed(bus.key(topics.LIDAR_POINTS), PointCloud, capacity=64)
         self.odom_sub = bus.subscribe_typed(bus.key(topics.ODOM), Odometry, self._on_odom)
         self.seed_sub = bus.subscribe_typed(bus.key(topics.GP_SEED), PoseSeed, self._on_seed)
-        self.pub_pose = bus.publisher(bus.key(topics.MCL_POSE))
-        self.pub_particles = bus.publisher(bus.key(topics.MCL_PARTICLES))
-        self.pub_tf = bus.publisher(bus.key(topics.TF_MAP_ODOM))
+        # BLOCK: a DROP message is lost silently under load, to the recorder too (issue 11, test_load)
+        self.pub_pose = bus.publisher(bus.key(topics.MCL_POSE), block=True)
+        self.pub_particles = bus.publisher(bus.key(topics.MCL_PARTICLES), block=True)
+        self.pub_tf = bus.publisher(bus.key(topics.TF_MAP_ODOM), block=True)
         bus.queryable(bus.key(topics.MCL_RESET), self._on_reset)
 
     # -------------------------------------------------------------- callbacks (Zenoh threads: quick)

@@ -16,6 +16,7 @@ from services.replayer.config import ReplayConfig
 from services.replayer.core import ReplayItem, ReplayTimingConfig, Scheduled, Timeline, sleep_needed_s
 
 log = get_logger("replay")
+DRAIN_TIMEOUT_S = 30.0  # the longest the replayer waits at exit for its consumers to take what it sent
 
 
 class ReplayNode:
@@ -29,7 +30,8 @@ class ReplayNode:
         self.publish_status = publish_status
         self.status_period_s = status_period_s
         self._pubs: dict[tuple[str, str], Publisher] = {}
-        self._status_pub = bus.publisher(bus.key(topics.REPLAY_STATUS)) if publish_status else None
+        # BLOCK like the data: a DROP status was lost on the way to the recorder under load (issue 11, test_load)
+        self._status_pub = bus.publisher(bus.key(topics.REPLAY_STATUS), block=True) if publish_status else None
         self.published = 0
         self.last_stamp_ns = 0
         self.events: list[dict[str, Any]] = []
@@ -144,7 +146,27 @@ class ReplayNode:
                 self.finished = True
         finally:
             bar.close()
+            self.drain()
         return 0
+
+    def drain(self, timeout_s: float = DRAIN_TIMEOUT_S) -> bool:
+        """Before the session closes, a round trip to every live service's @info queryable: Zenoh keeps order per
+        link, so a service's reply comes after it took every message put before the query. Without it, what
+        still sat in this process's transmit queue was lost at close (issue 11: ~20 scans at --rate max, the
+        last of the run). Queries are repeated (one may be dropped under load) until every service that has a
+        liveliness token answered or `timeout_s` passed; False (logged) then."""
+        deadline = time.monotonic() + timeout_s
+        alive = set(self.bus.alive_services(timeout=min(1.0, timeout_s)))
+        answered: set[tuple[str, str]] = set()
+        while not alive <= answered:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                log.warning("at exit: no answer from %s within %.0f s; what they had not taken yet is lost",
+                            sorted(f"{r}/{s}" for r, s in alive - answered), timeout_s)
+                return False
+            answered |= {(str(i.get("robot")), str(i.get("service"))) for i in
+                         self.bus.service_infos(timeout=min(2.0, left))}
+        return True
 
 
 def summary_line(node: ReplayNode) -> str:
