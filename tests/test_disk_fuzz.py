@@ -24,7 +24,7 @@ import torch
 
 from common import nclt
 from common.errors import DatasetError, MapError, ModelError, RecordingError
-from common.gp_checkpoint import digest
+from common.gp_checkpoint import digest, load_checkpoint, save_checkpoint
 from common.ndt_map import NdtLevel, NdtMap
 from common.recording import RecordedMessage, RecordingWriter, read_recording, recording_summary, recover_recording
 from services.cli import available
@@ -569,7 +569,47 @@ def test_tampered_model_with_recomputed_checksum_is_refused(tmp_path: Path, case
     torch.save(_rehashed(raw), p)
     with pytest.raises(ModelError) as e:
         _load_model(p)
-    assert names(e, p), e.value
+    assert names(e, p) and "\n" not in str(e.value), e.value
+
+
+def _weight(state: dict[str, Any]) -> str:
+    return sorted(state["model"])[0]
+
+
+#: tampers of the checkpoint's content (meta, state), written back by save_checkpoint: the SHA-256 matches and
+#: load_checkpoint's structure checks pass, so only load_model can refuse them
+CONTENT_TAMPERS: dict[str, Callable[[dict[str, Any], dict[str, Any]], object]] = {
+    "stage missing": lambda m, s: m.pop("stage"),
+    "stage text": lambda m, s: m.__setitem__("stage", "two"),
+    "stage a list": lambda m, s: m.__setitem__("stage", [2]),
+    "stage 3": lambda m, s: m.__setitem__("stage", 3),
+    "stage true": lambda m, s: m.__setitem__("stage", True),
+    "config missing": lambda m, s: m.pop("config"),
+    "config a list": lambda m, s: m.__setitem__("config", [1]),
+    "config two wrong types": lambda m, s: m["config"].update(crop_px="x", seed="y"),
+    "model missing": lambda m, s: s.pop("model"),
+    "model a list": lambda m, s: s.__setitem__("model", [1]),
+    "a weight that is a number": lambda m, s: s["model"].__setitem__(_weight(s), 5),
+    "a weight keyed by an int": lambda m, s: s["model"].__setitem__(3, torch.zeros(1)),
+    "an unexpected weight": lambda m, s: s["model"].__setitem__("zzz", torch.zeros(1)),
+    "a weight missing": lambda m, s: s["model"].pop(_weight(s)),
+    "NaN weights": lambda m, s: s["model"][_weight(s)].fill_(float("nan")),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CONTENT_TAMPERS))
+def test_model_with_wrong_content_is_refused_in_one_line(tmp_path: Path, case: str) -> None:
+    """A well-formed, correctly hashed checkpoint whose meta or weights are wrong: a one-line ModelError naming
+    the file. Found by the disk fuzz, fixed in load_model: a missing or non-integer stage raised KeyError/
+    ValueError, a stage 3 or True loaded as stage 1, a non-dict state_dict TypeError, an int key AttributeError,
+    NaN weights loaded, and config/state_dict mismatches embedded pydantic's and torch's multi-line text."""
+    meta, state = load_checkpoint(REGRESSION / "tiny_gp.pt")
+    CONTENT_TAMPERS[case](meta, state)
+    p = tmp_path / "tampered_gp.pt"
+    save_checkpoint(p, meta, state)
+    with pytest.raises(ModelError) as e:
+        _load_model(p)
+    assert names(e, p) and "\n" not in str(e.value), e.value
 
 
 def test_model_entry_that_is_not_a_tensor_is_refused(tmp_path: Path) -> None:

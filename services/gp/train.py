@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from pydantic import ValidationError
 from torch import distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
@@ -341,16 +342,48 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
     return net
 
 
+def _one_line(e: BaseException, limit: int = 300) -> str:
+    """`e` as one line of at most `limit` characters (pydantic and load_state_dict write several)."""
+    if isinstance(e, ValidationError):
+        text = "; ".join(f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} "
+                         f"(found {err.get('input')!r})" for err in e.errors())
+    else:
+        text = " ".join(str(e).split())
+    text = f"{type(e).__name__}: {text}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def load_model(path: str | os.PathLike[str], device: str = "cpu") -> tuple[PoseNet, dict[str, Any]]:
-    """A trained model for inference (eval mode) and its metadata; ModelError on a bad file."""
+    """A trained model for inference (eval mode) and its metadata; ModelError naming the file on a bad one.
+
+    A matching SHA-256 (load_checkpoint) proves the bytes intact, not that `hyloc gp train` wrote them: a re-hashed
+    file must still hold a stage, a config and a state_dict that fit each other, or it is refused here."""
     meta, state = load_checkpoint(path)
     if meta.get("kind") != KIND:
         raise ModelError(f"{path}: expected a {KIND} checkpoint, found kind {meta.get('kind')!r}")
+    stage = meta.get("stage")
+    if type(stage) is not int or stage not in (1, 2):  # type(): a bool is an int, 2.0 or "2" were never written
+        raise ModelError(f"{path}: meta.stage: expected 1 or 2, found {stage!r}")
+    weights = state.get("model")
+    if not isinstance(weights, dict):
+        raise ModelError(f"{path}: state.model: expected a PoseNet state_dict (named tensors), found "
+                         f"{type(weights).__name__}")
+    others = [f"{k!r}: {type(v).__name__}" for k, v in weights.items()
+              if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    if others:
+        raise ModelError(f"{path}: state.model: expected a PoseNet state_dict (named tensors), found other entries "
+                         f"{', '.join(others[:3])}")
+    nan = sorted(k for k, v in weights.items() if v.is_floating_point() and bool(torch.isnan(v).any()))
+    if nan:  # (inf is legitimate: the GP constraints' upper bounds)
+        raise ModelError(f"{path}: state.model: expected no NaN weights, found NaN in {nan[:3]}")
     try:
-        cfg = GpTrainConfig.model_validate(meta["config"])
+        cfg = GpTrainConfig.model_validate(meta.get("config"))
+    except ValidationError as e:
+        raise ModelError(f"{path}: meta.config: invalid GpTrainConfig ({_one_line(e)})") from e
+    try:
         net = PoseNet(cfg.model)
-        net.load_state_dict(state["model"])
-    except (KeyError, ValueError, RuntimeError) as e:
-        raise ModelError(f"{path}: checkpoint does not match its own config ({type(e).__name__}: {e})") from e
-    net.stage = 2 if int(meta["stage"]) == 2 else 1
+        net.load_state_dict(weights)
+    except (KeyError, ValueError, TypeError, RuntimeError) as e:
+        raise ModelError(f"{path}: checkpoint does not match its own config ({_one_line(e)})") from e
+    net.stage = stage
     return net.to(device).eval(), meta
