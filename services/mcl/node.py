@@ -2,9 +2,9 @@
 mcl/reset queryable (DESIGN §4, §6).
 
 Each scan is paired with odometry at its exact stamp and, in gp/fixed mode, with the seed whose
-source_stamp_ns is the scan's (waiting up to seed_wait_s for it, then the newest seed not older than
-seed_max_age_s). A pose is published for every scan, `initialising` ones included, so a lockstep
-replayer always gets its answer.
+source_stamp_ns is the scan's (waiting up to seed_wait_s for it, but not while scans queue behind it, then the
+newest seed not older than seed_max_age_s). A pose is published for every scan, `initialising` ones included, so
+a lockstep replayer always gets its answer.
 """
 
 from __future__ import annotations
@@ -112,7 +112,10 @@ class MclNode:
     def _seed_for(self, stamp_ns: int) -> PosePrior | None:
         if self.cfg.filter.init not in ("gp", "fixed"):
             return None
-        seed = self.seeds.wait_exact(stamp_ns, self.cfg.seed_wait_s)
+        # no waiting while scans queue behind this one: with System 1 slow or gone every scan would wait the whole
+        # seed_wait_s and the filter would fall further behind real time (lockstep never queues, so still waits)
+        wait_s = self.cfg.seed_wait_s if len(self.scans) == 0 else 0.0
+        seed = self.seeds.wait_exact(stamp_ns, wait_s)
         if seed is None:
             seed = self.seeds.newest_not_after(stamp_ns)
             if seed is not None and stamp_ns - seed.source_stamp_ns > self.cfg.seed_max_age_s * 1e9:
