@@ -30,7 +30,7 @@ from typing import Any, Generic, TypeVar
 
 import msgpack
 import zenoh
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common import topics
 from common.errors import BusError, ConfigError, DecodeError
@@ -54,6 +54,8 @@ T = TypeVar("T")
 class BusConfig(BaseModel):
     """How a process joins the bus. Printed by every bus command's --dump-config."""
 
+    # a misspelt key in the `bus` section of --config (e.g. "conect") must not be dropped silently
+    model_config = ConfigDict(extra="forbid")
     mode: str = Field("peer", description="peer, client or router")
     connect: list[str] = Field(default_factory=lambda: [DEFAULT_ROUTER])
     listen: list[str] = Field(default_factory=lambda: [DEFAULT_LISTEN])
@@ -125,8 +127,10 @@ def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
             data[k] = v
     try:
         bc = BusConfig.model_validate(data)
-    except Exception as e:
-        raise ConfigError(f"{where}: {e}") from e
+    except ValidationError as e:  # one line naming each key, as common.config.build_config writes it
+        parts = [f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} (found {err.get('input')!r})"
+                 for err in e.errors()]
+        raise ConfigError(f"{where}: invalid BusConfig: " + "; ".join(parts)) from e
     if bc.mode not in MODES:
         raise ConfigError(f"--mode: expected one of {list(MODES)}, found {bc.mode!r}")
     for flag, eps in (("--connect", bc.connect), ("--listen", bc.listen)):

@@ -659,11 +659,6 @@ NEEDS = {
     "evaluate": ["system1"],
     "export": ["tum", "IN.mcap", "--key", "K", "OUT.txt"],
 }
-#: commands whose file is not (yet) validated through common.config.build_config key by key, see /tmp/rel/disk.md:
-#: router reads only a `bus` section and ignores other keys; gp train prints pydantic's multi-line error; sim
-#: names "command line" instead of the file.
-KEYS_NOT_CHECKED = {"router", "gp", "sim"}
-
 SYNTAX_CASES = {
     "bad.json": b'{"a": 1,,}',
     "bad.toml": b"a = = 1\n[x",
@@ -696,26 +691,34 @@ def test_malformed_config_files_give_one_line_naming_the_file(cmd: str, tmp_path
         assert rc == 1 and err.startswith("hyloc: error: ") and err.count("\n") == 1 and str(f) in err, (name, err)
 
 
-@pytest.mark.parametrize("cmd", [c for c in commands() if c not in KEYS_NOT_CHECKED])
+@pytest.mark.parametrize("cmd", list(commands()))
 def test_unknown_keys_and_wrong_types_name_the_file_and_key(cmd: str, tmp_path: Path,
                                                             capsys: pytest.CaptureFixture[str]) -> None:
-    """An unknown key (top level, JSON and TOML, and inside a section) and a wrong type for a real key taken from
-    the command's own --dump-config: exit 1, one line naming the file and the key."""
+    """An unknown key (top level, JSON and TOML, inside a section, inside `bus`) and a wrong type for a real key
+    taken from the command's own --dump-config (and for a `bus` key): exit 1, one line naming the file and the key.
+    Found and fixed: a `bus` section's unknown key was ignored and a wrong type printed pydantic's multi-line text
+    (common.bus.BusConfig); the router ignored every key outside `bus`; gp train printed pydantic's text; sim
+    named "command line" instead of the file."""
     argv = [cmd, *NEEDS.get(cmd, [])]
     rc, out, _ = run_cli(capsys, *argv, "--dump-config")
     assert rc == 0
     cfg = json.loads(out)
     given = set(argv)  # a flag's value wins over the file: take a key the command line left alone
-    scalar = next(k for k, v in cfg.items()
-                  if k != "bus" and isinstance(v, bool | int | float | str) and str(v) not in given)
+    scalar = next((k for k, v in cfg.items()
+                   if k != "bus" and isinstance(v, bool | int | float | str) and str(v) not in given), None)
     section = next((k for k, v in cfg.items() if k != "bus" and isinstance(v, dict)), None)
     cases: dict[str, tuple[str, str]] = {
         "unknown.json": (json.dumps({"zzz_unknown": 1}), "zzz_unknown"),
         "unknown.toml": ("zzz_unknown = 1\n", "zzz_unknown"),
-        "wrong_type.json": (json.dumps({scalar: {"not": "a scalar"}}), scalar),
     }
+    if scalar is not None:  # the router's only settings are its bus section
+        cases["wrong_type.json"] = (json.dumps({scalar: {"not": "a scalar"}}), scalar)
     if section is not None:
         cases["nested_unknown.json"] = (json.dumps({section: {"zzz_unknown": 1}}), "zzz_unknown")
+    if "bus" in cfg:
+        cases["bus_unknown.json"] = (json.dumps({"bus": {"zzz_unknown": 1}}), "zzz_unknown")
+        cases["bus_unknown.toml"] = ("[bus]\nzzz_unknown = 1\n", "zzz_unknown")
+        cases["bus_wrong_type.json"] = (json.dumps({"bus": {"max_message_bytes": "big"}}), "max_message_bytes")
     for name, (text, key) in cases.items():
         f = tmp_path / name
         f.write_text(text)

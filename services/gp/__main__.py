@@ -10,6 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from common.bus import add_bus_arguments
 from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
 from common.config import dump_config, read_config_file
@@ -71,14 +73,15 @@ def resolve_train_config(args: argparse.Namespace) -> GpTrainConfig:
         data = _merge(data, read_config_file(args.config))
     flags: dict[str, Any] = {"device": args.device, "seed": args.seed, "threads": args.threads}
     data.update({k: v for k, v in flags.items() if v is not None})
-    if args.epochs1 is not None:
-        data["stage1"]["epochs"] = args.epochs1
-    if args.epochs2 is not None:
-        data["stage2"]["epochs"] = args.epochs2
+    for stage, epochs in (("stage1", args.epochs1), ("stage2", args.epochs2)):
+        if epochs is not None and isinstance(data.get(stage), dict):  # a file's non-object is refused below
+            data[stage] = {**data[stage], "epochs": epochs}
     try:
         return GpTrainConfig.model_validate(data)
-    except ValueError as e:
-        raise ConfigError(f"{args.config or 'command line'}: invalid GpTrainConfig: {e}") from e
+    except ValidationError as e:  # one line naming the file and each key, as common.config.build_config does
+        parts = [f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} (found {err.get('input')!r})"
+                 for err in e.errors()]
+        raise ConfigError(f"{args.config or 'command line'}: invalid GpTrainConfig: " + "; ".join(parts)) from e
 
 
 def _train(args: argparse.Namespace) -> int:

@@ -8,7 +8,8 @@ import sys
 from collections.abc import Sequence
 
 from common.bus import add_bus_arguments
-from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, run_main
+from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
+from services.router.config import RouterConfig
 from services.router.core import DEFAULT_ROUTER_LISTEN
 from services.router.node import run_router
 
@@ -27,11 +28,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
+    cfg = resolve_config(RouterConfig, args, {})  # refuses keys outside `bus`: the router reads nothing else
     # a Zenoh file (the secured router's) says where to listen; only without one the loopback default applies
     own = {} if args.bus_config or os.environ.get("ZENOH_CONFIG") else {"listen": DEFAULT_ROUTER_LISTEN,
                                                                         "connect": []}
     bus_cfg = resolve_bus(args, mode="router", **own)
-    if maybe_dump(None, args, bus_cfg):  # the router has no settings beyond its bus section
+    if maybe_dump(cfg, args, bus_cfg):  # an empty RouterConfig: the dump is the bus section alone
         return 0
     return run_router(bus_cfg)
 

@@ -12,7 +12,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from common.cli_support import add_common_arguments, run_main
-from common.config import build_config, merge_overrides, read_config_file
+from common.config import merge_overrides, read_config_file
 from common.errors import ConfigError
 from common.log import get_logger, setup_logging
 from common.progress import progress_bar
@@ -62,9 +62,16 @@ def resolve(args: argparse.Namespace) -> tuple[SimConfig, SimRunConfig]:
     file_data: dict[str, Any] = read_config_file(args.config) if args.config else {}
     run = resolve_run(args, file_data.pop(RUN_SECTION, {}))
     preset = args.preset or file_data.get("preset") or "small"
-    data = deep_merge(preset_data(str(preset)), file_data)
+    try:
+        base = preset_data(str(preset))
+    except ConfigError as e:  # only the file's preset can be unknown: argparse checked --preset
+        raise ConfigError(f"{args.config}: {e}") from e
+    data = deep_merge(base, file_data)
     data = deep_merge(data, {"preset": args.preset, "seed": args.seed, "out": args.out, "sessions": args.sessions})
-    return build_config(SimConfig, None, data), run
+    try:  # validated here, not by build_config: the data is already merged, and the error must name the file
+        return SimConfig.model_validate(data), run
+    except ValidationError as e:
+        raise ConfigError(f"{args.config or 'command line'}: invalid {SimConfig.__name__}: {_fields(e)}") from e
 
 
 def resolve_run(args: argparse.Namespace, section: Any) -> SimRunConfig:
@@ -75,9 +82,13 @@ def resolve_run(args: argparse.Namespace, section: Any) -> SimRunConfig:
     try:
         return SimRunConfig.model_validate(data)
     except ValidationError as e:  # only the file can be wrong: argparse checked the flags
-        parts = [f"{RUN_SECTION}.{'.'.join(str(x) for x in err['loc'])}: {err['msg']} (found {err.get('input')!r})"
-                 for err in e.errors()]
-        raise ConfigError(f"{args.config}: invalid {SimRunConfig.__name__}: " + "; ".join(parts)) from e
+        raise ConfigError(f"{args.config}: invalid {SimRunConfig.__name__}: {_fields(e, RUN_SECTION + '.')}") from e
+
+
+def _fields(e: ValidationError, prefix: str = "") -> str:
+    """Each invalid key of `e` with pydantic's reason and the value found, on one line (as build_config)."""
+    return "; ".join(f"{prefix}{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} "
+                     f"(found {err.get('input')!r})" for err in e.errors())
 
 
 def config_json(cfg: SimConfig, run: SimRunConfig) -> str:
