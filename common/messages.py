@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
@@ -36,6 +37,10 @@ from common.geometry import Pose
 HEADER_KEYS = ("schema", "version", "stamp_ns", "seq", "frame_id")
 INT64_LIMIT = 2**63
 STATUS_VALUES = ("initialising", "converging", "localised", "lost")
+#: the most components a PoseSeed may carry on the wire (System 1's default K is 5; headroom for other K)
+MAX_SEED_COMPONENTS = 16
+#: weights of a PoseSeed's components sum to 1 within this
+WEIGHT_SUM_TOLERANCE = 1e-6
 
 M = TypeVar("M", bound="Message")
 
@@ -72,7 +77,18 @@ class EventsSpec:
     """A list of small maps (str keys, scalar values), e.g. replay events."""
 
 
-Spec = ArraySpec | ScalarSpec | PoseSpec | EventsSpec
+@dataclass(frozen=True)
+class ComponentsSpec:
+    """A list of 1..max_items weighted pose components (`SeedComponent`), each a map {weight, position,
+    position_cov, quaternion, orientation_cov} with the arrays as array maps; weights sum to 1. A field of
+    this kind exists on the wire from message version `since` on: an older payload has none (the message
+    then makes its one component from its top-level fields)."""
+
+    max_items: int = MAX_SEED_COMPONENTS
+    since: int = 2
+
+
+Spec = ArraySpec | ScalarSpec | PoseSpec | EventsSpec | ComponentsSpec
 
 
 def _arr(dtype: str, *shape: int | str, optional: bool = False, finite: bool = True) -> Any:
@@ -90,6 +106,10 @@ def _pose(optional: bool = False) -> Any:
 
 def _events() -> Any:
     return field(default=(), metadata={"spec": EventsSpec()})
+
+
+def _components() -> Any:
+    return field(default=(), metadata={"spec": ComponentsSpec()})
 
 
 # ---------------------------------------------------------------- value codecs
@@ -158,6 +178,101 @@ def _describe(obj: Any) -> str:
     return type(obj).__name__
 
 
+# ---------------------------------------------------------------- seed components
+#: a SeedComponent's arrays, in wire order (all float64, finite)
+COMPONENT_ARRAYS: dict[str, ArraySpec] = {
+    "position": ArraySpec("<f8", (3,)), "position_cov": ArraySpec("<f8", (3, 3)),
+    "quaternion": ArraySpec("<f8", (4,)), "orientation_cov": ArraySpec("<f8", (3, 3)),
+}
+COMPONENT_KEYS = ("weight", *COMPONENT_ARRAYS)
+
+
+def _check_component(values: dict[str, Any], where: str, exc: type[Exception]) -> dict[str, Any]:
+    """Validate one component's fields (weight finite > 0; arrays float64 of their shapes, finite; quaternion
+    unit) -> the converted values. Errors are `exc` naming `where.field`."""
+    w = values["weight"]
+    if not isinstance(w, float | int | np.floating | np.integer) or isinstance(w, bool):
+        raise exc(f"{where}.weight: expected a float, found {type(w).__name__} {w!r}")
+    if not math.isfinite(float(w)) or float(w) <= 0.0:
+        raise exc(f"{where}.weight: expected a finite weight > 0, found {w!r}")
+    out: dict[str, Any] = {"weight": float(w)}
+    for name, spec in COMPONENT_ARRAYS.items():
+        arr = np.asarray(values[name])
+        if arr.dtype != np.dtype(spec.dtype):
+            if exc is DecodeError:  # on the wire the dtype is exact, as for every array field
+                raise exc(f"{where}.{name}: expected dtype {np.dtype(spec.dtype).str}, found {arr.dtype.str}")
+            try:
+                arr = arr.astype(spec.dtype)
+            except (TypeError, ValueError) as e:
+                raise exc(f"{where}.{name}: expected numbers, found {arr.dtype}") from e
+        _check_shape(arr, spec, {}, where + "." + name, exc)
+        if not np.all(np.isfinite(arr)):
+            raise exc(f"{where}.{name}: expected finite values, found {arr.tolist()}")
+        out[name] = arr
+    norm = math.hypot(*(float(v) for v in out["quaternion"]))
+    if abs(norm - 1.0) > 1e-3:
+        raise exc(f"{where}.quaternion: expected a unit quaternion (x, y, z, w), found norm {norm:.6g}")
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class SeedComponent:
+    """One weighted Gaussian of a PoseSeed (version 2), in `map`: weight (finite, > 0; a seed's weights sum to
+    1), position (3,) m, position_cov (3, 3) m², quaternion (4,) x, y, z, w, orientation_cov (3, 3) rad² over
+    roll, pitch, yaw. Compared by value (exact weight and array bytes)."""
+
+    weight: float
+    position: NDArray[np.float64]
+    position_cov: NDArray[np.float64]
+    quaternion: NDArray[np.float64]
+    orientation_cov: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        for k, v in _check_component({k: getattr(self, k) for k in COMPONENT_KEYS}, "SeedComponent",
+                                     ValueError).items():
+            object.__setattr__(self, k, v)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SeedComponent):
+            return NotImplemented
+        return self.weight == other.weight and all(
+            getattr(self, k).tobytes() == getattr(other, k).tobytes() for k in COMPONENT_ARRAYS)
+
+    __hash__ = None  # type: ignore[assignment]  # mutable-looking arrays: not hashable, like ndarray
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"weight": self.weight, **{k: encode_array(getattr(self, k)) for k in COMPONENT_ARRAYS}}
+
+    @classmethod
+    def from_wire(cls, obj: Any, where: str) -> SeedComponent:
+        """A wire map -> a component; DecodeError naming `where.field`."""
+        if not isinstance(obj, dict):
+            raise DecodeError(f"{where}: expected a component map {{{', '.join(COMPONENT_KEYS)}}}, "
+                              f"found {_describe(obj)}")
+        for k in COMPONENT_KEYS:
+            if k not in obj:
+                raise DecodeError(f"{where}.{k}: missing field")
+        values = {"weight": obj["weight"], **{k: decode_array(obj[k], f"{where}.{k}") for k in COMPONENT_ARRAYS}}
+        return cls(**_check_component(values, where, DecodeError))
+
+
+def _check_components(value: Any, spec: ComponentsSpec, where: str) -> tuple[SeedComponent, ...]:
+    """A components value in a constructor: () or 1..max_items SeedComponents with weights summing to 1."""
+    comps = tuple(value)
+    if not comps:
+        return comps
+    if len(comps) > spec.max_items:
+        raise ValueError(f"{where}: expected 1 to {spec.max_items} components, found {len(comps)}")
+    for i, c in enumerate(comps):
+        if not isinstance(c, SeedComponent):
+            raise ValueError(f"{where}[{i}]: expected a SeedComponent, found {type(c).__name__}")
+    total = math.fsum(c.weight for c in comps)
+    if abs(total - 1.0) > WEIGHT_SUM_TOLERANCE:
+        raise ValueError(f"{where}[0..{len(comps) - 1}].weight: expected weights summing to 1 within "
+                         f"{WEIGHT_SUM_TOLERANCE:g}, found sum {total:.9g} of {[c.weight for c in comps]}")
+    return comps
+
+
 # ---------------------------------------------------------------- the base class
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Message:
@@ -169,6 +284,8 @@ class Message:
 
     SCHEMA: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
+    #: older versions this type still decodes (encode always writes VERSION)
+    OLD_VERSIONS: ClassVar[tuple[int, ...]] = ()
     DEFAULT_FRAME: ClassVar[str] = ""
 
     stamp_ns: int
@@ -210,10 +327,17 @@ class Message:
                     object.__setattr__(self, f.name, int(value))
             elif isinstance(spec, EventsSpec):
                 object.__setattr__(self, f.name, tuple(dict(e) for e in value))
+            elif isinstance(spec, ComponentsSpec):
+                object.__setattr__(self, f.name, _check_components(value, spec, where))
 
     @classmethod
     def _body_fields(cls) -> list[dataclasses.Field[Any]]:
         return [f for f in dataclasses.fields(cls) if "spec" in f.metadata]
+
+    @classmethod
+    def decodable_versions(cls) -> tuple[int, ...]:
+        """The header versions `decode` accepts: the current one and OLD_VERSIONS."""
+        return (*cls.OLD_VERSIONS, cls.VERSION)
 
     @classmethod
     def encoding(cls) -> str:
@@ -232,6 +356,8 @@ class Message:
                 out[f.name] = None if value is None else encode_pose(value)
             elif isinstance(spec, EventsSpec):
                 out[f.name] = [dict(e) for e in value]
+            elif isinstance(spec, ComponentsSpec):
+                out[f.name] = [c.to_wire() for c in value]
             else:
                 out[f.name] = value
         return out
@@ -250,13 +376,17 @@ class Message:
         header = _check_header(obj, name)
         if header["schema"] != cls.SCHEMA:
             raise DecodeError(f"{name}.schema: expected {cls.SCHEMA!r}, found {header['schema']!r}")
-        if header["version"] != cls.VERSION:
-            raise DecodeError(f"{name}.version: expected {cls.VERSION}, found {header['version']!r}")
+        version = header["version"]
+        if version not in cls.decodable_versions():
+            want = cls.VERSION if not cls.OLD_VERSIONS else f"one of {list(cls.decodable_versions())}"
+            raise DecodeError(f"{name}.version: expected {want}, found {version!r}")
         kwargs: dict[str, Any] = {k: header[k] for k in ("stamp_ns", "seq", "frame_id")}
         sizes: dict[str, int] = {}
         for f in cls._body_fields():
             spec = f.metadata["spec"]
             where = f"{name}.{f.name}"
+            if isinstance(spec, ComponentsSpec) and version < spec.since:
+                continue  # not on the wire yet in this version: the message fills its default
             if f.name not in obj:
                 if _may_be_missing(f):
                     continue
@@ -280,6 +410,12 @@ class Message:
                 if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
                     raise DecodeError(f"{where}: expected a list of maps, found {_describe(raw)}")
                 kwargs[f.name] = tuple(raw)
+            elif isinstance(spec, ComponentsSpec):
+                if not isinstance(raw, list) or not 1 <= len(raw) <= spec.max_items:
+                    found = f"a list of {len(raw)}" if isinstance(raw, list) else _describe(raw)
+                    raise DecodeError(f"{where}: expected a list of 1 to {spec.max_items} component maps, "
+                                      f"found {found}")
+                kwargs[f.name] = tuple(SeedComponent.from_wire(c, f"{where}[{i}]") for i, c in enumerate(raw))
             else:
                 _check_scalar(raw, spec, where, DecodeError)
                 kwargs[f.name] = raw
@@ -425,9 +561,14 @@ class PoseSeed(Message):
 
     position (3,) m and position_cov (3, 3) m²; quaternion (4,) x, y, z, w and orientation_cov
     (3, 3) rad² over roll, pitch, yaw; world_id of the model; latency_ms from scan to seed.
+    components (version 2): 1..MAX_SEED_COMPONENTS weighted Gaussians (SeedComponent), weights summing to 1,
+    the top-level fields being the heaviest's. Constructed (or decoded from version 1) without components, the
+    seed has one of weight 1 made of its top-level fields, so a reader can always iterate `components`.
     """
 
     SCHEMA = "PoseSeed"
+    VERSION = 2
+    OLD_VERSIONS = (1,)
     DEFAULT_FRAME = "map"
     source_stamp_ns: int = _scalar(int)
     position: NDArray[np.float64] = _arr("<f8", 3)
@@ -436,6 +577,7 @@ class PoseSeed(Message):
     orientation_cov: NDArray[np.float64] = _arr("<f8", 3, 3)
     world_id: str = _scalar(str)
     latency_ms: float = _scalar(float, 0.0)
+    components: tuple[SeedComponent, ...] = _components()
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -445,6 +587,35 @@ class PoseSeed(Message):
         for name in ("position", "position_cov", "orientation_cov"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"PoseSeed.{name}: expected finite values")
+        if not self.components:
+            object.__setattr__(self, "components", (SeedComponent(
+                1.0, self.position, self.position_cov, self.quaternion, self.orientation_cov),))
+            return
+        # the top-level fields are the heaviest component's (readers of version 1 see its best guess)
+        top = max(c.weight for c in self.components)
+        heaviest = [i for i, c in enumerate(self.components) if c.weight == top]
+        for name in COMPONENT_ARRAYS:
+            if not any(np.array_equal(getattr(self, name), getattr(self.components[i], name)) for i in heaviest):
+                i = heaviest[0]
+                raise ValueError(f"PoseSeed.components[{i}].{name}: the top-level {name} must equal the heaviest "
+                                 f"component's (weight {top:.6g}), found {getattr(self, name).tolist()} "
+                                 f"against {getattr(self.components[i], name).tolist()}")
+
+    @classmethod
+    def from_components(cls, *, stamp_ns: int, source_stamp_ns: int, components: Sequence[SeedComponent],
+                        world_id: str, latency_ms: float = 0.0, seq: int = 0, frame_id: str = "") -> PoseSeed:
+        """A seed of `components` sorted by weight (descending, stable), weights normalised to sum 1, the
+        top-level fields set from the heaviest. ValueError on no components or more than MAX_SEED_COMPONENTS."""
+        if not components:
+            raise ValueError("PoseSeed.components: expected at least one component, found none")
+        total = math.fsum(c.weight for c in components)
+        ordered = tuple(dataclasses.replace(c, weight=c.weight / total)
+                        for c in sorted(components, key=lambda c: -c.weight))
+        best = ordered[0]
+        return cls(stamp_ns=stamp_ns, seq=seq, frame_id=frame_id, source_stamp_ns=source_stamp_ns,
+                   position=best.position, position_cov=best.position_cov, quaternion=best.quaternion,
+                   orientation_cov=best.orientation_cov, world_id=world_id, latency_ms=latency_ms,
+                   components=ordered)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -532,7 +703,7 @@ def decode_message(payload: bytes | bytearray | memoryview) -> Message:
 
 
 def parse_encoding(encoding: str) -> tuple[str, int] | None:
-    """`application/msgpack;PoseSeed/1` -> ("PoseSeed", 1); None for any other encoding."""
+    """`application/msgpack;PoseSeed/2` -> ("PoseSeed", 2); None for any other encoding."""
     prefix = "application/msgpack;"
     if not encoding.startswith(prefix):
         return None
@@ -546,6 +717,18 @@ def _nullable(schema: dict[str, Any], optional: bool) -> dict[str, Any]:
     return {"anyOf": [schema, {"type": "null"}]} if optional else schema
 
 
+def _array_schema(spec: ArraySpec) -> dict[str, Any]:
+    dims = [{"type": "integer", "const": d} if isinstance(d, int) else {"type": "integer", "minimum": 0}
+            for d in spec.shape]
+    return _nullable({
+        "type": "object", "description": f"array {spec.dtype} shape {list(spec.shape)}",
+        "required": ["dtype", "shape", "data"],
+        "properties": {"dtype": {"const": np.dtype(spec.dtype).str},
+                       "shape": {"type": "array", "prefixItems": dims, "minItems": len(dims), "maxItems": len(dims)},
+                       "data": {"type": "string", "contentMediaType": "application/octet-stream"}}},
+        spec.optional)
+
+
 def json_schema(cls: type[Message]) -> dict[str, Any]:
     """A JSON Schema (draft 2020-12) of the message as unpacked from msgpack (stored in MCAP schema records).
 
@@ -553,24 +736,18 @@ def json_schema(cls: type[Message]) -> dict[str, Any]:
     contentMediaType application/octet-stream (validators are told to take bytes for it). Optional
     fields accept null, as they are sent. Unknown keys are allowed (decoders ignore them: forward
     compatibility)."""
+    versions = cls.decodable_versions()
     props: dict[str, Any] = {
         "schema": {"type": "string", "const": cls.SCHEMA},
-        "version": {"type": "integer", "const": cls.VERSION},
+        "version": {"type": "integer", "const": cls.VERSION} if len(versions) == 1 else
+        {"type": "integer", "enum": list(versions)},
         "stamp_ns": {"type": "integer"}, "seq": {"type": "integer"}, "frame_id": {"type": "string"},
     }
+    conditions: list[dict[str, Any]] = []
     for f in cls._body_fields():
         spec = f.metadata["spec"]
         if isinstance(spec, ArraySpec):
-            dims = [{"type": "integer", "const": d} if isinstance(d, int) else {"type": "integer", "minimum": 0}
-                    for d in spec.shape]
-            props[f.name] = _nullable({
-                "type": "object", "description": f"array {spec.dtype} shape {list(spec.shape)}",
-                "required": ["dtype", "shape", "data"],
-                "properties": {"dtype": {"const": np.dtype(spec.dtype).str},
-                               "shape": {"type": "array", "prefixItems": dims, "minItems": len(dims),
-                                         "maxItems": len(dims)},
-                               "data": {"type": "string", "contentMediaType": "application/octet-stream"}}},
-                spec.optional)
+            props[f.name] = _array_schema(spec)
         elif isinstance(spec, PoseSpec):
             props[f.name] = _nullable({"type": "object", "required": ["position", "orientation"], "properties": {
                 "position": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
@@ -578,15 +755,30 @@ def json_schema(cls: type[Message]) -> dict[str, Any]:
                                 "description": "quaternion x, y, z, w"}}}, spec.optional)
         elif isinstance(spec, EventsSpec):
             props[f.name] = {"type": "array", "items": {"type": "object"}}
+        elif isinstance(spec, ComponentsSpec):
+            props[f.name] = {
+                "type": "array", "minItems": 1, "maxItems": spec.max_items,
+                "description": f"weighted components (version >= {spec.since}), weights summing to 1",
+                "items": {"type": "object", "required": list(COMPONENT_KEYS), "properties": {
+                    "weight": {"type": "number", "exclusiveMinimum": 0},
+                    **{k: _array_schema(a) for k, a in COMPONENT_ARRAYS.items()}}}}
+            # required from the version that introduced it on (an older payload has none)
+            conditions.append({"if": {"properties": {"version": {"minimum": spec.since}}},
+                               "then": {"required": [f.name]}})
         else:
             t = {int: "integer", float: "number", str: "string", bool: "boolean"}[spec.kind]
             scalar: dict[str, Any] = {"type": t}
             if spec.choices:
                 scalar["enum"] = list(spec.choices)
             props[f.name] = _nullable(scalar, spec.optional)
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"hyloc.{cls.SCHEMA}",
-            "description": (cls.__doc__ or "").strip(), "type": "object", "properties": props,
-            "required": [*HEADER_KEYS, *(f.name for f in cls._body_fields() if not _may_be_missing(f))]}
+    doc: dict[str, Any] = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"hyloc.{cls.SCHEMA}",
+        "description": (cls.__doc__ or "").strip(), "type": "object", "properties": props,
+        "required": [*HEADER_KEYS, *(f.name for f in cls._body_fields()
+                                     if not _may_be_missing(f) and not isinstance(f.metadata["spec"], ComponentsSpec))]}
+    if conditions:
+        doc["allOf"] = conditions
+    return doc
 
 
 def _may_be_missing(f: dataclasses.Field[Any]) -> bool:

@@ -32,14 +32,17 @@ from common.bus import DEFAULT_MAX_MESSAGE_BYTES, BusConfig, Received, ServiceSt
 from common.errors import DecodeError
 from common.geometry import Pose
 from common.messages import (
+    COMPONENT_ARRAYS,
     INT64_LIMIT,
     MESSAGE_TYPES,
     ArraySpec,
+    ComponentsSpec,
     EventsSpec,
     Message,
     PointCloud,
     PoseSpec,
     ScalarSpec,
+    SeedComponent,
     decode_message,
     peek_header,
 )
@@ -104,6 +107,16 @@ def check_invariants(m: Message) -> None:
             assert spec.choices is None or value in spec.choices, f.name
         elif isinstance(spec, EventsSpec):
             assert isinstance(value, tuple) and all(isinstance(e, dict) for e in value), f.name
+        elif isinstance(spec, ComponentsSpec):
+            assert isinstance(value, tuple) and 1 <= len(value) <= spec.max_items, f.name
+            assert abs(math.fsum(c.weight for c in value) - 1.0) <= 1e-6, f.name
+            for c in value:
+                assert isinstance(c, SeedComponent) and isinstance(c.weight, float), f.name
+                assert math.isfinite(c.weight) and c.weight > 0, f.name
+                for k, a in COMPONENT_ARRAYS.items():
+                    arr = getattr(c, k)
+                    assert arr.dtype == np.dtype(a.dtype) and arr.shape == a.shape and np.all(np.isfinite(arr)), k
+                assert abs(float(np.linalg.norm(c.quaternion)) - 1.0) <= 1e-3, f.name
     # the message is self-consistent: its own bytes decode to the same bytes
     again = type(m).decode(m.encode())
     assert again.encode() == m.encode()
@@ -171,7 +184,8 @@ def test_unknown_schema_or_wrong_version(schema: str, data: st.DataObject) -> No
     if data.draw(st.booleans()):
         w["schema"] = data.draw(st.text(max_size=12).filter(lambda s: s != schema))
     else:
-        w["version"] = data.draw(st.integers(-(2**63), 2**64 - 1).filter(lambda v: v != w["version"]))
+        w["version"] = data.draw(st.integers(-(2**63), 2**64 - 1).filter(  # a version the type does not read
+            lambda v: v not in MESSAGE_TYPES[schema].decodable_versions()))
     for decode in every_decoder(schema)[:2]:
         assert decodes_or_refuses(decode, pack(w)) is None
 
@@ -199,7 +213,8 @@ def test_missing_or_extra_fields(schema: str, data: st.DataObject) -> None:
 
 
 def field_paths(w: dict[str, Any]) -> list[tuple[Any, ...]]:
-    """Every place in a wire map a value sits: top-level keys, array members, pose members and elements."""
+    """Every place in a wire map a value sits: top-level keys, array members, pose members and elements, and
+    the same inside the maps of a list (a seed's components, replay events)."""
     out: list[tuple[Any, ...]] = []
     for k, v in w.items():
         out.append((k,))
@@ -208,6 +223,11 @@ def field_paths(w: dict[str, Any]) -> list[tuple[Any, ...]]:
                 out.append((k, k2))
                 if isinstance(v2, list):
                     out += [(k, k2, i) for i in range(len(v2))]
+        elif isinstance(v, list):
+            for i, item in enumerate(v):
+                out.append((k, i))
+                if isinstance(item, dict):
+                    out += [(k, i, *p) for p in field_paths(item)]
     return out
 
 
@@ -277,6 +297,9 @@ def float_places(w: dict[str, Any], schema: str) -> list[tuple[str, tuple[Any, .
             out += [("pose", (f.name, part, i)) for part, n in (("position", 3), ("orientation", 4)) for i in range(n)]
         elif isinstance(spec, ArraySpec) and np.dtype(spec.dtype).kind == "f" and v["data"]:
             out.append(("array", (f.name,)))
+        elif isinstance(spec, ComponentsSpec):
+            for i in range(len(v)):
+                out += [("scalar", (f.name, i, "weight")), *(("array", (f.name, i, k)) for k in COMPONENT_ARRAYS)]
     return out
 
 
@@ -291,10 +314,12 @@ def test_nan_and_inf_in_poses_covariances_points_and_scalars(schema: str, data: 
     kind, path = data.draw(st.sampled_from(places))
     bad = data.draw(st.sampled_from(NASTY_FLOATS[:3]))
     if kind == "array":
-        name = path[0]
-        a = np.frombuffer(w[name]["data"], dtype=w[name]["dtype"]).copy()
+        arr = w
+        for p in path:
+            arr = arr[p]
+        a = np.frombuffer(arr["data"], dtype=arr["dtype"]).copy()
         a.flat[data.draw(st.integers(0, a.size - 1))] = bad
-        w[name]["data"] = a.tobytes()
+        arr["data"] = a.tobytes()
     else:
         put(w, path, bad)
     cls = MESSAGE_TYPES[schema]

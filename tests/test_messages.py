@@ -5,6 +5,9 @@ The golden files under tests/fixtures/golden/ are the truth: a change of the enc
 them is a wire-format change (bump the schema version). Regenerate them only on purpose:
 
     HYLOC_REGEN_GOLDEN=1 .venv/bin/pytest tests/test_messages.py
+
+`pose_seed_v1.msgpack` is PoseSeed version 1 as the code before version 2 wrote it (the former
+PoseSeed.msgpack, kept byte for byte): it is never regenerated, and must keep decoding (as one component).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from common.errors import DecodeError
 from common.geometry import Pose
 from common.messages import (
     HEADER_KEYS,
+    MAX_SEED_COMPONENTS,
     MESSAGE_TYPES,
     STATUS_VALUES,
     BevImage,
@@ -37,6 +41,7 @@ from common.messages import (
     PoseSeed,
     PoseStamped,
     ReplayStatus,
+    SeedComponent,
     Transform,
     decode_message,
     json_schema,
@@ -58,6 +63,33 @@ def _cov6() -> np.ndarray:
     return np.diag([0.01, 0.02, 0.03, 0.001, 0.002, 0.003]) + 0.0005 * (np.ones((6, 6)) - np.eye(6))
 
 
+def pose_seed_v1() -> PoseSeed:
+    """The seed of the version-1 golden file (tests/fixtures/golden/pose_seed_v1.msgpack): no components."""
+    return PoseSeed(stamp_ns=STAMP + 40_000_000, seq=11, source_stamp_ns=STAMP, position=np.array([1.0, 2.0, 3.0]),
+                    position_cov=np.diag([4.0, 5.0, 6.0]), quaternion=_Q90Z.copy(),
+                    orientation_cov=np.diag([0.0225, 0.0225, 0.25]), world_id="sim-tiny-0123abcd", latency_ms=12.5)
+
+
+def seed_components(weights: list[float]) -> list[SeedComponent]:
+    """One component per weight, the first being pose_seed_v1's fields, the others 10 m apart along x with yaws
+    of their own."""
+    v1 = pose_seed_v1()
+    out = [SeedComponent(weights[0], v1.position, v1.position_cov, v1.quaternion, v1.orientation_cov)]
+    for i in range(1, len(weights)):
+        yaw = 0.5 * i
+        q = np.array([0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
+        out.append(SeedComponent(weights[i], v1.position + [10.0 * i, 0.0, 0.0], np.diag([1.0 + i, 2.0, 0.5]), q,
+                                 np.diag([0.01, 0.01, 0.1 * i])))
+    return out
+
+
+def multimodal_seed(weights: list[float], stamp_ns: int = STAMP + 40_000_000, seq: int = 11) -> PoseSeed:
+    """A version-2 seed of seed_components(weights) (exact binary weights keep the golden bytes literal)."""
+    return PoseSeed.from_components(stamp_ns=stamp_ns, seq=seq, source_stamp_ns=STAMP,
+                                    components=seed_components(weights), world_id="sim-tiny-0123abcd",
+                                    latency_ms=12.5)
+
+
 def golden_messages() -> dict[str, Message]:
     """One message of every type, from fixed values (no randomness, small arrays)."""
     n = 4
@@ -70,9 +102,7 @@ def golden_messages() -> dict[str, Message]:
         BevImage(stamp_ns=STAMP + 30_000_000, seq=10, image=np.arange(12, dtype=np.uint8).reshape(3, 4) * 20,
                  resolution_m=0.25, size_m=100.0, z_min_m=-2.0, z_max_m=8.0, n_scans=10,
                  source_stamp_ns=STAMP),
-        PoseSeed(stamp_ns=STAMP + 40_000_000, seq=11, source_stamp_ns=STAMP, position=np.array([1.0, 2.0, 3.0]),
-                 position_cov=np.diag([4.0, 5.0, 6.0]), quaternion=_Q90Z.copy(),
-                 orientation_cov=np.diag([0.0225, 0.0225, 0.25]), world_id="sim-tiny-0123abcd", latency_ms=12.5),
+        multimodal_seed([0.75, 0.25]),  # version 2: two components
         PoseEstimate(stamp_ns=STAMP + 50_000_000, seq=12, source_stamp_ns=STAMP, T_map_base=POSE_A,
                      covariance=_cov6(), status="localised", n_particles=1000, n_eff=321.5, update_ms=45.25),
         ParticleSet(stamp_ns=STAMP + 60_000_000, seq=13, source_stamp_ns=STAMP,
@@ -87,7 +117,8 @@ def golden_messages() -> dict[str, Message]:
 
 
 def variant_messages() -> list[Message]:
-    """The optional and defaulted forms: covariance None, rate None, no events, a finished replay."""
+    """The optional and defaulted forms: covariance None, rate None, no events, a finished replay; seeds of one
+    (no components given) and three components."""
     return [
         Odometry(stamp_ns=1, T_odom_base=POSE_B, covariance=None),
         ReplayStatus(stamp_ns=2, source="mcap", session="run.mcap", progress=1.0, sensor_stamp_ns=2, rate=None,
@@ -103,6 +134,8 @@ def variant_messages() -> list[Message]:
                      n_particles=0, n_eff=0.0, update_ms=0.0, frame_id="other_map"),
         PoseEstimate(stamp_ns=6, source_stamp_ns=6, T_map_base=None, covariance=None, status="initialising",
                      n_particles=0, n_eff=0.0, update_ms=0.1),
+        pose_seed_v1(),
+        multimodal_seed([0.5, 0.25, 0.25], stamp_ns=7, seq=3),
     ]
 
 
@@ -127,6 +160,14 @@ def assert_same_message(got: Message, want: Message) -> None:
             assert isinstance(g, np.ndarray), where
             assert g.dtype == w.dtype and g.shape == w.shape, (where, g.dtype, g.shape)
             assert g.tobytes() == w.tobytes(), where
+        elif isinstance(w, tuple) and w and isinstance(w[0], SeedComponent):
+            assert isinstance(g, tuple) and len(g) == len(w), where
+            for i, (gc, wc) in enumerate(zip(g, w, strict=True)):
+                assert type(gc.weight) is float and gc.weight == wc.weight, (f"{where}[{i}].weight", gc.weight)
+                for k in ("position", "position_cov", "quaternion", "orientation_cov"):
+                    ga, wa = getattr(gc, k), getattr(wc, k)
+                    assert ga.dtype == wa.dtype and ga.shape == wa.shape and ga.tobytes() == wa.tobytes(), \
+                        f"{where}[{i}].{k}"
         elif isinstance(w, Pose):
             assert isinstance(g, Pose), where
             assert g.position.tobytes() == w.position.tobytes(), where
@@ -199,6 +240,44 @@ def test_golden_point_cloud_fields_by_hand() -> None:
     np.testing.assert_array_equal(ps.orientation_cov, np.diag([0.0225, 0.0225, 0.25]))
 
 
+def test_pose_seed_v1_golden_still_decodes_as_one_component() -> None:
+    """A version-1 seed (recorded before version 2) decodes; its one component of weight 1 is its fields."""
+    old = (GOLDEN / "pose_seed_v1.msgpack").read_bytes()
+    wire = msgpack.unpackb(old, raw=False)
+    assert wire["version"] == 1 and "components" not in wire
+    want = pose_seed_v1()
+    for got in (PoseSeed.decode(old), decode_message(old)):
+        assert_same_message(got, want)
+        assert isinstance(got, PoseSeed) and len(got.components) == 1
+        c = got.components[0]
+        assert c.weight == 1.0
+        np.testing.assert_array_equal(c.position, [1.0, 2.0, 3.0])
+        np.testing.assert_array_equal(c.position_cov, np.diag([4.0, 5.0, 6.0]))
+        np.testing.assert_array_equal(c.quaternion, _Q90Z)
+        np.testing.assert_array_equal(c.orientation_cov, np.diag([0.0225, 0.0225, 0.25]))
+    # re-encoded it is a version-2 seed carrying that component
+    again = msgpack.unpackb(PoseSeed.decode(old).encode(), raw=False)
+    assert again["version"] == 2 and len(again["components"]) == 1 and again["components"][0]["weight"] == 1.0
+    assert PoseSeed.encoding() == "application/msgpack;PoseSeed/2"
+
+
+def test_golden_pose_seed_v2_components_by_hand() -> None:
+    """The v2 golden file against literal values: two component maps, heaviest first, arrays as array maps."""
+    golden = (GOLDEN / "PoseSeed.msgpack").read_bytes()
+    wire = msgpack.unpackb(golden, raw=False)
+    assert wire["version"] == 2 and list(wire)[-1] == "components"
+    comps = wire["components"]
+    assert [c["weight"] for c in comps] == [0.75, 0.25]
+    for c in comps:
+        assert list(c) == ["weight", "position", "position_cov", "quaternion", "orientation_cov"]
+        assert c["position"]["dtype"] == "<f8" and c["position"]["shape"] == [3]
+        assert c["position_cov"]["shape"] == [3, 3] and c["quaternion"]["shape"] == [4]
+    np.testing.assert_array_equal(np.frombuffer(comps[1]["position"]["data"], "<f8"), [11.0, 2.0, 3.0])
+    ps = PoseSeed.decode(golden)
+    np.testing.assert_array_equal(ps.position, ps.components[0].position)
+    np.testing.assert_array_equal(ps.components[1].position_cov, np.diag([2.0, 2.0, 0.5]))
+
+
 # ---------------------------------------------------------------- round trips
 ALL_SAMPLES = list(golden_messages().values()) + variant_messages()
 
@@ -242,6 +321,150 @@ def test_constructor_converts_and_fills_defaults() -> None:
     with pytest.raises(ValueError, match=r"PoseEstimate\.status"):
         PoseEstimate(stamp_ns=0, source_stamp_ns=0, T_map_base=POSE_A, covariance=np.eye(6), status="happy",
                      n_particles=3, n_eff=1.0, update_ms=2.0)
+
+
+# ---------------------------------------------------------------- PoseSeed components (version 2)
+def test_from_components_sorts_normalises_and_takes_the_heaviest() -> None:
+    a, b, c = seed_components([2.0, 1.0, 1.0])
+    unnorm = [c, a, b]  # weights 1, 2, 1: shuffled, not normalised
+    seed = PoseSeed.from_components(stamp_ns=5, source_stamp_ns=4, components=unnorm, world_id="w", latency_ms=3)
+    assert [x.weight for x in seed.components] == [0.5, 0.25, 0.25]
+    # stable: of the equal weights, c (given first) stays before b
+    np.testing.assert_array_equal(seed.components[1].position, c.position)
+    np.testing.assert_array_equal(seed.components[2].position, b.position)
+    for name in ("position", "position_cov", "quaternion", "orientation_cov"):
+        np.testing.assert_array_equal(getattr(seed, name), getattr(a, name))
+    assert (seed.stamp_ns, seed.source_stamp_ns, seed.world_id, seed.latency_ms, seed.frame_id) == \
+        (5, 4, "w", 3.0, "map")
+    with pytest.raises(ValueError, match=r"PoseSeed\.components: expected at least one"):
+        PoseSeed.from_components(stamp_ns=5, source_stamp_ns=4, components=[], world_id="w")
+
+
+def test_a_seed_without_components_has_one_of_weight_one() -> None:
+    seed = pose_seed_v1()
+    assert len(seed.components) == 1 and seed.components[0].weight == 1.0
+    assert seed.components[0] == SeedComponent(1.0, seed.position, seed.position_cov, seed.quaternion,
+                                               seed.orientation_cov)
+
+
+def _seed_kwargs(comps: list[SeedComponent]) -> dict[str, Any]:
+    top = comps[0]
+    return dict(stamp_ns=1, source_stamp_ns=1, position=top.position, position_cov=top.position_cov,
+                quaternion=top.quaternion, orientation_cov=top.orientation_cov, world_id="w", components=comps)
+
+
+def test_component_validation_names_the_component_and_field() -> None:
+    comps = seed_components([0.5, 0.25, 0.25])
+    # weights not summing to 1
+    bad = [dataclasses.replace(comps[0], weight=0.6), *comps[1:]]
+    with pytest.raises(ValueError, match=r"PoseSeed\.components\[0\.\.2\]\.weight: expected weights summing to 1"):
+        PoseSeed(**_seed_kwargs(bad))
+    # top level not the heaviest component's
+    kw = _seed_kwargs(comps) | {"position": comps[1].position}
+    with pytest.raises(ValueError, match=r"PoseSeed\.components\[0\]\.position: the top-level position must equal"):
+        PoseSeed(**kw)
+    # the heaviest need not be first: then the top level is it, not component 0
+    swapped = [comps[1], comps[0], comps[2]]
+    PoseSeed(**_seed_kwargs(swapped) | {"position": comps[0].position, "position_cov": comps[0].position_cov,
+                                         "quaternion": comps[0].quaternion,
+                                         "orientation_cov": comps[0].orientation_cov})
+    with pytest.raises(ValueError, match=r"PoseSeed\.components\[1\]\.quaternion: the top-level"):
+        PoseSeed(**_seed_kwargs(swapped) | {"position": comps[0].position, "position_cov": comps[0].position_cov})
+    # too many
+    many = [dataclasses.replace(comps[0], weight=1.0 / 17)] * 17
+    with pytest.raises(ValueError, match=rf"PoseSeed\.components: expected 1 to {MAX_SEED_COMPONENTS} components, "
+                                         r"found 17"):
+        PoseSeed(**_seed_kwargs(many))
+    sixteen = [dataclasses.replace(comps[0], weight=1 / 16)] * 16
+    assert len(PoseSeed(**_seed_kwargs(sixteen)).components) == 16
+    # a component's own fields
+    with pytest.raises(ValueError, match=r"SeedComponent\.position: expected finite"):
+        SeedComponent(1.0, np.array([0.0, np.nan, 0.0]), np.eye(3), _Q90Z, np.eye(3))
+    for w in (0.0, -0.5, np.nan, np.inf):
+        with pytest.raises(ValueError, match=r"SeedComponent\.weight: expected a finite weight > 0"):
+            SeedComponent(w, np.zeros(3), np.eye(3), _Q90Z, np.eye(3))
+    with pytest.raises(ValueError, match=r"SeedComponent\.quaternion: expected a unit quaternion"):
+        SeedComponent(1.0, np.zeros(3), np.eye(3), np.array([0.0, 0.0, 0.0, 2.0]), np.eye(3))
+    with pytest.raises(ValueError, match=r"SeedComponent\.position_cov: expected shape \(3, 3\)"):
+        SeedComponent(1.0, np.zeros(3), np.eye(2), _Q90Z, np.eye(3))
+    with pytest.raises(ValueError, match=r"PoseSeed\.components\[1\]: expected a SeedComponent"):
+        PoseSeed(**_seed_kwargs(comps) | {"components": [comps[0], {"weight": 0.5}]})
+
+
+def _seed_wire() -> dict[str, Any]:
+    return _wire(multimodal_seed([0.5, 0.25, 0.25]))
+
+
+def _nan_at(wire: dict[str, Any], i: int, name: str) -> None:
+    a = np.frombuffer(wire["components"][i][name]["data"], "<f8").copy()
+    a[0] = np.nan
+    wire["components"][i][name]["data"] = a.tobytes()
+
+
+@pytest.mark.parametrize(("mutate", "match"), [
+    (lambda w: w["components"][1].update(weight=0.3),
+     r"PoseSeed\.components\[0\.\.2\]\.weight: expected weights summing"),
+    (lambda w: (w["components"][0].update(weight=0.25), w["components"][1].update(weight=0.5)),
+     r"PoseSeed\.components\[1\]\.position: the top-level position must equal"),
+    (lambda w: w.update(components=w["components"] * 6),
+     r"PoseSeed\.components: expected a list of 1 to 16 .*found a list of 18"),
+    (lambda w: w.update(components=[]), r"PoseSeed\.components: expected a list of 1 to 16 .*found a list of 0"),
+    (lambda w: w.update(components={"weight": 1.0}), r"PoseSeed\.components: expected a list"),
+    (lambda w: w.pop("components"), r"PoseSeed\.components: missing field"),
+    (lambda w: _nan_at(w, 2, "position"), r"PoseSeed\.components\[2\]\.position: expected finite"),
+    (lambda w: _nan_at(w, 1, "orientation_cov"), r"PoseSeed\.components\[1\]\.orientation_cov: expected finite"),
+    (lambda w: w["components"][1].update(weight=float("nan")), r"PoseSeed\.components\[1\]\.weight: expected a finite"),
+    (lambda w: w["components"][2].update(weight=-0.25), r"PoseSeed\.components\[2\]\.weight: expected a finite"),
+    (lambda w: w["components"][2].update(weight="0.25"), r"PoseSeed\.components\[2\]\.weight: expected a float"),
+    (lambda w: w["components"][1].pop("quaternion"), r"PoseSeed\.components\[1\]\.quaternion: missing field"),
+    (lambda w: w["components"][1]["position"].update(dtype="<f4", shape=[6]),
+     r"PoseSeed\.components\[1\]\.position: expected dtype <f8"),
+    (lambda w: w["components"][1]["position_cov"].update(shape=[9]),
+     r"PoseSeed\.components\[1\]\.position_cov: expected shape \(3, 3\)"),
+    (lambda w: w["components"][1].update(quaternion={"dtype": "<f8", "shape": [4], "data": bytes(32)}),
+     r"PoseSeed\.components\[1\]\.quaternion: expected a unit quaternion"),
+    (lambda w: w["components"].__setitem__(1, [1, 2]), r"PoseSeed\.components\[1\]: expected a component map"),
+    (lambda w: w.update(version=3), r"PoseSeed\.version: expected one of \[1, 2\], found 3"),
+])
+def test_bad_components_on_the_wire_name_the_component_and_field(mutate: Any, match: str) -> None:
+    wire = _seed_wire()
+    mutate(wire)
+    with pytest.raises(DecodeError, match=match):
+        PoseSeed.decode(_pack(wire))
+    with pytest.raises(DecodeError, match=match):
+        decode_message(_pack(wire))
+
+
+def test_version_1_payload_ignores_components_and_version_2_needs_them() -> None:
+    """A version-1 header means the fields of version 1: a components key there is an unknown key (ignored)."""
+    wire = _seed_wire()
+    wire["version"] = 1
+    got = PoseSeed.decode(_pack(wire))
+    assert len(got.components) == 1 and got.components[0].weight == 1.0
+    np.testing.assert_array_equal(got.components[0].position, wire_position(wire))
+
+
+def wire_position(wire: dict[str, Any]) -> np.ndarray:
+    return np.frombuffer(wire["position"]["data"], "<f8")
+
+
+@settings(max_examples=30, deadline=None)
+@given(k=st.integers(1, MAX_SEED_COMPONENTS), seed=st.integers(0, 2**32 - 1))
+def test_pose_seed_components_property_round_trip(k: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    comps = []
+    for _ in range(k):
+        q = rng.normal(size=4)
+        A, B = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+        comps.append(SeedComponent(float(rng.uniform(0.01, 1.0)), rng.normal(scale=100, size=3), A @ A.T,
+                                   q / np.linalg.norm(q), 0.01 * B @ B.T))
+    msg = PoseSeed.from_components(stamp_ns=int(rng.integers(0, 2**62)), source_stamp_ns=1, components=comps,
+                                   world_id="w")
+    assert abs(sum(c.weight for c in msg.components) - 1.0) <= 1e-12
+    assert all(a.weight >= b.weight for a, b in zip(msg.components, msg.components[1:], strict=False))
+    back = PoseSeed.decode(msg.encode())
+    assert_same_message(back, msg)
+    assert back.encode() == msg.encode()
 
 
 @settings(max_examples=50, deadline=None)
@@ -569,6 +792,12 @@ def test_json_schema_covers_the_null_optional_arrays() -> None:
     ("Odometry", lambda w: w.update(schema="PoseSeed")),
     ("ReplayStatus", lambda w: w.update(state="paused")),
     ("ReplayStatus", lambda w: w.update(version=2)),
+    ("PoseSeed", lambda w: w.update(version=3)),
+    ("PoseSeed", lambda w: w.pop("components")),
+    ("PoseSeed", lambda w: w.update(components=[])),
+    ("PoseSeed", lambda w: w["components"][0].update(weight=0.0)),
+    ("PoseSeed", lambda w: w["components"][1].pop("orientation_cov")),
+    ("PoseSeed", lambda w: w["components"][1]["position"].update(shape=[4])),
 ])
 def test_json_schema_rejects_what_the_decoder_rejects(schema: str, mutate: Any) -> None:
     """The schema is not vacuous: each change the decoder refuses also fails validation."""

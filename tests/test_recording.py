@@ -202,7 +202,7 @@ def test_file_layout_with_the_mcap_library(tmp_path: Path) -> None:
                 name = schemas[ch.schema_id].name.removeprefix("hyloc.")
                 assert ch.message_encoding == "msgpack"
                 assert ch.metadata["version"] == str(MESSAGE_TYPES[name].VERSION)
-                assert ch.metadata["zenoh_encoding"] == f"application/msgpack;{name}/1"
+                assert ch.metadata["zenoh_encoding"] == MESSAGE_TYPES[name].encoding()
                 assert topics.suffix_of(ch.topic) is not None
             else:  # foreign payloads: schemaless, encoding kept
                 assert ch.topic in ("hyloc/robot0/notes", "other/app/log")
