@@ -24,6 +24,7 @@ from common.messages import (
     PoseSeed,
     PoseStamped,
     ReplayStatus,
+    SeedComponent,
     Transform,
 )
 from services.zenoh_codec import plugin
@@ -136,6 +137,28 @@ def test_pose_seed(msgs: dict[str, Message]) -> None:
     assert "position (3.000, 4.000, 1.000) m | position_cov σ xyz (2, 3, 0.5) m | yaw 28.65°" in out
     assert "orientation_cov σ rpy (8.59, 8.59, 28.6)°" in out
     assert "world_id nclt:0123456789abcdef | latency_ms 41.5" in out
+
+
+def test_multimodal_seed_shows_its_components_and_a_v1_seed_its_version() -> None:
+    q = pose(0, 0, 0).quaternion
+    comps = [SeedComponent(w, np.array(p), np.eye(3), q, np.eye(3) * 0.01)
+             for w, p in ((1.0, [30.0, 4.0, 0.0]), (5.0, [3.0, 4.0, 0.0]), (2.0, [3.0, -20.0, 0.0]),
+                          (2.0, [0.0, 0.0, 0.0]))]
+    seed = PoseSeed.from_components(stamp_ns=T, source_stamp_ns=T, components=comps, world_id="w")
+    out = line_of(topics.GP_SEED, seed)
+    # heaviest weights first (stable among equals), the rest elided; the farthest mean 27 m from the heaviest's
+    assert out.startswith(f"{topics.key(topics.GP_SEED)} PoseSeed/2 ")
+    assert "position (3.000, 4.000, 0.000) m" in out  # the top level: the heaviest component
+    assert out.endswith(" | 4 components w 0.5, 0.2, 0.2, … within 27.0 m"), out
+    one = PoseSeed(stamp_ns=T, source_stamp_ns=T, position=np.zeros(3), position_cov=np.eye(3), quaternion=q,
+                   orientation_cov=np.eye(3), world_id="w")
+    assert "components" not in line_of(topics.GP_SEED, one)  # one component: nothing beyond the fields
+    # a version-1 payload (recorded before version 2) decodes and says its version
+    wire = msgpack.unpackb(one.encode(), raw=False)
+    wire["version"] = 1
+    del wire["components"]
+    v1 = summarize(topics.key(topics.GP_SEED), msgpack.packb(wire, use_bin_type=True))
+    assert v1.startswith(f"{topics.key(topics.GP_SEED)} PoseSeed/1 #0 ") and "world_id w" in v1, v1
 
 
 def test_bev_particles_and_replay_status(msgs: dict[str, Message]) -> None:

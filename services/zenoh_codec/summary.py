@@ -2,10 +2,12 @@
 
 `summarize(key, payload)` decodes the payload as the message its key carries (common/key_decode),
 by its header's schema on any other key, or as a service's self-description on `hyloc/@info/...`, and
-renders one line: the key, `Schema/version`, `#seq`, `t=<s>.<ns>` (the exact integer stamp), `[frame]`,
-then the fields separated by ` | `. Arrays show shape, dtype and [min, max] (a scan is never printed point by
-point), poses `xyz (x, y, z) m yaw Y°`, covariances the standard deviations of their diagonal, stamps inside a
-message their offset from the header's. A payload that does not decode gives one line saying so, never a
+renders one line: the key, `Schema/version` (the payload's: a version-1 seed says /1), `#seq`, `t=<s>.<ns>`
+(the exact integer stamp), `[frame]`, then the fields separated by ` | `. Arrays show shape, dtype and
+[min, max] (a scan is never printed point by point), poses `xyz (x, y, z) m yaw Y°`, covariances the standard
+deviations of their diagonal, stamps inside a message their offset from the header's, a multimodal seed
+`K components w …` (its heaviest weights, and how far its means spread from the heaviest's; nothing for one
+component). A payload that does not decode gives one line saying so, never a
 traceback. Pure: no Zenoh, no files, no clock.
 """
 
@@ -23,9 +25,11 @@ from common import topics
 from common.errors import DecodeError, HylocError
 from common.geometry import Pose, matrix_to_euler, quat_to_matrix
 from common.key_decode import decode_on_key
-from common.messages import Message, unpack_payload
+from common.messages import Message, SeedComponent, peek_header, unpack_payload
 
 SEP = " | "
+#: weights shown of a multimodal seed (the rest as …)
+TOP_WEIGHTS = 3
 #: the longest rendering of one @info value (a service's description is small; garbage must not flood a terminal)
 MAX_VALUE_CHARS = 160
 
@@ -108,10 +112,25 @@ def field_summary(name: str, value: Any, stamp_ns: int) -> str | None:
         return f"{name} {num(value)}"
     if isinstance(value, str):
         return f"{name} {value}" if value else None
+    if isinstance(value, tuple) and value and isinstance(value[0], SeedComponent):
+        return components_summary(value)
     if isinstance(value, tuple):  # events: a list of small maps, shown by their type
         kinds = ", ".join(str(e.get("type", "?")) for e in value)
         return f"{name} {len(value)}" + (f" ({kinds})" if value else "")
     return f"{name} {clip(repr(value))}"
+
+
+def components_summary(comps: tuple[SeedComponent, ...]) -> str | None:
+    """`3 components w 0.5, 0.3, 0.2 within 21.4 m` (the heaviest weights; the farthest component mean from the
+    heaviest's); None for one component (a unimodal seed: its top-level fields say it all)."""
+    if len(comps) <= 1:
+        return None
+    w = np.array([c.weight for c in comps])
+    order = np.argsort(-w, kind="stable")
+    shown = ", ".join(f"{w[i]:.3g}" for i in order[:TOP_WEIGHTS]) + (", …" if len(comps) > TOP_WEIGHTS else "")
+    means = np.stack([c.position for c in comps])
+    spread = float(np.max(np.linalg.norm(means - means[order[0]], axis=1)))
+    return f"{len(comps)} components w {shown} within {spread:.1f} m"
 
 
 def clip(text: str, limit: int = MAX_VALUE_CHARS) -> str:
@@ -120,10 +139,11 @@ def clip(text: str, limit: int = MAX_VALUE_CHARS) -> str:
 
 
 # ---------------------------------------------------------------- messages
-def summarize_message(msg: Message) -> str:
-    """`Schema/version #seq t=… [frame] | field | field …` (without the key)."""
-    head = f"{msg.SCHEMA}/{msg.VERSION} #{msg.seq} {stamp(msg.stamp_ns)}" + (f" [{msg.frame_id}]" if msg.frame_id
-                                                                           else "")
+def summarize_message(msg: Message, version: int | None = None) -> str:
+    """`Schema/version #seq t=… [frame] | field | field …` (without the key); version: the payload's (default the
+    type's current one)."""
+    v = msg.VERSION if version is None else version
+    head = f"{msg.SCHEMA}/{v} #{msg.seq} {stamp(msg.stamp_ns)}" + (f" [{msg.frame_id}]" if msg.frame_id else "")
     parts = [field_summary(f.name, getattr(msg, f.name), msg.stamp_ns) for f in dataclasses.fields(msg)
              if f.name not in ("stamp_ns", "seq", "frame_id")]
     return SEP.join([head, *(p for p in parts if p is not None)])
@@ -161,7 +181,8 @@ def summarize(key: str, payload: bytes | bytearray | memoryview) -> str:
         if is_info_key(key):
             body = summarize_info(unpack_payload(data, key), key)
         else:
-            body = summarize_message(decode_on_key(key, data))
+            msg = decode_on_key(key, data)
+            body = summarize_message(msg, peek_header(data)["version"])  # the header only: cheap on a scan
     except HylocError as e:  # DecodeError: garbage, another schema or version, a bad field
         return f"{key} hyloc: cannot decode {len(data)} bytes: {clip(str(e), 400)}"
     return f"{key} {body}"
