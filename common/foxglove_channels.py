@@ -9,7 +9,9 @@ Channels (topic -> Foxglove schema), for robot R:
 - `/tf_ground_truth` FrameTransform, the ground truth's tree with its own frames: `map -> gt/odom`
   (T_map_base_gt · T_odom_base⁻¹ at the ground truth's stamp) and `gt/odom -> gt/base_link` (odometry);
 - `/hyloc/R/mcl/pose`, `/hyloc/R/ground_truth`, `/hyloc/R/gp/seed` PoseInFrame in `map`;
-- `/hyloc/R/gp/seed/covariance` SceneUpdate: the seed's position covariance as an ellipsoid (sigma_scale σ);
+- `/hyloc/R/gp/seed/covariance` SceneUpdate: every seed component's position covariance as an ellipsoid
+  (seed_sigma σ), heaviest first, opacity by weight (a version-1 seed: its one component);
+- `/hyloc/R/gp/seed/components` PosesInFrame in `map`: every seed component's mean pose, heaviest first;
 - `/hyloc/R/mcl/particles` PosesInFrame in `map`;
 - `/hyloc/R/bev` RawImage mono8;
 - `/hyloc/R/log` Log: mcl status changes and replay status (kidnap events as warnings);
@@ -180,13 +182,15 @@ class FoxgloveConverter:
         self.topic_points, self.topic_pose = f"{p}/{topics.LIDAR_POINTS}", f"{p}/{topics.MCL_POSE}"
         self.topic_gt, self.topic_seed = f"{p}/{topics.GROUND_TRUTH}", f"{p}/{topics.GP_SEED}"
         self.topic_seed_cov, self.topic_particles = f"{p}/{topics.GP_SEED}/covariance", f"{p}/{topics.MCL_PARTICLES}"
+        self.topic_seed_components = f"{p}/{topics.GP_SEED}/components"
         self.topic_bev, self.topic_log = f"{p}/{topics.BEV}", f"{p}/log"
 
     def channels(self) -> dict[str, type]:
         """Every topic this converter can produce -> its foxglove.messages class."""
         return {self.topic_points: fm.PointCloud, TOPIC_TF: fm.FrameTransform, TOPIC_TF_GT: fm.FrameTransform,
                 self.topic_pose: fm.PoseInFrame, self.topic_gt: fm.PoseInFrame, self.topic_seed: fm.PoseInFrame,
-                self.topic_seed_cov: fm.SceneUpdate, self.topic_particles: fm.PosesInFrame,
+                self.topic_seed_cov: fm.SceneUpdate, self.topic_seed_components: fm.PosesInFrame,
+                self.topic_particles: fm.PosesInFrame,
                 self.topic_bev: fm.RawImage, self.topic_log: fm.Log, TOPIC_MAP: fm.SceneUpdate}
 
     # ------------------------------------------------------------------ entry points
@@ -324,17 +328,26 @@ class FoxgloveConverter:
         return self._map_odom(msg.stamp_ns, msg.T_map_odom.matrix())
 
     def _seed(self, msg: PoseSeed) -> list[FoxgloveItem]:
+        """The seed's best guess (the heaviest component) as a pose; every component as a pose and an ellipsoid,
+        heaviest first, its opacity by its weight relative to the heaviest (so a weak look-alike stays visible
+        but faint)."""
         t = msg.source_stamp_ns
-        pose = Pose(msg.position, msg.quaternion)
-        sizes, quats = ellipsoid_axes(np.asarray(msg.position_cov)[None], self.view.seed_sigma)
-        s = sizes[0]
-        sphere = fm.SpherePrimitive(pose=fox_pose(msg.position, quats[0]), size=fm.Vector3(x=s[0], y=s[1], z=s[2]),
-                                    color=fm.Color(r=1.0, g=0.55, b=0.0, a=0.35))
-        text = fm.KeyValuePair(key="sigma", value=", ".join(f"{math.sqrt(max(v, 0.0)):.2f}"
-                                                            for v in np.diag(msg.position_cov)))
+        comps = sorted(msg.components, key=lambda c: -c.weight)  # stable; a v2 seed is sorted already
+        covs = np.stack([c.position_cov for c in comps])
+        sizes, quats = ellipsoid_axes(covs, self.view.seed_sigma)
+        w_max = comps[0].weight
+        spheres = [fm.SpherePrimitive(pose=fox_pose(c.position, q), size=fm.Vector3(x=s[0], y=s[1], z=s[2]),
+                                      color=fm.Color(r=1.0, g=0.55, b=0.0, a=0.1 + 0.4 * c.weight / w_max))
+                   for c, q, s in zip(comps, quats, sizes.tolist(), strict=True)]
+        meta = [fm.KeyValuePair(key="sigma", value=", ".join(f"{math.sqrt(max(v, 0.0)):.2f}"
+                                                             for v in np.diag(msg.position_cov))),
+                fm.KeyValuePair(key="weights", value=", ".join(f"{c.weight:.3g}" for c in comps))]
         scene = fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=timestamp(t), frame_id=FRAME_MAP, id="gp_seed",
-                                                         spheres=[sphere], metadata=[text])])
-        return [self._in_frame(self.topic_seed, t, pose), FoxgloveItem(self.topic_seed_cov, scene, t)]
+                                                         spheres=spheres, metadata=meta)])
+        means = fm.PosesInFrame(timestamp=timestamp(t), frame_id=FRAME_MAP,
+                                poses=[fox_pose(c.position, c.quaternion) for c in comps])
+        return [self._in_frame(self.topic_seed, t, Pose(msg.position, msg.quaternion)),
+                FoxgloveItem(self.topic_seed_cov, scene, t), FoxgloveItem(self.topic_seed_components, means, t)]
 
     def _particles(self, msg: ParticleSet) -> list[FoxgloveItem]:
         t = msg.source_stamp_ns

@@ -24,8 +24,10 @@ from common.messages import (
     ParticleSet,
     PointCloud,
     PoseEstimate,
+    PoseSeed,
     PoseStamped,
     ReplayStatus,
+    SeedComponent,
     Transform,
     decode_message,
 )
@@ -137,7 +139,7 @@ def test_every_channel_has_its_foxglove_type(exported: tuple[Path, dict[str, lis
     _, per_topic, _ = exported
     want = {name: cls.__name__ for name, cls in FoxgloveConverter().channels().items()}
     got = {t: type(msgs[0][1]).DESCRIPTOR.name for t, msgs in per_topic.items()}
-    assert got == want  # all eleven channels, each of its type
+    assert got == want  # all twelve channels, each of its type
 
 
 def test_scans_and_transform_trees(source: tuple[Path, dict[str, list[Message]]],
@@ -195,6 +197,10 @@ def test_poses_particles_image_and_log(source: tuple[Path, dict[str, list[Messag
     sphere = per_topic[f"{P}/gp/seed/covariance"][0][1].entities[0].spheres[0]
     # the ellipsoid's axes (2 σ semi-axes) and orientation give back the seed's position covariance
     np.testing.assert_allclose(ellipsoid_cov(sphere, 2.0), seeds[0].position_cov, atol=1e-9)  # type: ignore[attr-defined]
+    # the recording's seeds are version 1: one component, its mean the seed's pose
+    means = per_topic[f"{P}/gp/seed/components"]
+    assert len(means) == len(seeds) and all(len(m.poses) == 1 for _, m in means)
+    np.testing.assert_allclose(matrix(means[0][1].poses[0]), matrix(seed_pb.pose), atol=1e-12)
 
     parts = [m for m in decoded[topics.key(topics.MCL_PARTICLES)] if isinstance(m, ParticleSet)]
     pif = per_topic[f"{P}/mcl/particles"][1][1]
@@ -308,6 +314,38 @@ def test_top_view_leaves_kidnap_jumps_out_of_the_track() -> None:
     out = break_jumps(xy, 5.0)
     assert out.shape == (5, 2) and np.isnan(out[2]).all()
     np.testing.assert_array_equal(out[[0, 1, 3, 4]], xy)
+
+
+def test_a_multimodal_seed_draws_every_component_by_weight() -> None:
+    """Export and bridge: one ellipsoid per component (its covariance), heaviest first and most opaque, and every
+    component's mean pose; the seed's own pose is the heaviest component."""
+    from services.foxglove.core import BridgeCore
+
+    yaw = [0.0, 1.0, -2.0]
+    comps = [SeedComponent(w, np.array([10.0 * i, -5.0 * i, 0.5]), np.diag([1.0 + i, 2.0, 0.25 + i]) + 0.3 * (i == 2),
+                           np.array([0.0, 0.0, np.sin(y / 2), np.cos(y / 2)]), np.diag([0.01, 0.01, 0.1]))
+             for i, (w, y) in enumerate(zip((2.0, 5.0, 3.0), yaw, strict=True))]
+    seed = PoseSeed.from_components(stamp_ns=9, source_stamp_ns=8, components=comps, world_id="w")
+    by_weight = [comps[1], comps[2], comps[0]]  # 0.5, 0.3, 0.2
+    for convert in (FoxgloveConverter().convert_payload, BridgeCore(FoxgloveConverter()).on_sample):
+        got = convert(topics.key(topics.GP_SEED), seed.encode(), seed.encoding())
+        assert all(it.log_time_ns == 8 for it in got)
+        # the SDK's objects are opaque: read them back through their protobuf schema, as a viewer does
+        items = {it.topic: sdk_class("foxglove." + type(it.message).__name__)[0].FromString(it.message.encode())
+                 for it in got}
+        assert set(items) == {f"{P}/gp/seed", f"{P}/gp/seed/covariance", f"{P}/gp/seed/components"}
+        np.testing.assert_allclose(matrix(items[f"{P}/gp/seed"].pose)[:3, 3], comps[1].position)
+        ent = items[f"{P}/gp/seed/covariance"].entities[0]
+        assert len(ent.spheres) == 3
+        for sphere, c in zip(ent.spheres, by_weight, strict=True):
+            np.testing.assert_allclose(ellipsoid_cov(sphere, 2.0), c.position_cov, atol=1e-9)
+            np.testing.assert_allclose(matrix(sphere.pose)[:3, 3], c.position)
+        alphas = [sp.color.a for sp in ent.spheres]
+        assert alphas[0] > alphas[1] > alphas[2] > 0
+        assert {kv.key: kv.value for kv in ent.metadata}["weights"] == "0.5, 0.3, 0.2"
+        poses = items[f"{P}/gp/seed/components"].poses
+        for pose_pb, c in zip(poses, by_weight, strict=True):
+            np.testing.assert_allclose(matrix(pose_pb), Pose(c.position, c.quaternion).matrix(), atol=1e-12)
 
 
 def test_a_message_on_the_wrong_key_is_counted_not_drawn() -> None:
