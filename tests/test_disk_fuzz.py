@@ -29,7 +29,7 @@ from common.ndt_map import NdtLevel, NdtMap
 from common.recording import RecordedMessage, RecordingWriter, read_recording, recording_summary, recover_recording
 from services.cli import available
 from services.cli import main as hyloc_main
-from services.replayer.mcap_source import McapSource
+from services.replayer.mcap_source import McapSource, verify_chunks
 from tests.support.procs import REPO, free_port
 
 REGRESSION = REPO / "recordings" / "regression"
@@ -342,6 +342,73 @@ def test_replay_mcap_cli_exits_1_with_one_line(tmp_path: Path, case: str, capsys
     assert "Traceback" not in out + err
     if case == "flipped chunk":
         assert "out 20," in out  # the two chunks before the damaged one were replayed
+
+
+def _chunk_spans(path: Path) -> list[tuple[int, int]]:
+    """(start offset, length) of every chunk record, in file order."""
+    return sorted((ci.chunk_start_offset, ci.chunk_length) for ci in _summary(path).chunk_indexes)
+
+
+def _summary(path: Path) -> Any:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary()
+
+
+def test_verify_chunks_names_each_damaged_chunk(recording: tuple[Path, list[RecordedMessage]],
+                                                 tmp_path: Path) -> None:
+    """verify_chunks (`replay mcap --verify`) passes the intact recording and, for a bit flipped in the records of
+    any one of its 6 chunks, raises a RecordingError naming the file and that chunk's byte offset."""
+    good_path, _ = recording
+    good = good_path.read_bytes()
+    assert verify_chunks(good_path) == 6
+    rng = np.random.default_rng(23)
+    p = tmp_path / "damaged.mcap"
+    for n, (start, length) in enumerate(_chunk_spans(good_path), 1):
+        b = bytearray(good)  # in the compressed records (the CRC covers them; the chunk's header times it does not)
+        b[start + int(rng.integers(length // 4, length))] ^= 1 << int(rng.integers(8))
+        p.write_bytes(bytes(b))
+        with pytest.raises(RecordingError) as e:
+            verify_chunks(p)
+        assert names(e, p) and f"chunk {n} of 6 at byte offset {start}:" in str(e.value), e.value
+
+
+@pytest.mark.parametrize("case", ["flipped chunk", "intact"])
+def test_replay_mcap_verify_fails_before_the_bus_opens(tmp_path: Path, case: str, monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str],
+                                                       recording: tuple[Path, list[RecordedMessage]]) -> None:
+    """`hyloc replay mcap --verify` with the damaged third chunk of test_replay_mcap_cli_exits_1_with_one_line:
+    exit 1 with one line naming the file and the chunk's offset, and the replay (the bus) never starts, where
+    without --verify the 20 messages before it went out. The intact recording replays in full."""
+    import services.replayer.node as replay_node
+
+    good_path, msgs = recording
+    data = bytearray(good_path.read_bytes())
+    ends = _chunk_ends(good_path)
+    start3 = _chunk_spans(good_path)[2][0]
+    if case == "flipped chunk":
+        data[(ends[1] + ends[2]) // 2] ^= 0x10
+    p = tmp_path / "replayed.mcap"
+    p.write_bytes(bytes(data))
+    started: list[int] = []
+    real_run = replay_node.run_replay
+
+    def run_replay(*a: Any, **k: Any) -> int:
+        started.append(1)
+        return real_run(*a, **k)
+
+    monkeypatch.setattr(replay_node, "run_replay", run_replay)
+    port = free_port()
+    rc = hyloc_main(["replay", "mcap", str(p), "--verify", "--rate", "max", "--wait-subscribers", "0",
+                     "--no-progress", "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"])
+    out, err = capsys.readouterr()
+    if case == "intact":
+        assert rc == 0 and started and f"out {len(msgs)}," in out, out + err
+        return
+    assert rc == 1 and not started, out + err
+    assert err.startswith("hyloc: error: ") and err.count("\n") == 1 and str(p) in err, err
+    assert f"chunk 3 of 6 at byte offset {start3}:" in err and "Traceback" not in out + err
 
 
 # ======================================================================= NDT map

@@ -92,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "hyloc replay mcap run.mcap --rate max --topics 'hyloc/*/lidar/**'")
     m.add_argument("file", nargs="?", help="MCAP recording (hyloc record)")
     m.add_argument("--topics", nargs="+", metavar="K", help="key expressions to replay (default: all)")
+    m.add_argument("--verify", action="store_true", default=None,
+                   help="check every chunk's CRC before the bus opens, so a damaged chunk fails before anything "
+                        "is published (costs one extra read of the file; without it the chunks before a damaged "
+                        "one go out first)")
     _add_timing(m)
     add_bus_arguments(m)
     add_common_arguments(m)
@@ -121,7 +125,7 @@ def _main(argv: Sequence[str] | None) -> int:
         "kidnap_seed": getattr(args, "kidnap_seed", None), "kidnap_min_jump_s": getattr(args, "kidnap_min_jump", None),
         "bag": getattr(args, "bag", None), "points": getattr(args, "points", None),
         "odom": getattr(args, "odom", None), "gt": getattr(args, "gt", None),
-        "T_base_lidar": getattr(args, "T_base_lidar", None)})
+        "T_base_lidar": getattr(args, "T_base_lidar", None), "verify": getattr(args, "verify", None)})
     bus_cfg = resolve_bus(args)
     if maybe_dump(cfg, args, bus_cfg):
         return 0
@@ -133,7 +137,7 @@ def _main(argv: Sequence[str] | None) -> int:
     elif cfg.source == "mcap":  # opened before the bus: a bad input fails without touching it
         from services.replayer.mcap_source import McapSource
         assert cfg.file is not None  # ReplayConfig's validator
-        source = McapSource(cfg.file)
+        source = McapSource(cfg.file, verify=cfg.verify)
     else:
         from common.nclt import NcltSession
         from services.replayer.nclt_source import NcltSource

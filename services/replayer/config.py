@@ -16,6 +16,9 @@ class ReplayConfig(ReplayTimingConfig):
 
     source: Literal["nclt", "mcap", "bag"] = Field(default="nclt", description="what to replay")
     file: str | None = Field(default=None, description="mcap: the recording")
+    verify: bool = Field(default=False, description="mcap: check every chunk's CRC before the bus opens (one extra "
+                                                    "read of the file), so a damaged chunk fails before anything "
+                                                    "is published")
     bag: str | None = Field(default=None, description="bag: a ROS 1 .bag file or a ROS 2 bag directory (MCAP or "
                                                        "SQLite3 storage)")
     points: str | None = Field(default=None, description="bag: the sensor_msgs/PointCloud2 topic")
@@ -88,6 +91,8 @@ class ReplayConfig(ReplayTimingConfig):
         if self.source == "mcap" and (self.kidnap or self.kidnap_every_s is not None):
             raise ValueError("--kidnap/--kidnap-every: only replay nclt and bag kidnap (a recording replays as "
                              "recorded)")
+        if self.verify and self.source != "mcap":
+            raise ValueError(f"verify: only replay mcap checks its file's chunks up front, found source {self.source}")
         return self
 
     @property
