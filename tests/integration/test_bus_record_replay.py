@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from common.messages import MESSAGE_TYPES, PoseSeed
 from common.recording import read_recording, recording_summary
 from tests.support.mixed import expected_payloads
 from tests.support.procs import Proc, free_port, hyloc, router
@@ -65,6 +66,9 @@ def test_recording_holds_every_message_byte_identical_in_order(recorded: Path) -
     for key, payloads in expected.items():
         assert len(got[key]) == len(payloads), key
         assert got[key] == payloads, f"{key}: payloads differ or are out of order"
+    # seeds of one and of several components (PoseSeed version 2) are recorded as sent
+    seeds = [PoseSeed.decode(b) for b in got["hyloc/robot0/gp/seed"]]
+    assert {len(s.components) for s in seeds} == {1, 3}
     clouds = got["hyloc/robot0/lidar/points"]
     assert len(clouds) == 200 and min(len(c) for c in clouds) > 1_000_000
 
@@ -84,7 +88,8 @@ def test_recording_statistics_match_contents(recorded: Path) -> None:
         assert sorted(s.name for s in summary.schemas.values()) == sorted(
             ["hyloc.PointCloud", "hyloc.Odometry", "hyloc.PoseStamped", "hyloc.PoseSeed"])
         for ch in summary.channels.values():
-            assert ch.message_encoding == "msgpack" and ch.metadata["version"] == "1"
+            schema = summary.schemas[ch.schema_id].name.removeprefix("hyloc.")
+            assert ch.message_encoding == "msgpack" and ch.metadata["version"] == str(MESSAGE_TYPES[schema].VERSION)
         times = [(m.log_time, m.publish_time) for _s, _c, m in reader.iter_messages(log_time_order=True)]
     assert stats.message_start_time == times[0][0] and stats.message_end_time == times[-1][0]
     assert summary_info_agrees(recorded, stats.message_count)

@@ -9,7 +9,7 @@ import numpy as np
 
 from common import topics
 from common.geometry import Pose, euler_to_matrix, make_transform
-from common.messages import Message, Odometry, PointCloud, PoseSeed, PoseStamped
+from common.messages import Message, Odometry, PointCloud, PoseSeed, PoseStamped, SeedComponent
 
 CLOUD_POINTS = 75_000  # 14 bytes a point: ~1.05 MB payload
 
@@ -22,7 +22,8 @@ def _pose(rng: np.random.Generator) -> Pose:
 def mixed_messages(n: int, seed: int = 0, robot: str = topics.DEFAULT_ROBOT,
                    cloud_every: int = 10) -> Iterator[tuple[str, Message]]:
     """(key, message) pairs: a 1 MB PointCloud every `cloud_every`-th message, else odometry,
-    ground truth and seeds. Deterministic for (n, seed); seq is left to the publisher."""
+    ground truth and seeds (half of them multimodal: three components). Deterministic for (n, seed); seq is
+    left to the publisher."""
     rng = np.random.default_rng(seed)
     t = 1_326_000_000_000_000_000
     for i in range(n):
@@ -37,12 +38,18 @@ def mixed_messages(n: int, seed: int = 0, robot: str = topics.DEFAULT_ROBOT,
         elif i % 3 == 1:
             cov = np.diag(rng.uniform(0.01, 1, 6))
             yield topics.key(topics.ODOM, robot), Odometry(stamp_ns=t, T_odom_base=_pose(rng), covariance=cov)
-        else:
+        elif i % 2 == 0:
             p = _pose(rng)
             yield topics.key(topics.GP_SEED, robot), PoseSeed(
                 stamp_ns=t, source_stamp_ns=t, position=p.position, position_cov=np.eye(3) * 4.0,
                 quaternion=p.quaternion, orientation_cov=np.diag([0.0225, 0.0225, 0.25]),
                 world_id="test-world", latency_ms=12.5)
+        else:  # a multimodal seed (PoseSeed version 2 with several components)
+            comps = [SeedComponent(float(w), p.position, np.diag(rng.uniform(0.5, 9.0, 3)), p.quaternion,
+                                   np.diag([0.0225, 0.0225, 0.25]))
+                     for w, p in zip(rng.uniform(0.1, 1.0, 3), (_pose(rng) for _ in range(3)), strict=True)]
+            yield topics.key(topics.GP_SEED, robot), PoseSeed.from_components(
+                stamp_ns=t, source_stamp_ns=t, components=comps, world_id="test-world", latency_ms=12.5)
 
 
 def expected_payloads(n: int, seed: int = 0, robot: str = topics.DEFAULT_ROBOT) -> dict[str, list[bytes]]:
