@@ -15,8 +15,9 @@ BEVs it published: BevImage carries no timing field; this includes decoding and 
 services' @info counters (in, out, dropped) and their exit summaries.
 
 Figures: RSS at the first sample, after the first minute and at the end, its peak, and the slope of a line fitted
-to RSS after the first minute (MiB/min); update time medians of the first and the last minute. bench/soak.png:
-RSS and update time over time, one line per service.
+to RSS after the first minute (MiB/min); update time medians of the first and the last minute, and each service's CPU
+ms per update over them (`*_cpu_ms_per_update`: not raised by other work on the machine, as wall times are).
+bench/soak.png: RSS and update time over time, one line per service.
 
 Usage: nice -n 5 python bench/soak.py [--minutes 10] [--rate 5] [--sample-s 5] [--out out/demo]
                                       [--session 2012-02-12] [--png bench/soak.png] [--keep-recording] [--json]
@@ -215,6 +216,18 @@ def window_median(samples: list[dict[str, Any]], key: str, t0: float, t1: float)
     return median_or_none(vals)
 
 
+#: per service, the sample field that counts its updates (for CPU ms per update)
+UPDATE_COUNTS = {"mcl": "poses", "gp": "seeds", "bev": "bevs"}
+
+
+def cpu_ms_per_update(samples: list[dict[str, Any]], name: str, t0: float, t1: float) -> float | None:
+    """The process's CPU time over [t0, t1] s divided by its updates there (ms): unlike wall-clock update times
+    it does not rise when other work on the machine takes the CPU away."""
+    w = [s for s in samples if t0 <= s["t_s"] <= t1 and name in s["cpu_s"]]
+    n = sum(s[UPDATE_COUNTS[name]] for s in w[1:])
+    return round(1e3 * (w[-1]["cpu_s"][name] - w[0]["cpu_s"][name]) / n, 3) if len(w) > 1 and n else None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=10.0)
@@ -316,9 +329,13 @@ def main(argv: list[str] | None = None) -> int:
                      "rss_mib_max": float(a_[:, 1].max()),
                      "rss_slope_mib_per_min_after_1min": round(fit_slope(after[:, 0], after[:, 1]), 3)}
     dur = float(t[-1]) if len(t) else 0.0
-    update = {k: {"first_minute_median_ms": window_median(samples, k, 0.0, 60.0),
-                  "last_minute_median_ms": window_median(samples, k, dur - 60.0, dur + 1.0)}
+    update = {k: {"first_minute_ms": window_median(samples, k, 0.0, 60.0),
+                  "last_minute_ms": window_median(samples, k, dur - 60.0, dur + 1.0)}
               for k in ("mcl_ms", "gp_ms", "bev_cpu_ms")}
+    for name in UPDATE_COUNTS:
+        update[f"{name}_cpu_ms_per_update"] = {"first_minute_ms": cpu_ms_per_update(samples, name, 0.0, 60.1),
+                                               "last_minute_ms": cpu_ms_per_update(samples, name, dur - 60.0,
+                                                                                          dur + 1.0)}
     counters = {i["service"]: i["counters"] for i in infos}
     result = {"bench": "soak", "machine": info, "minutes": a.minutes, "rate": a.rate, "session": a.session,
               "world": str(data), "model": str(model), "recording_mb": round(size_mb, 1), "memory": per,
@@ -332,9 +349,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, f in per.items():
         print(f"  {name:9s} {f['rss_mib_first']:7.1f} {f['rss_mib_1min']:7.1f} {f['rss_mib_end']:7.1f} "
               f"{f['rss_mib_max']:7.1f}  {f['rss_slope_mib_per_min_after_1min']:+.2f}", flush=True)
-    print("soak: update time median ms, first minute / last minute:", flush=True)
+    print("soak: update time ms (medians; CPU per update), first minute / last minute:", flush=True)
     for key, u in update.items():
-        print(f"  {key:11s} {u['first_minute_median_ms']} / {u['last_minute_median_ms']}", flush=True)
+        print(f"  {key:24s} {u['first_minute_ms']} / {u['last_minute_ms']}", flush=True)
     print(f"soak: counters {counters}", flush=True)
     for line in summaries.values():
         print(f"  {line}", flush=True)
