@@ -38,7 +38,9 @@ table1.md, an error CDF per session (system1_error_cdf.png) and the error agains
 BEV window before the start is available), the same for every method; each runs up to --max-updates updates of
 BEV + seed + NDT-MCL and succeeds when the estimate comes within 0.75 m (held: it stays there 10 more updates).
 Methods: gp (System 1's seeds), fixed (their mean with the fixed covariance), uniform (the paper's baseline,
-optionally on the first --uniform-attempts), sc (fixed mode seeded by Scan Context, bench/scancontext.py).
+optionally on the first --uniform-attempts), sc (fixed mode seeded by Scan Context, bench/scancontext.py),
+gp_multi and fixed_multi (gp and fixed with System 1's multimodal seeds: up to K places from the model's place
+bank, `hyloc gp bank`; the filter draws its seeds across them by weight).
 Times are CPU seconds on one thread per worker; results do not depend on --workers. OUTDIR gets table2.json
 (DESIGN §8), table2.md (the paper's rows beside), attempts.jsonl and PNGs (time per session, time CDF with
 failures censored). --kidnaps N adds N attempts that jump within the session after --kidnap-after updates.
@@ -70,8 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--split", metavar="SPLIT", help="split file (default: the shipped paper split)")
     loc.add_argument("--map", metavar="MAP", help="NDT map of the same world (hyloc map build)")
     loc.add_argument("--model", metavar="MODEL", help="trained System 1 model (needed by gp and fixed)")
-    loc.add_argument("--methods", type=_methods, metavar="M,M", help="comma-separated of gp, fixed, uniform, sc "
-                     "(default gp,fixed,uniform)")
+    loc.add_argument("--methods", type=_methods, metavar="M,M", help="comma-separated of gp, fixed, uniform, sc, "
+                     "gp_multi, fixed_multi (default gp,fixed,uniform)")
     loc.add_argument("--attempts", type=int, metavar="N", help="attempts, the same for every method (default 100)")
     loc.add_argument("--uniform-attempts", type=int, metavar="N", help="uniform on the first N attempts only")
     loc.add_argument("-o", "--out", metavar="OUTDIR", help="output folder")

@@ -36,7 +36,7 @@ from common.errors import HylocError
 from common.ndt_map import NdtMap
 from services.bev.config import BevConfig
 from services.bev.core import BevAccumulator
-from services.gp.serve import SeedPredictor
+from services.gp.serve import SeedFields, SeedPredictor
 from services.mcl.config import MclConfig
 from services.mcl.core import NdtMcl
 from services.mcl.seeding import PosePrior
@@ -48,9 +48,13 @@ F64 = NDArray[np.float64]
 SUCCESS_M = 0.75
 #: ... and "held" when it stays under it for this many more updates
 HELD_UPDATES = 10
-METHODS = ("gp", "fixed", "uniform", "sc")
-#: the filter mode each method runs (`sc` is the filter in `fixed` mode seeded by Scan Context)
-FILTER_MODE = {"gp": "gp", "fixed": "fixed", "uniform": "uniform", "sc": "fixed"}
+METHODS = ("gp", "fixed", "uniform", "sc", "gp_multi", "fixed_multi")
+#: the filter mode each method runs (`sc` is the filter in `fixed` mode seeded by Scan Context; the `_multi`
+#: methods are gp and fixed with System 1's multimodal seeds, issue 12)
+FILTER_MODE = {"gp": "gp", "fixed": "fixed", "uniform": "uniform", "sc": "fixed", "gp_multi": "gp",
+               "fixed_multi": "fixed"}
+#: the methods that read System 1 (a model, BEVs)
+SYSTEM1_METHODS = ("gp", "fixed", "gp_multi", "fixed_multi")
 
 
 class AttemptError(HylocError):
@@ -148,18 +152,30 @@ class AttemptRows:
     max_updates: int
 
 
+def prior_of(f: SeedFields) -> PosePrior:
+    """System 2's PosePrior of a System 1 seed, every component of it (one for a unimodal seed)."""
+    if not f.components:
+        return PosePrior(f.position, f.position_cov, f.quaternion, f.orientation_cov, f.source_stamp_ns)
+    c = f.components
+    return PosePrior.mixture(np.array([x.weight for x in c]), np.stack([x.position for x in c]),
+                             np.stack([x.position_cov for x in c]), np.stack([x.quaternion for x in c]),
+                             np.repeat(f.orientation_cov[None], len(c), axis=0), f.source_stamp_ns)
+
+
 class AttemptRunner:
     """The systems of one worker, loaded once, and `run(spec, frames, max_updates)` for each attempt.
 
-    predictor (System 1) and its BEV config are needed by `gp` and `fixed`, retriever by `sc`. filter_cfg is
+    predictor (System 1) and its BEV config are needed by `gp` and `fixed`, multi_predictor (System 1 with its
+    place bank, multimodal) by `gp_multi` and `fixed_multi`, retriever by `sc`. filter_cfg is
     the filter's config; its `init` is set per method (FILTER_MODE). clock: CPU seconds (time.thread_time).
     """
 
     def __init__(self, ndt_map: NdtMap, filter_cfg: MclConfig, predictor: SeedPredictor | None = None,
                  bev_cfg: BevConfig | None = None, retriever: Retriever | None = None,
-                 clock: Callable[[], float] = time.thread_time) -> None:
+                 clock: Callable[[], float] = time.thread_time, multi_predictor: SeedPredictor | None = None) -> None:
         self.map, self.filter_cfg = ndt_map, filter_cfg
         self.predictor, self.bev_cfg, self.retriever, self.clock = predictor, bev_cfg, retriever, clock
+        self.multi_predictor = multi_predictor
         self.fixed_position_cov = np.diag(filter_cfg.fixed_position_var)
         self.orientation_cov = np.diag(filter_cfg.orientation_var)
 
@@ -176,16 +192,19 @@ class AttemptRunner:
         """One throwaway update per seeded method this runner can run, from frame `start`: the first call of
         a numba kernel or of torch in a process costs far more CPU than the later ones (loading, allocating),
         which the first attempt of each worker would otherwise be charged with."""
-        methods = (["gp"] if self.predictor is not None else []) + (["sc"] if self.retriever is not None else [])
+        methods = ((["gp"] if self.predictor is not None else []) + (["sc"] if self.retriever is not None else [])
+                   + (["gp_multi"] if self.multi_predictor is not None else []))
         for m in methods:  # (uniform alone: its kernels are the same, and its attempts last minutes)
             self.run(AttemptSpec(-1, "warm-up", start, m, (0,)), frames, 1)
 
     def run(self, spec: AttemptSpec, frames: Frames, max_updates: int) -> AttemptRows:
         if spec.method not in METHODS:
             raise AttemptError(f"attempt {spec.index}: method {spec.method!r} is not one of {', '.join(METHODS)}")
-        uses_bev = spec.method in ("gp", "fixed")
+        uses_bev = spec.method in SYSTEM1_METHODS
         if uses_bev and (self.predictor is None or self.bev_cfg is None):
             raise AttemptError(f"attempt {spec.index}: method {spec.method} needs System 1 (a model), none loaded")
+        if spec.method.endswith("_multi") and self.multi_predictor is None:
+            raise AttemptError(f"attempt {spec.index}: method {spec.method} needs System 1's place bank, none loaded")
         if spec.method == "sc" and self.retriever is None:
             raise AttemptError(f"attempt {spec.index}: method sc needs the Scan Context database, none built")
         n_total = self.frames_needed(max_updates)
@@ -230,13 +249,14 @@ class AttemptRunner:
     def _prior(self, method: str, acc: BevAccumulator | None, pts: NDArray[np.float32], stamp: int,
                T_odom: F64) -> PosePrior | None:
         """This scan's seed (timed by the caller): System 1 on the BEV, or Scan Context, or none."""
-        if method in ("gp", "fixed"):
-            assert acc is not None and self.predictor is not None and self.bev_cfg is not None
+        if method in SYSTEM1_METHODS:
+            pred = self.multi_predictor if method.endswith("_multi") else self.predictor
+            assert acc is not None and pred is not None and self.bev_cfg is not None
             b = self.bev_cfg
             res = acc.update(stamp, pts, T_odom)
-            f = self.predictor.predict(res.image, resolution_m=b.resolution_m, size_m=b.size_m, z_min_m=b.z_min_m,
-                                       z_max_m=b.z_max_m, source_stamp_ns=stamp)
-            return PosePrior(f.position, f.position_cov, f.quaternion, f.orientation_cov, stamp)
+            f = pred.predict(res.image, resolution_m=b.resolution_m, size_m=b.size_m, z_min_m=b.z_min_m,
+                             z_max_m=b.z_max_m, source_stamp_ns=stamp)
+            return prior_of(f)
         if method == "sc":
             assert self.retriever is not None
             T = np.asarray(self.retriever.query(pts).T_map_base, np.float64)

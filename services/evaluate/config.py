@@ -7,9 +7,10 @@ from typing import Any, Literal
 from pydantic import Field
 
 from common.config import ServiceConfig
+from services.gp.multimodal import MultimodalConfig
 from services.mcl.config import MclConfig
 
-Method = Literal["gp", "fixed", "uniform", "sc"]
+Method = Literal["gp", "fixed", "uniform", "sc", "gp_multi", "fixed_multi"]
 DEFAULT_METHODS: tuple[Method, ...] = ("gp", "fixed", "uniform")
 
 
@@ -38,7 +39,8 @@ class LocalisationEvalConfig(ServiceConfig):
     methods: list[Method] = Field(
         default_factory=lambda: list(DEFAULT_METHODS), min_length=1,
         description="gp, fixed (System 1's mean, fixed covariance), uniform (the paper's baseline), sc (the "
-                    "filter in fixed mode seeded by Scan Context, bench/scancontext.py)")
+                    "filter in fixed mode seeded by Scan Context, bench/scancontext.py), gp_multi and fixed_multi "
+                    "(gp and fixed with System 1's multimodal seeds: the model needs a place bank)")
     attempts: int = Field(100, ge=1, description="attempts, the same starts for every method")
     uniform_attempts: int | None = Field(None, ge=1,
                                          description="uniform runs only the first N attempts (null: all of them)")
@@ -51,6 +53,8 @@ class LocalisationEvalConfig(ServiceConfig):
     filter: MclConfig = Field(default_factory=MclConfig, description="the filter (init is set per method)")
     sc: dict[str, Any] = Field(default_factory=dict,
                                description="ScanContextConfig overrides for method sc (bench/scancontext.py)")
+    components: MultimodalConfig = Field(default_factory=MultimodalConfig,
+                                         description="System 1's multimodal seeds (methods gp_multi, fixed_multi)")
     progress: bool = Field(True, description="show progress")
     resume: bool = Field(False, description="continue an interrupted run from OUT/attempts.partial.jsonl (the "
                          "same config, map and model; else refused)")

@@ -38,6 +38,7 @@ from common.log import get_logger
 from services.evaluate.attempt import (
     HELD_UPDATES,
     SUCCESS_M,
+    SYSTEM1_METHODS,
     AttemptRunner,
     AttemptSpec,
     Kidnap,
@@ -60,7 +61,8 @@ PAPER_TABLE2: dict[str, dict[str, Any]] = {
 }
 PAPER_MONTHS = ("Feb", "Apr", "May", "Jun", "Aug", "Oct", "Nov", "Dec")
 METHOD_LABEL = {"gp": "Hybrid, GP covariance", "fixed": "Hybrid, fixed covariance",
-                "uniform": "NDT-MCL, uniform init", "sc": "Scan Context + NDT-MCL (fixed)"}
+                "uniform": "NDT-MCL, uniform init", "sc": "Scan Context + NDT-MCL (fixed)",
+                "gp_multi": "Hybrid, multimodal GP seeds", "fixed_multi": "Hybrid, multimodal, fixed covariance"}
 #: spawn keys of the base seed's streams (the filter's generators use (base seed, attempt index))
 _PLAN_STREAM, _KIDNAP_STREAM = 1 << 30, (1 << 30) + 1
 
@@ -151,6 +153,7 @@ class WorkerSetup:
     model_path: str | None
     filter_json: str
     retriever: Any = None  # bench/scancontext.py ScanContextDb, built once in the parent
+    components_json: str | None = None  # MultimodalConfig for the _multi methods (None: none of them run)
 
 
 _RUNNER: AttemptRunner | None = None
@@ -165,6 +168,7 @@ def init_worker(setup: WorkerSetup) -> None:
 
     from common.ndt_map import NdtMap
     from services.bev.config import BevConfig
+    from services.gp.multimodal import MultimodalConfig, load_place_bank
     from services.gp.serve import SeedPredictor
     from services.gp.train import load_model
     from services.mcl.config import MclConfig
@@ -176,13 +180,17 @@ def init_worker(setup: WorkerSetup) -> None:
         numba.set_num_threads(1)
     except (ImportError, ValueError):
         pass
-    predictor = bev = None
+    predictor = bev = multi = None
     if setup.model_path is not None:
         net, meta = load_model(setup.model_path)
         predictor = SeedPredictor(net, meta, setup.model_path)
         bev = BevConfig.model_validate(meta["bev_config"])
+        if setup.components_json is not None:
+            multi = SeedPredictor(net, meta, setup.model_path,
+                                  multimodal=MultimodalConfig.model_validate_json(setup.components_json),
+                                  bank=load_place_bank(setup.model_path, net.cfg.feature_dim))
     _RUNNER = AttemptRunner(NdtMap.load(setup.map_path), MclConfig.model_validate_json(setup.filter_json),
-                            predictor, bev, setup.retriever)
+                            predictor, bev, setup.retriever, multi_predictor=multi)
     _DATA = setup.data
     _SESSIONS.clear()
 
@@ -224,11 +232,18 @@ def run_tasks(setup: WorkerSetup, tasks: Sequence[AttemptSpec], max_updates: int
                 finished(k, run_task(tasks[k], max_updates))
         else:
             # spawn: a fork would copy torch's and numba's thread pools mid-state
-            with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_worker,
-                                     initargs=(setup,)) as pool:
+            pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_worker,
+                                       initargs=(setup,))
+            try:
                 futs = {pool.submit(run_task, tasks[k], max_updates): k for k in todo}
                 for f in as_completed(futs):
                     finished(futs[f], f.result())
+            except BaseException:
+                # Ctrl-C or a failed attempt: drop the queued runs (the journal keeps the finished ones)
+                # instead of waiting for every one of them, as leaving the pool's `with` would
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown()
     return [out[k] for k in range(len(tasks))]
 
 
@@ -392,6 +407,7 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
     from common.ndt_map import NdtMap
     from common.splits import load_split, world_id
     from services.evaluate.plots import time_cdf_png, time_per_session_png
+    from services.gp.multimodal import load_place_bank
     from services.gp.train import load_model
 
     assert cfg.data and cfg.map and cfg.out
@@ -402,17 +418,20 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
     if ndt_map.world_id != world:
         raise MapError(f"{cfg.map}: map of world {ndt_map.world_id!r}, but {cfg.data} with this split is world "
                        f"{world!r} (built from another dataset or split)")
-    needs_model = any(m in ("gp", "fixed") for m in cfg.methods)
+    needs_model = any(m in SYSTEM1_METHODS for m in cfg.methods)
     meta: dict[str, Any] = {}
     k = 1
     if needs_model:
         if not cfg.model:
             raise ConfigError("hyloc evaluate localisation: methods gp and fixed need --model MODEL")
-        _, meta = load_model(cfg.model)
+        net, meta = load_model(cfg.model)
         if meta.get("world_id") != world:
             raise ModelError(f"{cfg.model}: model of world {meta.get('world_id')!r}, but {cfg.data} with this split "
                              f"is world {world!r} (trained on another dataset or split)")
         k = int(meta["bev_config"]["k"])
+        if any(m.endswith("_multi") for m in cfg.methods) and load_place_bank(cfg.model, net.cfg.feature_dim) is None:
+            raise ModelError(f"{cfg.model}: methods gp_multi and fixed_multi need the model's place bank, and it has "
+                             f"none (add one: hyloc gp bank --model {cfg.model} --data DIR)")
     sessions = {d: SessionFrames(cfg.data, d) for d in split.test}
     after = cfg.max_updates + HELD_UPDATES
     if cfg.kidnaps and not cfg.kidnap_after < cfg.max_updates:
@@ -423,8 +442,9 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
     del sessions
     tasks = tasks_of(plan, cfg.methods, cfg.attempts, cfg.uniform_attempts, cfg.seed)
     retriever = scan_context_database(cfg, split.train) if "sc" in cfg.methods else None
+    multi = any(m.endswith("_multi") for m in cfg.methods)
     setup = WorkerSetup(cfg.data, cfg.map, cfg.model if needs_model else None, cfg.filter.model_dump_json(),
-                        retriever)
+                        retriever, cfg.components.model_dump_json() if multi else None)
     log.info("evaluate localisation: %d attempts (%d kidnapped) x %s = %d runs on %d worker(s)", cfg.attempts,
              cfg.kidnaps, ",".join(cfg.methods), len(tasks), cfg.workers)
     out = Path(cfg.out)

@@ -1,5 +1,6 @@
 """`hyloc gp train ...`: train System 1 (also under `torchrun --nproc-per-node N -m services.gp train ...`);
-`hyloc gp serve --model MODEL [--map MAP]`: System 1 on the bus (bev in, gp/seed out)."""
+`hyloc gp serve --model MODEL [--map MAP] [--multimodal]`: System 1 on the bus (bev in, gp/seed out);
+`hyloc gp bank --model MODEL --data DIR`: add the place bank multimodal seeds retrieve from."""
 
 from __future__ import annotations
 
@@ -54,8 +55,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--map", help="NDT map whose world the model must be of (hyloc map build -o MAP)")
     s.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default 1)")
     s.add_argument("--queue", type=int, metavar="N", help="BEV images queued while predicting (default 64)")
+    s.add_argument("--multimodal", action="store_true", default=None,
+                   help="multimodal seeds (PoseSeed version 2): the GP's prediction and up to K-1 more places "
+                        "retrieved from the model's place bank, weighted (needs a bank: hyloc gp bank)")
     add_bus_arguments(s)
     add_common_arguments(s)
+    b = sub.add_parser("bank", help="add a place bank to a trained model (for multimodal seeds)",
+                       description="Compute the GP features of the training frames of the model's own split (one "
+                                   "per --stride-m of travel or --yaw-stride-deg of turning) and store them with "
+                                   "their poses in the model file (state.place_bank, covered by its SHA-256), so "
+                                   "`hyloc gp serve --multimodal` can say 'one of these places'. `hyloc gp train` "
+                                   "adds one itself at the end; this is for models trained before.")
+    b.add_argument("--model", required=True, help="trained stage-2 model (rewritten in place unless -o)")
+    b.add_argument("--data", required=True, help="the NCLT root the model was trained on")
+    b.add_argument("-o", "--out", help="write the model with its bank here instead")
+    b.add_argument("--cache", metavar="DIR", help="BEV frame cache (default: bev_cache/ beside MODEL)")
+    b.add_argument("--stride-m", type=float, default=1.0, help="one bank frame per this much travel (default 1 m)")
+    b.add_argument("--yaw-stride-deg", type=float, default=15.0,
+                   help="... or this much turning (default 15°)")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_common_arguments(b)
     return p
 
 
@@ -121,6 +140,8 @@ def _train(args: argparse.Namespace) -> int:
     meta = {"world_id": world, "split": split.to_json(), "bev_config": json.loads(bev.model_dump_json()),
             "frames": len(frames)}
     net = train(frames, cfg, out, meta, resume=args.resume, progress=not args.no_progress, di=di)
+    if di.rank == 0 and net.stage == 2:
+        _add_bank(out, net, frames, cfg.crop_px, BANK_STRIDE_M, BANK_YAW_STRIDE_DEG)
     if di.rank == 0:
         print(f"gp: model {out} (stage {net.stage}), world {world}")
     if di.distributed:
@@ -128,11 +149,58 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the place bank `hyloc gp train` adds: one training frame per metre of travel or 15° of turning
+BANK_STRIDE_M, BANK_YAW_STRIDE_DEG = 1.0, 15.0
+
+
+def _add_bank(model: Path, net: Any, frames: Any, crop_px: int, stride_m: float, yaw_stride_deg: float,
+              out: Path | None = None) -> None:
+    from services.gp.multimodal import add_place_bank, build_place_bank
+
+    bank = build_place_bank(net, frames, crop_px, stride_m, yaw_stride_deg)
+    add_place_bank(model, bank, {"stride_m": stride_m, "yaw_stride_deg": yaw_stride_deg}, out)
+    log.info("place bank: %d of %d training frames -> %s", len(bank), len(frames), out or model)
+
+
+def _bank(args: argparse.Namespace) -> int:
+    import torch
+
+    from common.errors import ModelError
+    from common.splits import parse_split, world_id
+    from services.bev.config import BevConfig
+    from services.gp.dataset import build_frames
+    from services.gp.train import load_model
+
+    torch.set_num_threads(1)
+    if args.dump_config:
+        print(json.dumps({"stride_m": args.stride_m, "yaw_stride_deg": args.yaw_stride_deg}))
+        return 0
+    if not args.stride_m > 0 or not args.yaw_stride_deg > 0:
+        raise ConfigError(f"hyloc gp bank: --stride-m and --yaw-stride-deg must be > 0, found {args.stride_m} "
+                          f"and {args.yaw_stride_deg}")
+    net, meta = load_model(args.model)
+    if net.stage != 2:
+        raise ModelError(f"{args.model}: a place bank needs a stage-2 model (its GP features), found stage {net.stage}")
+    split = parse_split(meta.get("split"), f"{args.model}: meta.split")
+    world = world_id(args.data, split)
+    if world != meta.get("world_id"):
+        raise ModelError(f"{args.model}: model of world {meta.get('world_id')!r}, but {args.data} with its split is "
+                         f"world {world!r}: give the NCLT root it was trained on")
+    bev = BevConfig.model_validate(meta["bev_config"])
+    cache = Path(args.cache) if args.cache else Path(args.model).parent / "bev_cache"
+    frames = build_frames(args.data, split.train, bev, world, int(meta["config"]["frame_stride"]), cache,
+                          progress=not args.no_progress)
+    _add_bank(Path(args.model), net, frames, int(meta["config"]["crop_px"]), args.stride_m, args.yaw_stride_deg,
+              Path(args.out) if args.out else None)
+    print(f"gp bank: {args.out or args.model}: place bank of world {world}")
+    return 0
+
+
 def _serve(args: argparse.Namespace) -> int:
     from services.gp.serve import GpServeConfig  # torch only for the command that needs it
 
     cfg = resolve_config(GpServeConfig, args, {"model": args.model, "map": args.map, "threads": args.threads,
-                                               "queue": args.queue})
+                                               "queue": args.queue, "multimodal": args.multimodal})
     bus_cfg = resolve_bus(args)
     if maybe_dump(cfg, args, bus_cfg):
         return 0
@@ -149,6 +217,8 @@ def _main(argv: Sequence[str] | None) -> int:
         return _train(args)
     if args.cmd == "serve":
         return _serve(args)
+    if args.cmd == "bank":
+        return _bank(args)
     raise ConfigError(f"hyloc gp: unknown subcommand {args.cmd!r}")
 
 

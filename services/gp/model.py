@@ -181,6 +181,7 @@ class Prediction:
     variance: Tensor | None
     quaternion: Tensor
     latent_variance: Tensor | None = None
+    features: Tensor | None = None  # (N, feature_dim): the GP's input, when asked for (the multimodal seed)
 
 
 class PoseNet(nn.Module):
@@ -310,6 +311,11 @@ class PoseNet(nn.Module):
             self._gp_cache_key = key
         return self._gp_cache_val
 
+    @property
+    def lengthscale(self) -> float:
+        """The GP kernel's RBF lengthscale (feature units)."""
+        return float(self.gp.covar_module.base_kernel.lengthscale.detach().reshape(()))
+
     def gp_fast(self, f: Tensor) -> tuple[Tensor, Tensor]:
         """The SVGP's latent mean and variance (N, 3) in normalised units at features f (N, D), eval mode.
 
@@ -326,28 +332,29 @@ class PoseNet(nn.Module):
         return mean.to(f.dtype), var.T.clamp_min(0).to(f.dtype)
 
     @torch.no_grad()
-    def predict(self, images: Tensor, exact: bool = False) -> Prediction:
+    def predict(self, images: Tensor, exact: bool = False, with_features: bool = False) -> Prediction:
         """Inference (eval mode): position and per-axis predictive variance in metres.
 
         exact=True runs gpytorch's own predictive path (fast_pred_var) instead of `gp_fast`; the tests
-        pin the two to each other."""
+        pin the two to each other. with_features: the GP features too (Prediction.features)."""
         # toggle modes only when needed: gpytorch drops its cached K_zz Cholesky on every train()/eval()
         was_training = self.training
         if was_training:
             self.eval()
         try:
             f, q = self.features(images)
+            fo = f if with_features else None
             if self.stage == 1:
-                return Prediction(self.to_metres(self.pos_head(f)), None, q)
+                return Prediction(self.to_metres(self.pos_head(f)), None, q, features=fo)
             s2 = self.norm_stats()[1] ** 2
             if exact:
                 with gpytorch.settings.fast_pred_var():
                     latent = self.gp(f)
                     out = self.likelihood(latent)
-                return Prediction(self.to_metres(out.mean), out.variance * s2, q, latent.variance * s2)
+                return Prediction(self.to_metres(out.mean), out.variance * s2, q, latent.variance * s2, fo)
             mean, var = self.gp_fast(f)
             noise = self.likelihood.task_noises.reshape(1, 3)
-            return Prediction(self.to_metres(mean), (var + noise) * s2, q, var * s2)
+            return Prediction(self.to_metres(mean), (var + noise) * s2, q, var * s2, fo)
         finally:
             if was_training:
                 self.train()

@@ -33,9 +33,10 @@ from pydantic import Field
 
 from common.config import ServiceConfig
 from common.errors import ModelError
-from common.messages import BevImage, PoseSeed
+from common.messages import BevImage, PoseSeed, SeedComponent
 from services.gp.dataset import centre_crop
 from services.gp.model import PoseNet
+from services.gp.multimodal import Component, MultimodalConfig, PlaceBank, seed_components
 
 #: DESIGN §7: the paper's orientation σ² for seeds, roll = pitch = 0.0225, yaw = 0.25 (rad²)
 ORIENTATION_VAR_RAD2 = (0.0225, 0.0225, 0.25)
@@ -51,6 +52,10 @@ class GpServeConfig(ServiceConfig):
     orientation_var_rad2: list[float] = Field(
         default_factory=lambda: list(ORIENTATION_VAR_RAD2), min_length=3, max_length=3,
         description="roll, pitch, yaw variance of every seed (rad²): the model predicts no rotation variance")
+    multimodal: bool = Field(default=False, description="seeds with up to K components: the GP's prediction and "
+                             "the places the model's place bank retrieves (PoseSeed version 2, issue 12)")
+    components: MultimodalConfig = Field(default_factory=MultimodalConfig,
+                                         description="how the multimodal seed's components are made")
 
 
 @dataclass(frozen=True)
@@ -96,12 +101,20 @@ class SeedFields:
     quaternion: NDArray[np.float64]
     orientation_cov: NDArray[np.float64]
     world_id: str
+    components: tuple[Component, ...] = ()  # multimodal: heaviest first (the top-level fields are the first's)
 
     def message(self, latency_ms: float) -> PoseSeed:
         """The PoseSeed (stamped with the scan's stamp: message stamps are sensor time)."""
-        return PoseSeed(stamp_ns=self.source_stamp_ns, source_stamp_ns=self.source_stamp_ns, position=self.position,
-                        position_cov=self.position_cov, quaternion=self.quaternion,
-                        orientation_cov=self.orientation_cov, world_id=self.world_id, latency_ms=float(latency_ms))
+        if not self.components:
+            return PoseSeed(stamp_ns=self.source_stamp_ns, source_stamp_ns=self.source_stamp_ns,
+                            position=self.position, position_cov=self.position_cov, quaternion=self.quaternion,
+                            orientation_cov=self.orientation_cov, world_id=self.world_id,
+                            latency_ms=float(latency_ms))
+        comps = tuple(SeedComponent(weight=c.weight, position=c.position, position_cov=c.position_cov,
+                                    quaternion=c.quaternion, orientation_cov=self.orientation_cov)
+                      for c in self.components)
+        return PoseSeed.from_components(stamp_ns=self.source_stamp_ns, source_stamp_ns=self.source_stamp_ns,
+                                        components=comps, world_id=self.world_id, latency_ms=float(latency_ms))
 
 
 class SeedPredictor:
@@ -111,7 +124,8 @@ class SeedPredictor:
     """
 
     def __init__(self, net: PoseNet, meta: dict[str, Any], name: str = "GP model",
-                 orientation_var_rad2: tuple[float, ...] | list[float] = ORIENTATION_VAR_RAD2) -> None:
+                 orientation_var_rad2: tuple[float, ...] | list[float] = ORIENTATION_VAR_RAD2,
+                 multimodal: MultimodalConfig | None = None, bank: PlaceBank | None = None) -> None:
         if net.stage != 2:
             raise ModelError(f"{name}: expected a stage-2 model (the SVGP gives the seed's covariance), found a "
                              f"stage-{net.stage} checkpoint: finish `hyloc gp train` first")
@@ -134,6 +148,11 @@ class SeedPredictor:
                              f"{self.geometry.pixels} px BEV")
         self.orientation_cov = np.diag(var)
         self.complete = bool(meta.get("complete", False))
+        if multimodal is not None and bank is None:
+            raise ModelError(f"{name}: multimodal seeds need the model's place bank, and this model has none "
+                             f"(add one: hyloc gp bank --model {name} --data DIR)")
+        self.multimodal, self.bank = multimodal, bank if multimodal is not None else None
+        self.lengthscale = net.lengthscale
 
     def require_world(self, world_id: str, what: str) -> None:
         """ModelError unless the model is of `world_id` (`what` names the artifact it came from)."""
@@ -159,7 +178,8 @@ class SeedPredictor:
                 z_max_m: float, source_stamp_ns: int) -> SeedFields:
         """One BEV (H, W) u8 -> its seed (ModelError when its geometry is not the model's)."""
         self.check_geometry(image.shape, resolution_m, size_m, z_min_m, z_max_m, f"BEV of scan {source_stamp_ns}")
-        pred = self.net.predict(model_input(np.asarray(image, np.uint8)[None], self.crop_px))
+        pred = self.net.predict(model_input(np.asarray(image, np.uint8)[None], self.crop_px),
+                                with_features=self.bank is not None)
         if pred.variance is None:  # a stage-2 net always has one; this guards a net changed after __init__
             raise ModelError(f"{self.name}: the model gave no GP variance (expected a stage-2 model)")
         q = pred.quaternion[0].double().numpy()
@@ -170,9 +190,15 @@ class SeedPredictor:
             raise ModelError(f"{self.name}: the prediction for the BEV of scan {source_stamp_ns} is not a valid seed "
                              f"(expected finite position and variance >= 0 and a non-zero quaternion, found position "
                              f"{position}, variance {variance}, quaternion norm {q_norm:.3g})")
-        return SeedFields(source_stamp_ns=int(source_stamp_ns), position=position, position_cov=np.diag(variance),
-                          quaternion=q / q_norm, orientation_cov=self.orientation_cov.copy(),
-                          world_id=self.world_id)
+        comps: tuple[Component, ...] = ()
+        if self.bank is not None and self.multimodal is not None and pred.features is not None:
+            comps = tuple(seed_components(position, variance, q / q_norm, pred.features[0].numpy(), self.bank,
+                                          self.lengthscale, self.multimodal))
+        top = comps[0] if comps else None
+        return SeedFields(source_stamp_ns=int(source_stamp_ns), position=position if top is None else top.position,
+                          position_cov=np.diag(variance) if top is None else top.position_cov,
+                          quaternion=q / q_norm if top is None else top.quaternion,
+                          orientation_cov=self.orientation_cov.copy(), world_id=self.world_id, components=comps)
 
     def predict_bev(self, msg: BevImage) -> SeedFields:
         """The seed of a BevImage message (its source_stamp_ns carried over)."""

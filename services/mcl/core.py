@@ -291,6 +291,12 @@ class ModeEstimate:
     yaw_spread_deg: float
 
 
+def _nearest_whitened(L_inv: F64, xy: F64, at: F64) -> F64:
+    """The whitened offset L_inv[k] · (xy[k] − at) (2,) of the component k (of K) with the smallest norm."""
+    z = np.einsum("kij,kj->ki", L_inv, xy - at)
+    return z[int(np.argmin(np.einsum("ki,ki->k", z, z)))]
+
+
 class NdtMcl:
     """The NDT-MCL filter core. Particles are arrays: R (N, 3, 3), t (N, 3) (T_map_base) and log
     weights (N,). `rng` is the only source of randomness (same seed, same inputs -> same outputs)."""
@@ -480,9 +486,11 @@ class NdtMcl:
         scan and the whitening of the x/y covariance the seeds are drawn from (fixed: the fixed one)."""
         if prior is None or self.cfg.init not in ("gp", "fixed"):
             return
-        cov = self.fixed_position_cov if self.cfg.init == "fixed" else prior.position_cov
-        c2 = 0.5 * (cov[:2, :2] + cov[:2, :2].T) + 1e-6 * np.eye(2)  # a degenerate prior stays invertible
-        self._priors.append((T_odom, prior.position[:2].copy(), np.linalg.inv(np.linalg.cholesky(c2))))
+        assert prior.positions is not None and prior.position_covs is not None
+        covs = (np.broadcast_to(self.fixed_position_cov, prior.position_covs.shape) if self.cfg.init == "fixed"
+                else prior.position_covs)  # (K, 3, 3): one per component (K = 1 unimodal)
+        c2 = 0.5 * (covs[:, :2, :2] + covs[:, :2, :2].mT) + 1e-6 * np.eye(2)  # a degenerate prior stays invertible
+        self._priors.append((T_odom, prior.positions[:, :2].copy(), np.linalg.inv(np.linalg.cholesky(c2))))
 
     def prior_offset_sigma(self, T_map_base: F64, T_odom_base: F64) -> float:
         """System 1's disagreement with a pose T_map_base (4, 4) at odometry pose T_odom_base (4, 4): the norm
@@ -493,11 +501,12 @@ class NdtMcl:
         if len(self._priors) < PRIOR_MIN:
             return float("nan")
         T_odom_j = np.stack([p[0] for p in self._priors])
-        xy = np.stack([p[1] for p in self._priors])
-        L_inv = np.stack([p[2] for p in self._priors])
         T_map_odom = T_map_base @ np.linalg.inv(T_odom_base)
         implied = T_odom_j[:, :3, 3] @ T_map_odom[:3, :3].T + T_map_odom[:3, 3]
-        z = np.einsum("nij,nj->ni", L_inv, xy - implied[:, :2])
+        # each prior's offset from its component nearest the pose (whitened): a multimodal System 1 agrees
+        # with a place when one of its components keeps saying it (unimodal: the one component)
+        z = np.stack([_nearest_whitened(L_inv, xy, implied[j, :2])
+                      for j, (_, xy, L_inv) in enumerate(self._priors)])
         return float(np.linalg.norm(z.mean(axis=0)))
 
     def _scan_cells(self, points_base: NDArray[np.floating], localised: bool) -> ScanCells:

@@ -1,0 +1,215 @@
+"""The multimodal System 1 (issue 12): "one of these places" instead of one Gaussian.
+
+The SVGP's mean is a smooth regressor: among look-alike places it lands between them (a mean that is
+nowhere) or on one of them with false confidence. Its deep-kernel features, though, are trained so that
+near features mean near poses (the kernel-alignment term, services/gp/losses.py), so the training frames
+nearest a query's feature are candidate places. The seed's components are:
+
+- the place bank: GP features (M, D) of the training frames, one per `stride_m` of travel (or
+  `yaw_stride_deg` of turning), with their poses — stored in the model file (`state.place_bank`, covered by
+  its SHA-256), built by `hyloc gp train` at the end and by `hyloc gp bank` for an existing model;
+- per query: the `neighbours` nearest bank entries by feature distance d, each weighted
+  exp(−(d² − d₀²) / 2(τ·ℓ)²) (ℓ the GP kernel's lengthscale: the distance at which the GP itself stops
+  trusting a feature; d₀ the nearest), plus the GP's own prediction with the nearest's weight (`gp_weight`);
+- greedy merging, heaviest first: a candidate within `merge_radius_m` of a component's mean joins it; a
+  component's position is its members' weighted mean, its covariance their weighted scatter plus the GP's
+  predictive variance (at least `min_position_std_m`²): the spread by the GP's variance there;
+- its orientation: its heaviest bank frame's true orientation (the quaternion branch's when it has none);
+- the `components` heaviest kept, weights normalised.
+
+Measured on the campus world (bench/RESULTS.md, issue 12) before it became a model option.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from common.errors import ModelError
+
+if TYPE_CHECKING:
+    from services.gp.dataset import FrameSet
+    from services.gp.model import PoseNet
+
+F64 = NDArray[np.float64]
+
+
+class MultimodalConfig(BaseModel):
+    """How System 1 turns its prediction and the place bank into seed components (module docstring)."""
+
+    model_config = ConfigDict(extra="forbid")
+    components: int = Field(default=5, ge=1, le=16, description="K: at most this many components per seed")
+    neighbours: int = Field(default=32, ge=1, description="bank entries nearest in feature space considered per query")
+    temperature: float = Field(default=0.5, gt=0, description="τ: neighbour weights exp(-(d²-d₀²)/2(τ·lengthscale)²)")
+    gp_weight: float = Field(default=1.0, ge=0, description="the GP prediction's weight, relative to the nearest one's")
+    merge_radius_m: float = Field(default=5.0, gt=0, description="candidates closer than this to a component join it")
+    min_position_std_m: float = Field(default=1.0, gt=0, description="floor of a component's position std per axis")
+
+
+@dataclass(frozen=True, eq=False)
+class PlaceBank:
+    """Training frames for retrieval: features (M, D) f4 (the GP's input), positions (M, 3) m and
+    quaternions (M, 4) xyzw of T_map_base."""
+
+    features: NDArray[np.float32]
+    positions: F64
+    quaternions: F64
+
+    def __post_init__(self) -> None:
+        m = len(self.features)
+        if (self.features.ndim != 2 or self.positions.shape != (m, 3) or self.quaternions.shape != (m, 4)
+                or m == 0):
+            raise ValueError(f"PlaceBank: expected features (M, D), positions (M, 3), quaternions (M, 4) with M > 0, "
+                             f"found {self.features.shape}, {self.positions.shape}, {self.quaternions.shape}")
+
+    def __len__(self) -> int:
+        return len(self.features)
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """The tensors stored in a checkpoint's state.place_bank."""
+        return {"features": torch.from_numpy(np.ascontiguousarray(self.features, np.float32)),
+                "positions": torch.from_numpy(np.ascontiguousarray(self.positions, np.float64)),
+                "quaternions": torch.from_numpy(np.ascontiguousarray(self.quaternions, np.float64))}
+
+    @staticmethod
+    def from_state(state: object, name: str, feature_dim: int) -> PlaceBank:
+        """The bank of a checkpoint's state.place_bank; ModelError naming the file when malformed."""
+        if not isinstance(state, dict) or not all(isinstance(state.get(k), torch.Tensor)
+                                                  for k in ("features", "positions", "quaternions")):
+            raise ModelError(f"{name}: state.place_bank: expected tensors features, positions, quaternions")
+        try:
+            bank = PlaceBank(state["features"].float().numpy(), state["positions"].double().numpy(),
+                             state["quaternions"].double().numpy())
+        except ValueError as e:
+            raise ModelError(f"{name}: state.place_bank: {e}") from e
+        if bank.features.shape[1] != feature_dim:
+            raise ModelError(f"{name}: state.place_bank: features of dimension {bank.features.shape[1]}, the model's "
+                             f"are {feature_dim}")
+        if not (np.all(np.isfinite(bank.features)) and np.all(np.isfinite(bank.positions))
+                and np.all(np.isfinite(bank.quaternions))):
+            raise ModelError(f"{name}: state.place_bank: expected finite values")
+        return bank
+
+    def nearest(self, f: NDArray[np.floating], k: int) -> tuple[NDArray[np.int64], F64]:
+        """The k entries nearest feature f (D,): indices and feature distances, nearest first."""
+        d2 = np.einsum("md,md->m", self.features, self.features) - 2.0 * (self.features @ np.asarray(f, np.float32))
+        d2 = d2.astype(np.float64) + float(np.dot(f, f))
+        k = min(k, len(d2))
+        idx = np.argpartition(d2, k - 1)[:k]
+        idx = idx[np.argsort(d2[idx], kind="stable")]
+        return idx.astype(np.int64), np.sqrt(np.clip(d2[idx], 0.0, None))
+
+
+def bank_rows(T_map_base: F64, session: NDArray[np.int64], stride_m: float = 1.0,
+              yaw_stride_deg: float = 15.0) -> NDArray[np.int64]:
+    """Frames kept in the bank: per session, the first and then each one `stride_m` from the last kept
+    or turned `yaw_stride_deg` from it (a robot standing still adds nothing; a turn on the spot does)."""
+    keep: list[int] = []
+    yaw = np.arctan2(T_map_base[:, 1, 0], T_map_base[:, 0, 0])
+    last: dict[int, int] = {}
+    for i in range(len(T_map_base)):
+        s = int(session[i])
+        j = last.get(s)
+        if j is not None:
+            moved = float(np.linalg.norm(T_map_base[i, :3, 3] - T_map_base[j, :3, 3]))
+            turned = abs(float(np.degrees(np.angle(np.exp(1j * (yaw[i] - yaw[j]))))))
+            if moved < stride_m and turned < yaw_stride_deg:
+                continue
+        keep.append(i)
+        last[s] = i
+    return np.asarray(keep, np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class Component:
+    """One place: weight, position (3,) m, position_cov (3, 3) m², quaternion (4,) xyzw in `map`."""
+
+    weight: float
+    position: F64
+    position_cov: F64
+    quaternion: F64
+
+
+def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feature: NDArray[np.floating],
+                    bank: PlaceBank, lengthscale: float, cfg: MultimodalConfig) -> list[Component]:
+    """The components of one query (module docstring), heaviest first, weights summing to 1.
+
+    gp_position (3,) m and gp_variance (3,) m² (per axis, predictive) and gp_quaternion (4,): the GP's
+    prediction; feature (D,): the query's GP feature; lengthscale: the GP kernel's (feature units)."""
+    idx, dist = bank.nearest(feature, cfg.neighbours)
+    tau = cfg.temperature * lengthscale
+    w_nn = np.exp(-0.5 * (dist ** 2 - dist[0] ** 2) / tau ** 2)
+    pos = np.concatenate([np.asarray(gp_position, np.float64)[None], bank.positions[idx]])
+    quat = np.concatenate([np.asarray(gp_quaternion, np.float64)[None], bank.quaternions[idx]])
+    w = np.concatenate([[cfg.gp_weight], w_nn])
+    base_cov = np.diag(np.maximum(np.asarray(gp_variance, np.float64), cfg.min_position_std_m ** 2))
+    order = np.argsort(-w, kind="stable")
+    order = order[w[order] > 0]
+    members: list[list[int]] = []
+    means: list[F64] = []
+    for j in order:  # heaviest first: a component's first member is its heaviest
+        for c, m in enumerate(means):
+            if np.linalg.norm(pos[j] - m) < cfg.merge_radius_m:
+                members[c].append(int(j))
+                ws = w[members[c]]
+                means[c] = (ws[:, None] * pos[members[c]]).sum(0) / ws.sum()
+                break
+        else:
+            members.append([int(j)])
+            means.append(pos[j].copy())
+    comps = []
+    for mem, mean in zip(members, means, strict=True):
+        ws = w[mem]
+        d = pos[mem] - mean
+        scatter = (ws[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / ws.sum()
+        # orientation: a bank frame's true one where the component has any (retrieval is within a degree or
+        # two where it is right; the quaternion branch ~6°), else the quaternion branch's
+        q = quat[next((j for j in mem if j > 0), mem[0])]
+        comps.append(Component(float(ws.sum()), mean, scatter + base_cov, q / np.linalg.norm(q)))
+    comps.sort(key=lambda c: -c.weight)
+    comps = comps[: cfg.components]
+    total = sum(c.weight for c in comps)
+    return [Component(c.weight / total, c.position, c.position_cov, c.quaternion) for c in comps]
+
+
+# ---------------------------------------------------------------------------------------------- the model file
+
+
+def load_place_bank(path: str | os.PathLike[str], feature_dim: int) -> PlaceBank | None:
+    """The place bank stored in a model file (None when it has none: a model trained before issue 12)."""
+    from common.gp_checkpoint import load_checkpoint
+
+    _, state = load_checkpoint(path)
+    if "place_bank" not in state:
+        return None
+    return PlaceBank.from_state(state["place_bank"], str(path), feature_dim)
+
+
+def build_place_bank(net: PoseNet, frames: FrameSet, crop_px: int, stride_m: float = 1.0,
+                     yaw_stride_deg: float = 15.0, batch: int = 128) -> PlaceBank:
+    """The bank of `frames` (the training frames): one per stride_m of travel / yaw_stride_deg of turning."""
+    from common.geometry import matrix_to_quat
+    from services.gp.train import frame_features
+
+    rows = bank_rows(frames.T_map_base, frames.session, stride_m, yaw_stride_deg)
+    feats = frame_features(net, frames, rows, crop_px, torch.device("cpu"), batch).numpy().astype(np.float32)
+    T = frames.T_map_base[rows]
+    return PlaceBank(feats, T[:, :3, 3].copy(), np.stack([matrix_to_quat(R) for R in T[:, :3, :3]]))
+
+
+def add_place_bank(path: str | os.PathLike[str], bank: PlaceBank, about: dict[str, Any],
+                   out: str | os.PathLike[str] | None = None) -> str:
+    """Rewrite the model file `path` (or write `out`) with `bank` in state.place_bank and `about` (how it was
+    built) in meta.place_bank; the SHA-256 covers both. Returns the new SHA-256."""
+    from common.gp_checkpoint import load_checkpoint, save_checkpoint
+
+    meta, state = load_checkpoint(path)
+    state["place_bank"] = bank.state()
+    meta["place_bank"] = {**about, "frames": len(bank), "feature_dim": int(bank.features.shape[1])}
+    return save_checkpoint(out if out is not None else path, meta, state)

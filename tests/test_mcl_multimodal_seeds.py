@@ -1,0 +1,76 @@
+"""System 2 with a multimodal prior (issue 12): seed particles shared among the components by weight, each
+drawn around its own mean with its own covariance (or the fixed one); a unimodal prior draws exactly as before;
+the System 1 agreement test accepts a mode that any component keeps saying."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.geometry import make_transform, matrix_to_quat, quat_to_matrix
+from common.ndt_map import NdtMap
+from services.mcl.config import MclConfig
+from services.mcl.core import NdtMcl
+from services.mcl.seeding import PosePrior, sample_gaussian, sample_seed
+
+TINY_MAP = Path(__file__).resolve().parents[1] / "recordings" / "regression" / "tiny_map.npz"
+ID_Q = np.array([0.0, 0.0, 0.0, 1.0])
+OCOV = np.diag([1e-4, 1e-4, 0.01])
+
+
+def three_places() -> PosePrior:
+    yaw_q = matrix_to_quat(quat_to_matrix(np.array([0.0, 0.0, np.sin(0.5), np.cos(0.5)])))
+    return PosePrior.mixture(np.array([0.6, 0.3, 0.1]), np.array([[0.0, 0.0, 0.0], [50.0, 0.0, 0.0], [0, 80, 0]]),
+                             np.stack([np.diag([1.0, 4.0, 0.01]), np.diag([9.0, 1.0, 0.01]), np.eye(3)]),
+                             np.stack([ID_Q, yaw_q, ID_Q]), np.stack([OCOV] * 3), 7)
+
+
+def test_a_unimodal_prior_draws_exactly_as_before() -> None:
+    prior = PosePrior(np.array([1.0, 2.0, 0.0]), np.diag([1.0, 2.0, 0.1]), ID_Q, OCOV, 5)
+    assert prior.n_components == 1 and np.array_equal(prior.positions, prior.position[None])
+    R, t = sample_seed(prior, 300, np.random.default_rng(3))
+    R0, t0 = sample_gaussian(prior.T_map_base, prior.position_cov, prior.orientation_cov, 300, np.random.default_rng(3))
+    assert np.array_equal(R, R0) and np.array_equal(t, t0)  # same random stream: old recordings replay unchanged
+
+
+def test_seeds_are_shared_by_weight_and_drawn_around_each_component() -> None:
+    prior = three_places()
+    n = 20_000
+    R, t = sample_seed(prior, n, np.random.default_rng(0))
+    assert len(t) == n == len(R)
+    group = np.argmin(np.linalg.norm(t[:, None, :2] - prior.positions[None, :, :2], axis=2), axis=1)
+    for k in range(3):
+        w = float(prior.weights[k])
+        share = np.mean(group == k)
+        assert abs(share - w) < 4 * np.sqrt(w * (1 - w) / n), (k, share)
+        tk = t[group == k]
+        np.testing.assert_allclose(tk.mean(0), prior.positions[k], atol=0.1)
+        # sampling error of a covariance entry ~ 1/sqrt(n_k): 2 000 draws for the lightest component
+        np.testing.assert_allclose(np.cov(tk.T), prior.position_covs[k], rtol=0.1, atol=4 / np.sqrt(len(tk)))
+    # orientation around each component's own: component 1 is turned 1 rad
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    assert abs(np.median(yaw[group == 1]) - 1.0) < 0.01 and abs(np.median(yaw[group == 0])) < 0.01
+    # fixed mode: the given covariance around every component's mean
+    _, tf = sample_seed(prior, n, np.random.default_rng(1), position_cov=np.diag([0.25, 0.25, 0.01]))
+    gf = np.argmin(np.linalg.norm(tf[:, None, :2] - prior.positions[None, :, :2], axis=2), axis=1)
+    for k in range(3):
+        np.testing.assert_allclose(np.cov(tf[gf == k].T)[:2, :2], np.diag([0.25, 0.25]), rtol=0.15, atol=0.01)
+
+
+def test_the_agreement_test_accepts_a_place_any_component_keeps_saying() -> None:
+    """A filter whose mode is at the second component: multimodal priors agree with it (σ small), the same
+    priors cut to their heaviest component disagree (σ large, the mode would be dropped)."""
+    cfg = MclConfig(init="gp")
+    mcl = NdtMcl(NdtMap.load(TINY_MAP), cfg, np.random.default_rng(0))
+    multi = three_places()
+    top_only = PosePrior(multi.position, multi.position_cov, multi.quaternion, multi.orientation_cov, 7)
+    T_odom = np.eye(4)
+    at_second = make_transform(np.eye(3), np.array([50.5, 0.3, 0.0]))
+    for prior, expect_small in ((multi, True), (top_only, False)):
+        mcl._priors.clear()
+        for _ in range(cfg.prior_window):
+            mcl._remember_prior(prior, T_odom)
+        s = mcl.prior_offset_sigma(at_second, T_odom)
+        assert (s < cfg.localised_prior_sigma) == expect_small, (s, expect_small)
+    assert mcl.prior_offset_sigma(make_transform(np.eye(3), np.zeros(3)), T_odom) < 0.1  # at the heaviest
