@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from common.errors import ModelError
-from common.geometry import matrix_to_quat
+from common.geometry import matrix_to_quat, quat_to_matrix
 from common.gp_checkpoint import load_checkpoint, save_checkpoint
 from common.messages import PoseSeed
 from services.gp.multimodal import (
@@ -194,3 +194,27 @@ def test_the_multimodal_seed_travels_as_poseseed_v2(trained: tuple[Any, dict[str
         truth = frames.T_map_base[i, :3, 3]
         assert min(np.linalg.norm(c.position - truth) for c in m.components) < 3.0
         assert len(PoseSeed.decode(u.message(1.5).encode()).components) == 1
+
+
+def test_a_turned_query_finds_the_street_driven_the_other_way() -> None:
+    """Only the 180°-turned BEV matches (the look-alike places a, heading 0°, and b, heading 90°): the components
+    are a and b with their headings turned half a turn (180° and 270°)."""
+    bank = look_alikes()
+    far = bank.features[0] + 100.0  # the plain BEV matches nothing in the bank
+    cfg = MultimodalConfig(gp_weight=0.0)
+    comps = seed_components(np.zeros(3), np.ones(3), ID_QUAT, far, bank, 1.0, cfg, turned_feature=bank.features[50])
+    assert len(comps) == 2 and sum(c.weight for c in comps) > 0.999
+
+    def yaw_deg(q: np.ndarray) -> float:
+        R = quat_to_matrix(q)
+        return float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+
+    for c in comps:
+        at_b = np.linalg.norm(c.position[:2] - [80, 0]) < 1.0
+        assert at_b or np.linalg.norm(c.position[:2]) < 1.0
+        expected = -90.0 if at_b else 180.0
+        assert abs((yaw_deg(c.quaternion) - expected + 180.0) % 360.0 - 180.0) < 1e-6
+    plain = seed_components(np.zeros(3), np.ones(3), ID_QUAT, bank.features[50], bank, 1.0, cfg)
+    for c in plain:  # the plain query: the bank frames' own headings
+        expected = 90.0 if np.linalg.norm(c.position[:2] - [80, 0]) < 1.0 else 0.0
+        assert abs(yaw_deg(c.quaternion) - expected) < 1e-6

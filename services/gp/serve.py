@@ -178,8 +178,11 @@ class SeedPredictor:
                 z_max_m: float, source_stamp_ns: int) -> SeedFields:
         """One BEV (H, W) u8 -> its seed (ModelError when its geometry is not the model's)."""
         self.check_geometry(image.shape, resolution_m, size_m, z_min_m, z_max_m, f"BEV of scan {source_stamp_ns}")
-        pred = self.net.predict(model_input(np.asarray(image, np.uint8)[None], self.crop_px),
-                                with_features=self.bank is not None)
+        img = np.asarray(image, np.uint8)
+        turned = self.multimodal is not None and self.bank is not None and self.multimodal.turned_query
+        # the turned BEV rides in the same forward pass (a batch of 2 costs less than two of 1)
+        batch = np.stack([img, np.rot90(img, 2)]) if turned else img[None]
+        pred = self.net.predict(model_input(batch, self.crop_px), with_features=self.bank is not None)
         if pred.variance is None:  # a stage-2 net always has one; this guards a net changed after __init__
             raise ModelError(f"{self.name}: the model gave no GP variance (expected a stage-2 model)")
         q = pred.quaternion[0].double().numpy()
@@ -193,7 +196,8 @@ class SeedPredictor:
         comps: tuple[Component, ...] = ()
         if self.bank is not None and self.multimodal is not None and pred.features is not None:
             comps = tuple(seed_components(position, variance, q / q_norm, pred.features[0].numpy(), self.bank,
-                                          self.lengthscale, self.multimodal))
+                                          self.lengthscale, self.multimodal,
+                                          pred.features[1].numpy() if turned else None))
         top = comps[0] if comps else None
         return SeedFields(source_stamp_ns=int(source_stamp_ns), position=position if top is None else top.position,
                           position_cov=np.diag(variance) if top is None else top.position_cov,
