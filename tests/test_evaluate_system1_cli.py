@@ -81,6 +81,48 @@ def test_table1_of_a_model_on_the_test_sessions(root_and_split: tuple[Path, Path
         assert (out / png).stat().st_size > 10_000
 
 
+def test_a_model_with_a_place_bank_reports_recall_at_1_and_k(root_and_split: tuple[Path, Path],
+                                                             tmp_path: Path) -> None:
+    """With a place bank (here of the test sessions' own frames, so retrieval is easy), table1.json gains the
+    multimodal figures, computed as `gp serve --multimodal` would publish them scan by scan."""
+    from services.gp.dataset import build_frames
+    from services.gp.multimodal import MultimodalConfig, add_place_bank, build_place_bank, load_place_bank
+
+    root, split = root_and_split
+    world = world_id(root, load_split(split))
+    images = np.random.default_rng(0).integers(0, 255, (64, BEV.pixels, BEV.pixels), dtype=np.uint8)
+    model = created_model(tmp_path / "m.pt", world, BEV, images)
+    net, meta = load_model(model)
+    frames = build_frames(root, TEST, BEV, world, 1, tmp_path / "cache")
+    add_place_bank(model, build_place_bank(net, frames, int(meta["config"]["crop_px"]), stride_m=0.5),
+                   {"stride_m": 0.5})
+    out = tmp_path / "eval"
+    assert evaluate_main(["system1", "--data", str(root), "--split", str(split), "--model", str(model), "-o",
+                          str(out), "--no-progress", "--cache", str(tmp_path / "cache")]) == 0
+    mm = json.loads((out / "table1.json").read_text())["multimodal"]
+    assert mm["k"] == 5 and sorted(mm["sessions"]) == TEST and mm["overall"]["frames"] == len(frames)
+    assert 0 <= mm["overall"]["recall_at_1"] <= mm["overall"]["recall_at_k"] <= 1
+    # the online pipeline's seeds, scan by scan, give the same recall@K
+    net, meta = load_model(model)
+    sp = SeedPredictor(net, meta, str(model), multimodal=MultimodalConfig(),
+                       bank=load_place_bank(model, net.cfg.feature_dim))
+    hits_k, hits_1, n = 0, 0, 0
+    for d in TEST:
+        s = NcltSession.open(root, d)
+        acc = BevAccumulator(BEV)
+        for i in range(len(s)):
+            res = acc.update(int(s.stamps_ns[i]), s.scan(i).points_base, s.T_odom_base[i])
+            f = sp.predict(res.image, resolution_m=BEV.resolution_m, size_m=BEV.size_m, z_min_m=BEV.z_min_m,
+                           z_max_m=BEV.z_max_m, source_stamp_ns=res.source_stamp_ns)
+            e = [float(np.linalg.norm(c.position - s.T_map_base[i, :3, 3])) for c in f.components]
+            hits_1 += e[0] < 5.0
+            hits_k += min(e) < 5.0
+            n += 1
+    assert mm["overall"]["recall_at_k"] == pytest.approx(hits_k / n, abs=1e-9)
+    assert mm["overall"]["recall_at_1"] == pytest.approx(hits_1 / n, abs=1e-9)
+    assert "recall@5" in (out / "table1.md").read_text()
+
+
 def test_a_model_of_another_world_is_refused(root_and_split: tuple[Path, Path], tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     root, split = root_and_split

@@ -100,8 +100,16 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
     from common.splits import load_split, world_id
     from services.bev.config import BevConfig
     from services.evaluate.plots import error_cdf_png, error_vs_uncertainty_png
-    from services.evaluate.system1 import PAPER_TABLE1_OVERALL, frame_errors, table1, table1_markdown
+    from services.evaluate.system1 import (
+        PAPER_TABLE1_OVERALL,
+        frame_errors,
+        recall_figures,
+        recall_markdown,
+        table1,
+        table1_markdown,
+    )
     from services.gp.dataset import build_frames
+    from services.gp.multimodal import frame_components, load_place_bank
     from services.gp.train import load_model, predict_frames
 
     assert cfg.data and cfg.model and cfg.out
@@ -136,8 +144,17 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
                      "prediction_ms_per_frame": 1e3 * t_pred / max(len(frames), 1)}
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    md = table1_markdown(doc, paper=PAPER_TABLE1_OVERALL)
+    bank = load_place_bank(cfg.model, net.cfg.feature_dim)
+    if bank is not None:  # the multimodal System 1 (issue 12): recall@1 and recall@K on the same frames
+        t0 = time.perf_counter()
+        comps = frame_components(net, frames.images, crop_px, bank, cfg.components, cfg.batch)
+        doc["multimodal"] = recall_figures(comps, frames.T_map_base, sessions.tolist(), cfg.components.components)
+        doc["config"]["seconds"]["multimodal"] = round(time.perf_counter() - t0, 2)
+        gp_within = {**{d: s["within_5m"] for d, s in doc["sessions"].items()}, "overall": doc["overall"]["within_5m"]}
+        md += recall_markdown(doc["multimodal"], gp_within)
     (out / "table1.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (out / "table1.md").write_text(table1_markdown(doc, paper=PAPER_TABLE1_OVERALL))
+    (out / "table1.md").write_text(md)
     trans, _ = frame_errors(pos, quat, frames.T_map_base)
     error_cdf_png(trans, sessions, out / "system1_error_cdf.png", f"System 1 on {Path(cfg.data).name}: error CDF")
     if var is not None:

@@ -25,6 +25,9 @@ class System1EvalConfig(ServiceConfig):
     cache: str | None = Field(None, description="BEV frame cache folder (null: bev_cache/ beside the model)")
     batch: int = Field(64, ge=1, description="frames per forward pass")
     threads: int = Field(1, ge=1, description="torch CPU threads")
+    components: MultimodalConfig = Field(default_factory=MultimodalConfig,
+                                         description="the multimodal System 1's components (recall@1 and recall@K, "
+                                                     "reported when the model has a place bank)")
     progress: bool = Field(True, description="show progress")
 
 

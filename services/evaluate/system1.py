@@ -135,3 +135,44 @@ def table1_markdown(doc: dict[str, Any], title: str = "System 1 (Table I)",
 
 #: The paper's overall Table I row (PAPER_NUMBERS.md), printed beside ours.
 PAPER_TABLE1_OVERALL = {"median_trans_m": 2.18, "median_rot_deg": 3.65, "mean_trans_m": 16.55, "mean_rot_deg": 9.99}
+
+
+def recall_figures(components: Sequence[Sequence[Any]], T_map_base: NDArray[np.float64], sessions: Sequence[str],
+                   k: int, within_m: float = WITHIN_M) -> dict[str, Any]:
+    """The multimodal System 1's figures (issue 12): per session and overall, the share of frames whose true
+    position lies within `within_m` of the heaviest component (recall@1) and of any of the (at most k)
+    components (recall@K), the median error of the heaviest and, where it is right, its rotation error."""
+    truth = T_map_base[:, :3, 3]
+    top = np.array([np.linalg.norm(c[0].position - truth[i]) for i, c in enumerate(components)])
+    best = np.array([min(np.linalg.norm(x.position - truth[i]) for x in c) for i, c in enumerate(components)])
+    rot = np.degrees(np.asarray(rotation_angle(quat_to_matrix(np.stack([c[0].quaternion for c in components])),
+                                               T_map_base[:, :3, :3]), np.float64).reshape(-1))
+    n_comp = np.array([len(c) for c in components])
+    s = np.asarray(sessions)
+
+    def fig(mask: NDArray[np.bool_]) -> dict[str, Any]:
+        right = mask & (top < within_m)
+        return {"frames": int(mask.sum()), "recall_at_1": float(np.mean(top[mask] < within_m)),
+                "recall_at_k": float(np.mean(best[mask] < within_m)), "median_top_m": float(np.median(top[mask])),
+                "median_top_rot_deg_when_right": float(np.median(rot[right])) if right.any() else None,
+                "mean_components": float(np.mean(n_comp[mask]))}
+
+    return {"k": int(k), "within_m": within_m, "overall": fig(np.ones(len(s), bool)),
+            "sessions": {d: fig(s == d) for d in dict.fromkeys(s.tolist())}}
+
+
+def recall_markdown(doc: dict[str, Any], gp_within: dict[str, float | None]) -> str:
+    """The multimodal section of table1.md: recall@1 and recall@K beside the GP mean's share within 5 m."""
+    k = doc["k"]
+    lines = ["", f"Multimodal System 1 (up to K = {k} components from the place bank, issue 12): share of frames "
+             f"whose true position is within {doc['within_m']:g} m of the heaviest component (recall@1) and of any "
+             f"(recall@{k}), beside the GP mean's", "",
+             f"| session | frames | GP mean within 5 m | recall@1 | recall@{k} | heaviest: median m | its rotation "
+             f"when right, median ° | components |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, f in [*doc["sessions"].items(), ("overall", doc["overall"])]:
+        g = gp_within.get(name)
+        r = f["median_top_rot_deg_when_right"]
+        lines.append(f"| {name} | {f['frames']} | {'–' if g is None else f'{100 * g:.1f} %'} | "
+                     f"{100 * f['recall_at_1']:.1f} % | {100 * f['recall_at_k']:.1f} % | {f['median_top_m']:.2f} | "
+                     f"{'–' if r is None else f'{r:.2f}'} | {f['mean_components']:.1f} |")
+    return "\n".join(lines) + "\n"

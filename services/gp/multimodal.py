@@ -241,3 +241,29 @@ def add_place_bank(path: str | os.PathLike[str], bank: PlaceBank, about: dict[st
     state["place_bank"] = bank.state()
     meta["place_bank"] = {**about, "frames": len(bank), "feature_dim": int(bank.features.shape[1])}
     return save_checkpoint(out if out is not None else path, meta, state)
+
+
+@torch.no_grad()
+def frame_components(net: PoseNet, images: NDArray[np.uint8], crop_px: int, bank: PlaceBank,
+                     cfg: MultimodalConfig, batch: int = 64) -> list[list[Component]]:
+    """The components of every BEV of images (N, S, S) u8, as serving makes them (centre crop, the GP's
+    prediction, the turned query when cfg says so), batched: for the evaluation of System 1."""
+    from services.gp.dataset import centre_crop
+
+    out: list[list[Component]] = []
+    ls = net.lengthscale
+    for a in range(0, len(images), batch):
+        img = images[a:a + batch]
+        x = np.ascontiguousarray(centre_crop(img, crop_px))
+        pred = net.predict(torch.from_numpy(x)[:, None], with_features=True)
+        turned = None
+        if cfg.turned_query:
+            xt = np.ascontiguousarray(centre_crop(np.ascontiguousarray(np.rot90(img, 2, axes=(1, 2))), crop_px))
+            turned = net.features(torch.from_numpy(xt)[:, None])[0].numpy()
+        assert pred.variance is not None and pred.features is not None
+        pos, var = pred.position.double().numpy(), pred.variance.double().numpy()
+        q, f = pred.quaternion.double().numpy(), pred.features.numpy()
+        for i in range(len(img)):
+            out.append(seed_components(pos[i], var[i], q[i] / np.linalg.norm(q[i]), f[i], bank, ls, cfg,
+                                       None if turned is None else turned[i]))
+    return out
