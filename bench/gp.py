@@ -322,6 +322,17 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
             "bev_config": json.loads(bev_cfg.model_dump_json()), "complete": True}
     sp = SeedPredictor(net, meta, "fresh small preset")
     rng = np.random.default_rng(0)
+    # the multimodal path (issue 12) on a place bank of the campus model's size: 3 196 frames x its feature dim
+    from services.gp.multimodal import MultimodalConfig, PlaceBank
+
+    n_bank = 3196
+    yaw = rng.uniform(-np.pi, np.pi, n_bank)
+    bank = PlaceBank(rng.normal(size=(n_bank, net.cfg.feature_dim)).astype(np.float32),
+                     rng.uniform(-400, 400, (n_bank, 3)) * [1, 1, 0],
+                     np.stack([np.zeros(n_bank), np.zeros(n_bank), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1))
+    sp_multi = SeedPredictor(net, meta, "fresh small preset", multimodal=MultimodalConfig(), bank=bank)
+    sp_multi_plain = SeedPredictor(net, meta, "fresh small preset",
+                                   multimodal=MultimodalConfig(turned_query=False), bank=bank)
     image = np.where(rng.random((bev_cfg.pixels, bev_cfg.pixels)) < 0.2,
                      rng.integers(1, 256, (bev_cfg.pixels, bev_cfg.pixels)), 0).astype(np.uint8)
     geo = {"resolution_m": bev_cfg.resolution_m, "size_m": bev_cfg.size_m, "z_min_m": bev_cfg.z_min_m,
@@ -335,9 +346,12 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
         return sp.predict(image, source_stamp_ns=1, **geo)
 
     calls = {"model_predict": lambda: net.predict(crop), "seed_predictor": seed,
-             "seed_predictor_and_encode": seed_and_encode}
+             "seed_predictor_and_encode": seed_and_encode,
+             "multimodal": lambda: sp_multi.predict(image, source_stamp_ns=1, **geo),
+             "multimodal_and_encode": lambda: sp_multi.predict(image, source_stamp_ns=1, **geo).message(1.0).encode(),
+             "multimodal_without_turned_query": lambda: sp_multi_plain.predict(image, source_stamp_ns=1, **geo)}
     cpu: dict[str, list[float]] = {k: [] for k in calls}
-    for i in range(frames + 5):  # interleaved, so load changes on the shared machine hit all three alike
+    for i in range(frames + 5):  # interleaved, so load changes on the shared machine hit them all alike
         for k, fn in calls.items():
             c0 = time.thread_time()
             fn()
@@ -349,7 +363,11 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
     return {"bev_px": bev_cfg.pixels, "crop_px": sp.crop_px, "torch_threads": 1, "model_predict": model_only,
             "seed_predictor": serve, "seed_predictor_and_encode": serve_encode,
             "overhead_ms": serve["cpu_median_ms"] - model_only["cpu_median_ms"],
-            "target_ms": 10.0, "target_met": serve["cpu_median_ms"] <= 10.0}
+            "target_ms": 10.0, "target_met": serve["cpu_median_ms"] <= 10.0,
+            "multimodal": st["multimodal"], "multimodal_and_encode": st["multimodal_and_encode"],
+            "multimodal_without_turned_query": st["multimodal_without_turned_query"], "bank_frames": n_bank,
+            "multimodal_over_unimodal": st["multimodal"]["cpu_median_ms"] / max(serve["cpu_median_ms"], 1e-9),
+            "multimodal_target_met": st["multimodal_and_encode"]["cpu_median_ms"] <= 10.0}
 
 
 def main() -> int:
@@ -391,6 +409,12 @@ def main() -> int:
           f"{sv['seed_predictor']['cpu_median_ms']:.2f} ms CPU median (p90 {sv['seed_predictor']['cpu_p90_ms']:.2f}), "
           f"+ PoseSeed encode {sv['seed_predictor_and_encode']['cpu_median_ms']:.2f} ms, model.predict alone "
           f"{sv['model_predict']['cpu_median_ms']:.2f} ms (overhead {sv['overhead_ms']:.3f} ms)")
+    print(f"gp serve multimodal ({sv['bank_frames']}-frame bank, K 5, turned query): "
+          f"{sv['multimodal']['cpu_median_ms']:.2f} ms CPU median (p90 {sv['multimodal']['cpu_p90_ms']:.2f}), "
+          f"+ encode {sv['multimodal_and_encode']['cpu_median_ms']:.2f} ms, without the turned query "
+          f"{sv['multimodal_without_turned_query']['cpu_median_ms']:.2f} ms; "
+          f"{sv['multimodal_over_unimodal']:.2f}x the unimodal seed; target 10 ms "
+          f"{'met' if sv['multimodal_target_met'] else 'NOT met'}")
     if args.png:
         bev_examples_png(scans, poses, stamps, Path(args.png))
         print(f"wrote {args.png}")
