@@ -96,9 +96,12 @@ def test_look_alike_places_become_two_components_and_the_gp_mean_a_third() -> No
     # each place keeps its bank frames' orientation (0° and 90°), not the quaternion branch's
     np.testing.assert_allclose(np.abs(places[0].quaternion), np.abs(quats(np.array([0.0]))[0]), atol=1e-9)
     np.testing.assert_allclose(np.abs(places[1].quaternion), np.abs(quats(np.array([np.pi / 2]))[0]), atol=1e-9)
-    for c in comps:  # the spread: at least the GP's variance (and the floor), plus the members' scatter
-        assert np.all(np.linalg.eigvalsh(c.position_cov) >= 1.0 - 1e-9)
-        assert c.position_cov[0, 0] >= 9.0 - 1e-9
+    # the spread: the GP's variance for the GP's component, bank_std_m² for a place the bank found, each plus
+    # its members' scatter (place a and b: 0.5 m of noise)
+    np.testing.assert_allclose(comps[2].position_cov, np.diag([9.0, 9.0, 1.0]), atol=1e-9)
+    for c in places:
+        assert np.all(np.linalg.eigvalsh(c.position_cov) >= cfg.bank_std_m ** 2 - 1e-9)
+        assert np.all(np.diag(c.position_cov)[:2] < cfg.bank_std_m ** 2 + 1.0)
     # K = 1: the heaviest only, weight 1; gp_weight 0: no GP component at all
     one = seed_components(gp_mean, np.ones(3), ID_QUAT, f, bank, 1.0, cfg.model_copy(update={"components": 1}))
     assert len(one) == 1 and one[0].weight == 1.0

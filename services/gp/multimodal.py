@@ -16,8 +16,9 @@ nearest a query's feature are candidate places. The seed's components are:
   it was not driven in, and the turned BEV is what that street looks like from there (on the campus it
   raised the share of frames with a component within 5 m from 68 % to 78 %);
 - greedy merging, heaviest first: a candidate within `merge_radius_m` of a component's mean joins it; a
-  component's position is its members' weighted mean, its covariance their weighted scatter plus the GP's
-  predictive variance (at least `min_position_std_m`²): the spread by the GP's variance there;
+  component's position is its members' weighted mean, its covariance their weighted scatter plus, for the
+  component holding the GP's mean, the GP's predictive variance (at least `min_position_std_m`²), for a place
+  the bank alone found `bank_std_m`² (the GP's variance is about its own mean, not about a retrieved place);
 - its orientation: its heaviest bank frame's true orientation (the quaternion branch's when it has none);
 - the `components` heaviest kept, weights normalised.
 
@@ -54,6 +55,8 @@ class MultimodalConfig(BaseModel):
     gp_weight: float = Field(default=1.0, ge=0, description="the GP prediction's weight, relative to the nearest one's")
     merge_radius_m: float = Field(default=5.0, gt=0, description="candidates closer than this to a component join it")
     min_position_std_m: float = Field(default=1.0, gt=0, description="floor of a component's position std per axis")
+    bank_std_m: float = Field(default=2.0, gt=0, description="position std per axis of a place the bank alone "
+                              "found (retrieval is about that good where it is right), on top of its members' scatter")
     turned_query: bool = Field(default=True, description="also query with the BEV turned 180° (a street driven the "
                                "other way in training: its match means the bank frame's heading + 180°)")
 
@@ -176,7 +179,8 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
     pos = np.concatenate([np.asarray(gp_position, np.float64)[None], bank.positions[idx]])
     quat = np.concatenate([np.asarray(gp_quaternion, np.float64)[None], nn_quat])
     w = np.concatenate([[cfg.gp_weight], w_nn])
-    base_cov = np.diag(np.maximum(np.asarray(gp_variance, np.float64), cfg.min_position_std_m ** 2))
+    gp_cov = np.diag(np.maximum(np.asarray(gp_variance, np.float64), cfg.min_position_std_m ** 2))
+    bank_cov = np.eye(3) * cfg.bank_std_m ** 2
     order = np.argsort(-w, kind="stable")
     order = order[w[order] > 0]
     members: list[list[int]] = []
@@ -199,7 +203,10 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
         # orientation: a bank frame's true one where the component has any (retrieval is within a degree or
         # two where it is right; the quaternion branch ~6°), else the quaternion branch's
         q = quat[next((j for j in mem if j > 0), mem[0])]
-        comps.append(Component(float(ws.sum()), mean, scatter + base_cov, q / np.linalg.norm(q)))
+        # the GP's predictive variance says how far its own mean may be off, not a retrieved place: a place
+        # the bank alone found is as sure as retrieval (bank_std_m), one holding the GP's mean as the GP
+        base = gp_cov if 0 in mem else bank_cov
+        comps.append(Component(float(ws.sum()), mean, scatter + base, q / np.linalg.norm(q)))
     comps.sort(key=lambda c: -c.weight)
     comps = comps[: cfg.components]
     total = sum(c.weight for c in comps)
