@@ -33,6 +33,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from common import topics
+from common.config import validation_fields
 from common.errors import BusError, ConfigError, DecodeError
 from common.log import get_logger
 from common.messages import Message
@@ -128,9 +129,7 @@ def bus_config_from_args(args: argparse.Namespace, *, mode: str | None = None,
     try:
         bc = BusConfig.model_validate(data)
     except ValidationError as e:  # one line naming each key, as common.config.build_config writes it
-        parts = [f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} (found {err.get('input')!r})"
-                 for err in e.errors()]
-        raise ConfigError(f"{where}: invalid BusConfig: " + "; ".join(parts)) from e
+        raise ConfigError(f"{where}: invalid BusConfig: {validation_fields(e)}") from e
     if bc.mode not in MODES:
         raise ConfigError(f"--mode: expected one of {list(MODES)}, found {bc.mode!r}")
     for flag, eps in (("--connect", bc.connect), ("--listen", bc.listen)):

@@ -79,11 +79,14 @@ def build_config(model: type[C], file: str | Path | None = None, overrides: dict
         return model.model_validate(data)
     except ValidationError as e:
         where = str(file) if file else "command line"
-        parts = []
-        for err in e.errors():
-            key = ".".join(str(x) for x in err["loc"]) or "<root>"
-            parts.append(f"{key}: {err['msg']} (found {err.get('input')!r})")
-        raise ConfigError(f"{where}: invalid {model.__name__}: " + "; ".join(parts)) from e
+        raise ConfigError(f"{where}: invalid {model.__name__}: {validation_fields(e)}") from e
+
+
+def validation_fields(e: ValidationError, prefix: str = "") -> str:
+    """Each invalid key of a pydantic error with its reason and the value found, on one line:
+    `key.sub: reason (found value); ...` (the one format every config error of hyloc uses)."""
+    return "; ".join(f"{prefix}{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} "
+                     f"(found {err.get('input')!r})" for err in e.errors())
 
 
 def dump_config(cfg: BaseModel) -> str:

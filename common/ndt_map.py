@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, ValidationError, model_validator
 
-from common.config import ServiceConfig
+from common.config import ServiceConfig, validation_fields
 from common.errors import MapError
 
 FORMAT = "hyloc-ndt-map"
@@ -162,9 +162,7 @@ class NdtMap:
         try:
             return NdtMapConfig.model_validate(raw)
         except ValidationError as e:
-            parts = [f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} (found {err.get('input')!r})"
-                     for err in e.errors()]
-            raise MapError(f"{where}: build_config['map'] is not a valid NdtMapConfig: " + "; ".join(parts)) from e
+            raise MapError(f"{where}: build_config['map'] is not a valid NdtMapConfig: {validation_fields(e)}") from e
 
     # ------------------------------------------------------------------ file
 

@@ -15,7 +15,7 @@ from pydantic import ValidationError
 
 from common.bus import add_bus_arguments
 from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
-from common.config import dump_config, read_config_file
+from common.config import dump_config, read_config_file, validation_fields
 from common.errors import ConfigError
 from common.log import get_logger
 from services.gp.config import GpTrainConfig, preset
@@ -98,9 +98,7 @@ def resolve_train_config(args: argparse.Namespace) -> GpTrainConfig:
     try:
         return GpTrainConfig.model_validate(data)
     except ValidationError as e:  # one line naming the file and each key, as common.config.build_config does
-        parts = [f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} (found {err.get('input')!r})"
-                 for err in e.errors()]
-        raise ConfigError(f"{args.config or 'command line'}: invalid GpTrainConfig: " + "; ".join(parts)) from e
+        raise ConfigError(f"{args.config or 'command line'}: invalid GpTrainConfig: {validation_fields(e)}") from e
 
 
 def _train(args: argparse.Namespace) -> int:

@@ -32,6 +32,7 @@ from torch import distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
+from common.config import validation_fields
 from common.errors import ConfigError, ModelError
 from common.gp_checkpoint import load_checkpoint, save_checkpoint
 from common.log import get_logger
@@ -344,11 +345,7 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
 
 def _one_line(e: BaseException, limit: int = 300) -> str:
     """`e` as one line of at most `limit` characters (pydantic and load_state_dict write several)."""
-    if isinstance(e, ValidationError):
-        text = "; ".join(f"{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} "
-                         f"(found {err.get('input')!r})" for err in e.errors())
-    else:
-        text = " ".join(str(e).split())
+    text = validation_fields(e) if isinstance(e, ValidationError) else " ".join(str(e).split())
     text = f"{type(e).__name__}: {text}"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 

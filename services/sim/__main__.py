@@ -12,7 +12,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from common.cli_support import add_common_arguments, run_main
-from common.config import merge_overrides, read_config_file
+from common.config import merge_overrides, read_config_file, validation_fields
 from common.errors import ConfigError
 from common.log import get_logger, setup_logging
 from common.progress import progress_bar
@@ -87,8 +87,7 @@ def resolve_run(args: argparse.Namespace, section: Any) -> SimRunConfig:
 
 def _fields(e: ValidationError, prefix: str = "") -> str:
     """Each invalid key of `e` with pydantic's reason and the value found, on one line (as build_config)."""
-    return "; ".join(f"{prefix}{'.'.join(str(x) for x in err['loc']) or '<root>'}: {err['msg']} "
-                     f"(found {err.get('input')!r})" for err in e.errors())
+    return validation_fields(e, prefix)
 
 
 def config_json(cfg: SimConfig, run: SimRunConfig) -> str:
