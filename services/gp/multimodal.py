@@ -22,7 +22,8 @@ nearest a query's feature are candidate places. The seed's components are:
 - its orientation: its heaviest bank frame's true orientation (the quaternion branch's when it has none);
 - the `components` heaviest kept, weights normalised.
 
-Measured on the campus world (bench/RESULTS.md, issue 12) before it became a model option.
+Measured on every world we have (bench/RESULTS.md, "The multimodal System 1"); an option of `gp serve` and of the
+evaluation, not yet the default.
 """
 
 from __future__ import annotations
