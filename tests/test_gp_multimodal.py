@@ -221,3 +221,15 @@ def test_a_turned_query_finds_the_street_driven_the_other_way() -> None:
     for c in plain:  # the plain query: the bank frames' own headings
         expected = 90.0 if np.linalg.norm(c.position[:2] - [80, 0]) < 1.0 else 0.0
         assert abs(yaw_deg(c.quaternion) - expected) < 1e-6
+
+
+def test_gp_serve_multimodal_loads_the_bank_or_refuses(trained: tuple[Any, dict[str, Any], Any, Path],
+                                                       banked: Path) -> None:
+    from services.gp.node import load_predictor
+    from services.gp.serve import GpServeConfig
+
+    pred = load_predictor(GpServeConfig(model=str(banked), multimodal=True))
+    assert pred.bank is not None and pred.multimodal is not None and len(pred.bank) > 10
+    assert load_predictor(GpServeConfig(model=str(banked))).bank is None  # unimodal unless asked
+    with pytest.raises(ModelError, match="hyloc gp bank"):
+        load_predictor(GpServeConfig(model=str(trained[3]), multimodal=True))

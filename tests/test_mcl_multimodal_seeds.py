@@ -74,3 +74,23 @@ def test_the_agreement_test_accepts_a_place_any_component_keeps_saying() -> None
         s = mcl.prior_offset_sigma(at_second, T_odom)
         assert (s < cfg.localised_prior_sigma) == expect_small, (s, expect_small)
     assert mcl.prior_offset_sigma(make_transform(np.eye(3), np.zeros(3)), T_odom) < 0.1  # at the heaviest
+
+
+def test_the_mcl_node_takes_every_component_of_a_v2_seed() -> None:
+    from common.messages import PoseSeed, SeedComponent
+    from services.mcl.node import seed_from_message
+
+    prior = three_places()
+    comps = [SeedComponent(weight=float(w), position=p, position_cov=c, quaternion=q, orientation_cov=o)
+             for w, p, c, q, o in zip(prior.weights, prior.positions, prior.position_covs, prior.quaternions,
+                                      prior.orientation_covs, strict=True)]
+    seed = PoseSeed.decode(PoseSeed.from_components(stamp_ns=7, source_stamp_ns=7, components=comps,
+                                                    world_id="w").encode())
+    got = seed_from_message(seed)
+    assert got.n_components == 3 and got.source_stamp_ns == 7
+    for name in ("weights", "positions", "position_covs", "quaternions", "orientation_covs"):
+        np.testing.assert_allclose(getattr(got, name), getattr(prior, name))
+    one = seed_from_message(PoseSeed(stamp_ns=7, source_stamp_ns=7, position=prior.position,
+                                     position_cov=prior.position_cov, quaternion=prior.quaternion,
+                                     orientation_cov=prior.orientation_cov, world_id="w"))
+    assert one.n_components == 1 and np.array_equal(one.position, prior.position)
