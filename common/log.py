@@ -7,6 +7,20 @@ import os
 import sys
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A StreamHandler on whatever sys.stderr is when a record is written, not when the handler was made: a
+    process that calls several commands' main() (the tests, an embedding tool) swaps sys.stderr between them,
+    and a handler holding the first one writes to a closed stream ("I/O operation on closed file")."""
+
+    @property
+    def stream(self) -> object:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: object) -> None:
+        pass  # StreamHandler.__init__ and setStream assign it: the current sys.stderr always wins
+
+
 def setup_logging(level: str | None = None) -> None:
     """Configure the root logger once: `time level name: message` on stderr."""
     lvl = (level or os.environ.get("HYLOC_LOG", "INFO")).upper()
@@ -14,7 +28,7 @@ def setup_logging(level: str | None = None) -> None:
     if getattr(root, "_hyloc_configured", False):
         root.setLevel(lvl)
         return
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s", "%H:%M:%S"))
     root.handlers[:] = [handler]
     root.setLevel(lvl)

@@ -103,3 +103,23 @@ def test_gt_seeder_flags_are_its_config(capsys: pytest.CaptureFixture[str]) -> N
     assert logging.getLogger().level == logging.WARNING
     assert seeder_main(["--connect", "tcp/127.0.0.1:1"]) == 1  # no world id: refused before the bus opens
     assert "world_id" in capsys.readouterr().err
+
+
+def test_logging_follows_the_current_stderr(capsys: pytest.CaptureFixture[str]) -> None:
+    """setup_logging once, then sys.stderr swapped (as between two commands' main() in one process): records go
+    to the stderr of the moment, not to the stream the handler was made with (it may be closed by then)."""
+    import io
+    import sys
+
+    from common.log import get_logger, setup_logging
+
+    setup_logging("INFO")
+    first = sys.stderr
+    swapped = io.StringIO()
+    sys.stderr = swapped
+    try:
+        get_logger("test").info("to the swapped stream")
+    finally:
+        sys.stderr = first
+    assert "to the swapped stream" in swapped.getvalue()
+    assert "to the swapped stream" not in capsys.readouterr().err

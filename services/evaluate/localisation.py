@@ -441,23 +441,24 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
                          k - 1, after, cfg.kidnap_after, cfg.kidnap_min_jump_m, cfg.seed)
     del sessions
     tasks = tasks_of(plan, cfg.methods, cfg.attempts, cfg.uniform_attempts, cfg.seed)
-    retriever = scan_context_database(cfg, split.train) if "sc" in cfg.methods else None
-    multi = any(m.endswith("_multi") for m in cfg.methods)
-    setup = WorkerSetup(cfg.data, cfg.map, cfg.model if needs_model else None, cfg.filter.model_dump_json(),
-                        retriever, cfg.components.model_dump_json() if multi else None)
-    log.info("evaluate localisation: %d attempts (%d kidnapped) x %s = %d runs on %d worker(s)", cfg.attempts,
-             cfg.kidnaps, ",".join(cfg.methods), len(tasks), cfg.workers)
+    # the journal first: one of another run is refused before minutes of Scan Context database are built
     out = Path(cfg.out)
     fp = fingerprint(cfg.model_dump(mode="json"), world, cfg.map, cfg.model if needs_model else None)
     journal, done = open_journal(out, fp, tasks, cfg.resume)
     if done:
         log.info("evaluate localisation: resuming: %d of %d runs done in %s", len(done), len(tasks), journal.path)
-    t_run = time.perf_counter()
     try:
+        retriever = scan_context_database(cfg, split.train) if "sc" in cfg.methods else None
+        multi = any(m.endswith("_multi") for m in cfg.methods)
+        setup = WorkerSetup(cfg.data, cfg.map, cfg.model if needs_model else None, cfg.filter.model_dump_json(),
+                            retriever, cfg.components.model_dump_json() if multi else None)
+        log.info("evaluate localisation: %d attempts (%d kidnapped) x %s = %d runs on %d worker(s)", cfg.attempts,
+                 cfg.kidnaps, ",".join(cfg.methods), len(tasks), cfg.workers)
+        t_run = time.perf_counter()
         outs = run_tasks(setup, tasks, cfg.max_updates, cfg.workers, cfg.progress, done, journal)
+        t_run = time.perf_counter() - t_run
     finally:
         journal.close(remove=False)
-    t_run = time.perf_counter() - t_run
     dates = list(split.test)
     doc: dict[str, Any] = {"methods": table2(outs, cfg.methods, dates), "config": {
         "evaluate": cfg.model_dump(mode="json"), "world_id": world, "success_m": SUCCESS_M,
