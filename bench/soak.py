@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -47,25 +46,10 @@ from bench.machine_info import machine  # noqa: E402
 from common import topics  # noqa: E402
 from common.bus import Bus, BusConfig, Received  # noqa: E402
 from common.messages import PoseEstimate, PoseSeed  # noqa: E402
+from tests.support.procs import free_port, rss_mib  # noqa: E402  (the tests' process helpers)
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 SERVICES = ("router", "recorder", "replayer", "bev", "gp", "mcl")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def rss_mib(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
 
 
 def cpu_s(pid: int) -> float | None:

@@ -31,6 +31,7 @@ from services.cli import available
 from services.cli import main as hyloc_main
 from services.replayer.mcap_source import McapSource, verify_chunks
 from tests.support.procs import REPO, free_port
+from tests.test_cli import NEEDS  # what a command needs before --dump-config prints
 
 REGRESSION = REPO / "recordings" / "regression"
 DATE = "2012-01-08"
@@ -717,15 +718,6 @@ def test_model_pickle_bombs_are_refused_without_running(gp_bytes: bytes, tmp_pat
 
 # ======================================================================= config files
 
-#: what a command needs before --dump-config prints (its subcommand, required inputs); as in tests/test_cli.py
-NEEDS = {
-    "replay": ["nclt", "--data", "DIR", "--session", "2012-02-12"],
-    "recording": ["info", "FILE.mcap"],
-    "map": ["build"],
-    "gp": ["train"],
-    "evaluate": ["system1"],
-    "export": ["tum", "IN.mcap", "--key", "K", "OUT.txt"],
-}
 SYNTAX_CASES = {
     "bad.json": b'{"a": 1,,}',
     "bad.toml": b"a = = 1\n[x",

@@ -25,9 +25,9 @@ from services.gp.multimodal import (
     seed_components,
 )
 from services.gp.serve import SeedPredictor, model_input
-from services.gp.train import load_model, train
-from tests.test_gp_serve import WORLD, bev_of, model_meta
-from tests.test_gp_synth import BEV, frames_at, pose, route_poses, tiny_config, world_points
+from services.gp.train import load_model
+from tests.test_gp_serve import bev_of, train_tiny
+from tests.test_gp_synth import pose
 
 torch.set_num_threads(1)
 ID_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
@@ -121,13 +121,7 @@ def test_a_gp_mean_at_a_place_merges_with_it() -> None:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Any, dict[str, Any], Any, Path]:
-    """A tiny model trained 3 + 2 epochs on 90 frames of the synthetic route (as tests/test_gp_serve.py's)."""
-    frames = frames_at(world_points(0, 200.0), route_poses(90))
-    out = tmp_path_factory.mktemp("gp_multi") / "tiny.pt"
-    cfg = tiny_config(max_rotation_deg=0.0, stage1={"epochs": 3, "lr": 3e-3}, stage2={"epochs": 2, "lr": 2e-2})
-    train(frames, cfg, out, model_meta(WORLD, BEV), progress=False)
-    net, meta = load_model(out)
-    return net, meta, frames, out
+    return train_tiny(tmp_path_factory.mktemp("gp_multi") / "tiny.pt")
 
 
 @pytest.fixture(scope="module")

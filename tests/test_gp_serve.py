@@ -48,15 +48,19 @@ def created_model(path: Path, world_id: str, bev: BevConfig, images: np.ndarray,
     return path
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[PoseNet, dict[str, Any], FrameSet, Path]:
-    """A tiny model trained 3 + 2 epochs on 90 frames of the synthetic route (a few seconds), loaded back."""
+def train_tiny(out: Path) -> tuple[PoseNet, dict[str, Any], FrameSet, Path]:
+    """A tiny model trained 3 + 2 epochs on 90 frames of the synthetic route (a few seconds), saved to `out`
+    and loaded back: (net, meta, frames, out)."""
     frames = frames_at(world_points(0, 200.0), route_poses(90))
-    out = tmp_path_factory.mktemp("gp_serve") / "tiny.pt"
     cfg = tiny_config(max_rotation_deg=0.0, stage1={"epochs": 3, "lr": 3e-3}, stage2={"epochs": 2, "lr": 2e-2})
     train(frames, cfg, out, model_meta(WORLD, BEV), progress=False)
     net, meta = load_model(out)
     return net, meta, frames, out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[PoseNet, dict[str, Any], FrameSet, Path]:
+    return train_tiny(tmp_path_factory.mktemp("gp_serve") / "tiny.pt")
 
 
 def bev_of(image: np.ndarray, stamp_ns: int, cfg: BevConfig = BEV) -> BevImage:

@@ -156,10 +156,7 @@ def prior_of(f: SeedFields) -> PosePrior:
     """System 2's PosePrior of a System 1 seed, every component of it (one for a unimodal seed)."""
     if not f.components:
         return PosePrior(f.position, f.position_cov, f.quaternion, f.orientation_cov, f.source_stamp_ns)
-    c = f.components
-    return PosePrior.mixture(np.array([x.weight for x in c]), np.stack([x.position for x in c]),
-                             np.stack([x.position_cov for x in c]), np.stack([x.quaternion for x in c]),
-                             np.repeat(f.orientation_cov[None], len(c), axis=0), f.source_stamp_ns)
+    return PosePrior.of_components(f.components, f.source_stamp_ns, f.orientation_cov)
 
 
 class AttemptRunner:

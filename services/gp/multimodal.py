@@ -29,7 +29,7 @@ evaluation, not yet the default.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -70,6 +70,7 @@ class PlaceBank:
     features: NDArray[np.float32]
     positions: F64
     quaternions: F64
+    _sq_norms: NDArray[np.float32] = field(init=False, repr=False)  # |f_m|² (M,), once: nearest() needs it per query
 
     def __post_init__(self) -> None:
         m = len(self.features)
@@ -77,6 +78,7 @@ class PlaceBank:
                 or m == 0):
             raise ValueError(f"PlaceBank: expected features (M, D), positions (M, 3), quaternions (M, 4) with M > 0, "
                              f"found {self.features.shape}, {self.positions.shape}, {self.quaternions.shape}")
+        object.__setattr__(self, "_sq_norms", np.einsum("md,md->m", self.features, self.features))
 
     def __len__(self) -> int:
         return len(self.features)
@@ -108,7 +110,7 @@ class PlaceBank:
 
     def nearest(self, f: NDArray[np.floating], k: int) -> tuple[NDArray[np.int64], F64]:
         """The k entries nearest feature f (D,): indices and feature distances, nearest first."""
-        d2 = np.einsum("md,md->m", self.features, self.features) - 2.0 * (self.features @ np.asarray(f, np.float32))
+        d2 = self._sq_norms - 2.0 * (self.features @ np.asarray(f, np.float32))
         d2 = d2.astype(np.float64) + float(np.dot(f, f))
         k = min(k, len(d2))
         idx = np.argpartition(d2, k - 1)[:k]

@@ -36,10 +36,7 @@ def seed_from_message(m: PoseSeed) -> PosePrior:
         return PosePrior(position=np.array(m.position), position_cov=np.array(m.position_cov),
                          quaternion=np.array(m.quaternion), orientation_cov=np.array(m.orientation_cov),
                          source_stamp_ns=m.source_stamp_ns)
-    c = m.components
-    return PosePrior.mixture(np.array([x.weight for x in c]), np.stack([x.position for x in c]),
-                             np.stack([x.position_cov for x in c]), np.stack([x.quaternion for x in c]),
-                             np.stack([x.orientation_cov for x in c]), m.source_stamp_ns)
+    return PosePrior.of_components(m.components, m.source_stamp_ns)
 
 
 def pose_matrix(xyz_yaw: list[float]) -> np.ndarray:

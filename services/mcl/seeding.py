@@ -8,7 +8,9 @@ heading, small tilts".
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,6 +89,19 @@ class PosePrior:
         return PosePrior(np.asarray(positions)[h], np.asarray(position_covs)[h], np.asarray(quaternions)[h],
                          np.asarray(orientation_covs)[h], int(source_stamp_ns), w, positions, position_covs,
                          quaternions, orientation_covs)
+
+    @staticmethod
+    def of_components(components: Sequence[Any], source_stamp_ns: int,
+                      orientation_cov: F64 | None = None) -> PosePrior:
+        """The mixture of K weighted components: objects with weight, position, position_cov, quaternion and
+        orientation_cov (a PoseSeed's SeedComponent), or without the last when `orientation_cov` (3, 3) is
+        given for all (System 1's Component)."""
+        c = list(components)
+        oc = (np.stack([x.orientation_cov for x in c]) if orientation_cov is None
+              else np.repeat(np.asarray(orientation_cov, np.float64)[None], len(c), axis=0))
+        return PosePrior.mixture(np.array([x.weight for x in c]), np.stack([x.position for x in c]),
+                                 np.stack([x.position_cov for x in c]), np.stack([x.quaternion for x in c]), oc,
+                                 source_stamp_ns)
 
     @staticmethod
     def from_pose(T_map_base: F64, position_cov: F64, orientation_cov: F64, source_stamp_ns: int) -> PosePrior:

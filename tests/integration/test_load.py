@@ -44,7 +44,7 @@ from common.recording import read_recording
 from services.replayer.core import ReplayTimingConfig, Timeline
 from services.replayer.nclt_source import NcltSource
 from tests.mcl_fixtures import SIM_TEST, TinySim, make_tiny_sim, sim_available
-from tests.support.procs import Proc, free_port, hyloc, router
+from tests.support.procs import Proc, free_port, hyloc, router, rss_mib
 
 pytestmark = [pytest.mark.integration, pytest.mark.skipif(not sim_available(), reason="hyloc sim is not installed")]
 
@@ -87,16 +87,6 @@ def slow_subscriber(argv: list[str]) -> int:
 
 
 # ---------------------------------------------------------------- memory sampling
-def rss_mib(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
-
-
 class RssSampler:
     """Samples VmRSS of named processes every `period_s` on a thread: samples[name] = [(t_s, MiB), ...]."""
 
