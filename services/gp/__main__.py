@@ -66,14 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
                                    "their poses in the model file (state.place_bank, covered by its SHA-256), so "
                                    "`hyloc gp serve --multimodal` can say 'one of these places'. `hyloc gp train` "
                                    "adds one itself at the end; this is for models trained before.")
-    b.add_argument("--model", required=True, help="trained stage-2 model (rewritten in place unless -o)")
-    b.add_argument("--data", required=True, help="the NCLT root the model was trained on")
+    b.add_argument("--model", help="trained stage-2 model (rewritten in place unless -o)")
+    b.add_argument("--data", help="the NCLT root the model was trained on")
     b.add_argument("-o", "--out", help="write the model with its bank here instead")
     b.add_argument("--cache", metavar="DIR", help="BEV frame cache (default: bev_cache/ beside MODEL)")
-    b.add_argument("--stride-m", type=float, default=1.0, help="one bank frame per this much travel (default 1 m)")
-    b.add_argument("--yaw-stride-deg", type=float, default=15.0,
-                   help="... or this much turning (default 15°)")
-    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument("--stride-m", type=float, help="one bank frame per this much travel (default 1 m)")
+    b.add_argument("--yaw-stride-deg", type=float, help="... or this much turning (default 15°)")
+    b.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
     add_common_arguments(b)
     return p
 
@@ -167,30 +166,32 @@ def _bank(args: argparse.Namespace) -> int:
     from common.splits import parse_split, world_id
     from services.bev.config import BevConfig
     from services.gp.dataset import build_frames
+    from services.gp.multimodal import GpBankConfig
     from services.gp.train import load_model
 
-    torch.set_num_threads(1)
-    if args.dump_config:
-        print(json.dumps({"stride_m": args.stride_m, "yaw_stride_deg": args.yaw_stride_deg}))
+    cfg = resolve_config(GpBankConfig, args, {k: getattr(args, k) for k in ("model", "data", "out", "cache",
+                                                                            "stride_m", "yaw_stride_deg",
+                                                                            "progress")})
+    if maybe_dump(cfg, args):
         return 0
-    if not args.stride_m > 0 or not args.yaw_stride_deg > 0:
-        raise ConfigError(f"hyloc gp bank: --stride-m and --yaw-stride-deg must be > 0, found {args.stride_m} "
-                          f"and {args.yaw_stride_deg}")
-    net, meta = load_model(args.model)
+    if not cfg.model or not cfg.data:
+        raise ConfigError("hyloc gp bank: --model MODEL and --data DIR are required")
+    torch.set_num_threads(1)
+    net, meta = load_model(cfg.model)
     if net.stage != 2:
-        raise ModelError(f"{args.model}: a place bank needs a stage-2 model (its GP features), found stage {net.stage}")
-    split = parse_split(meta.get("split"), f"{args.model}: meta.split")
-    world = world_id(args.data, split)
+        raise ModelError(f"{cfg.model}: a place bank needs a stage-2 model (its GP features), found stage {net.stage}")
+    split = parse_split(meta.get("split"), f"{cfg.model}: meta.split")
+    world = world_id(cfg.data, split)
     if world != meta.get("world_id"):
-        raise ModelError(f"{args.model}: model of world {meta.get('world_id')!r}, but {args.data} with its split is "
+        raise ModelError(f"{cfg.model}: model of world {meta.get('world_id')!r}, but {cfg.data} with its split is "
                          f"world {world!r}: give the NCLT root it was trained on")
     bev = BevConfig.model_validate(meta["bev_config"])
-    cache = Path(args.cache) if args.cache else Path(args.model).parent / "bev_cache"
-    frames = build_frames(args.data, split.train, bev, world, int(meta["config"]["frame_stride"]), cache,
-                          progress=not args.no_progress)
-    _add_bank(Path(args.model), net, frames, int(meta["config"]["crop_px"]), args.stride_m, args.yaw_stride_deg,
-              Path(args.out) if args.out else None)
-    print(f"gp bank: {args.out or args.model}: place bank of world {world}")
+    cache = Path(cfg.cache) if cfg.cache else Path(cfg.model).parent / "bev_cache"
+    frames = build_frames(cfg.data, split.train, bev, world, int(meta["config"]["frame_stride"]), cache,
+                          progress=cfg.progress)
+    _add_bank(Path(cfg.model), net, frames, int(meta["config"]["crop_px"]), cfg.stride_m, cfg.yaw_stride_deg,
+              Path(cfg.out) if cfg.out else None)
+    print(f"gp bank: {cfg.out or cfg.model}: place bank of world {world}")
     return 0
 
 

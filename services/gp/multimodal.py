@@ -37,6 +37,7 @@ import torch
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
+from common.config import ServiceConfig
 from common.errors import ModelError
 
 if TYPE_CHECKING:
@@ -60,6 +61,18 @@ class MultimodalConfig(BaseModel):
                               "found (retrieval is about that good where it is right), on top of its members' scatter")
     turned_query: bool = Field(default=True, description="also query with the BEV turned 180° (a street driven the "
                                "other way in training: its match means the bank frame's heading + 180°)")
+
+
+class GpBankConfig(ServiceConfig):
+    """`hyloc gp bank`: which model gets a place bank, from which NCLT root, and how dense it is."""
+
+    model: str = Field(default="", description="trained stage-2 model (rewritten in place unless out)")
+    data: str = Field(default="", description="the NCLT root the model was trained on")
+    out: str = Field(default="", description="write the model with its bank here instead (empty: in place)")
+    cache: str = Field(default="", description="BEV frame cache (empty: bev_cache/ beside the model)")
+    stride_m: float = Field(default=1.0, gt=0, description="one bank frame per this much travel (m)")
+    yaw_stride_deg: float = Field(default=15.0, gt=0, description="... or this much turning (degrees)")
+    progress: bool = Field(default=True, description="show progress")
 
 
 @dataclass(frozen=True, eq=False)
