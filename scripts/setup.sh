@@ -23,6 +23,12 @@ if ! command -v docker-compose >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && comman
     || echo "setup: note: docker-compose not installed; the compose.yaml check will be skipped" >&2
 fi
 
+# openssl makes the throwaway CA of the TLS test (tests/integration/test_security.py); usually present
+if ! command -v openssl >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssl >/dev/null 2>&1 \
+    || echo "setup: note: openssl not installed; the TLS test will be skipped" >&2
+fi
+
 stamp="$VENV/.hyloc-installed"
 want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
