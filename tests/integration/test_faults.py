@@ -374,7 +374,16 @@ def test_mcl_gp_and_bev_sigkilled_mid_replay_come_back(tiny: TinySim, bev_config
         for name, scans in outages.items():
             assert max(tap.pose_lags_s(scans)) < SEED_WAIT_S + 1.5, (name, fig[f"{name}_outage"])
 
-        final = [m for _, m in tap.runs(topics.MCL_POSE)[-1][-5:]]
+        # the restarted bev's first windows hold few scans, so System 1's first seeds after it are poor and the
+        # agreement test may drop the lock for a moment (a lost or converging among the last 5 in 3 of 6 runs on
+        # a quiet machine): the filter must be localised again, 5 poses in a row, while the replay goes on — not
+        # at whatever instant this line happens to run
+        def last_five() -> list[Any]:
+            return [m for _, m in tap.runs(topics.MCL_POSE)[-1][-5:]]
+
+        tap.wait("the last 5 poses localised again", lambda: all(m.status == "localised" for m in last_five()), 40,
+                 *procs())
+        final = last_five()
         assert all(m.status == "localised" for m in final), statuses(final)
         fig["final_error_m"] = round(max(tap.truth_error_m(m) for m in final), 3)
         out = pipe.stop_all()
