@@ -54,11 +54,19 @@ def moved_pose(T_map_base: NDArray[np.float64], offset_m: tuple[float, float], a
     return out
 
 
-def random_view(rng: np.random.Generator, size_px: int, crop_px: int, res_m: float, max_rotation_rad: float
-                ) -> tuple[tuple[float, float], float]:
-    """A random crop centre (whole pixels, within the margin of the source image) and turn angle."""
+def random_view(rng: np.random.Generator, size_px: int, crop_px: int, res_m: float, max_rotation_rad: float,
+                reverse_probability: float = 0.0) -> tuple[tuple[float, float], float]:
+    """A random crop centre (whole pixels, within the margin of the source image) and turn angle.
+
+    With probability `reverse_probability` the view is also turned by pi: the street as seen driving it the
+    other way round (the lidar sees all around; only the window's trail and the occlusions differ), which a
+    uniform +-180 deg turn would also give but spread over every angle a test robot never drives at.
+    No draw is made for an option that is off, so runs without it keep their random stream.
+    """
     margin = (size_px - crop_px) // 2
     dr, dc = rng.integers(-margin, margin + 1, size=2)
     angle = float(rng.uniform(-max_rotation_rad, max_rotation_rad)) if max_rotation_rad > 0 else 0.0
+    if reverse_probability > 0 and rng.random() < reverse_probability:
+        angle += np.pi
     # a crop shifted by +dr rows (down the image) is centred further back: x = -dr * res
     return (-float(dr) * res_m, -float(dc) * res_m), angle

@@ -82,6 +82,9 @@ class GpTrainConfig(ServiceConfig):
     #: Off by default (the paper crops only): on the small world +-30 deg slowed learning on 2 cores
     #: (bench/RESULTS.md, System 1); worth it where test sessions drive streets the other way round.
     max_rotation_deg: float = Field(default=0.0, ge=0, le=180)
+    #: share of training views also turned by 180 deg (augment.random_view): a street seen as if driven the
+    #: other way round, which the campus's later test sessions do and no crop or small turn shows (0 = off)
+    reverse_probability: float = Field(default=0.0, ge=0, le=1)
     #: weight of the angular loss 1 - <q^, q>^2 against the position error in metres. Not given in the
     #: paper. 1 - <q^,q>^2 = sin^2(theta/2): 10 makes 3 deg weigh like ~7 mm; small, but its gradient
     #: reaches the separate quaternion branch untouched by the position term.

@@ -99,9 +99,10 @@ class PairDataset(Dataset[tuple[torch.Tensor, ...]]):
     """
 
     def __init__(self, frames: FrameSet, train_idx: NDArray[np.int64], crop_px: int, max_gap: int,
-                 max_rotation_rad: float, seed: int) -> None:
+                 max_rotation_rad: float, seed: int, reverse_probability: float = 0.0) -> None:
         self.frames, self.idx = frames, np.asarray(train_idx, np.int64)
         self.crop_px, self.max_gap, self.max_rot, self.seed = crop_px, max_gap, max_rotation_rad, seed
+        self.reverse_p = reverse_probability
         self.sess = frames.session[self.idx]
         self.stage, self.epoch = 1, 0
 
@@ -121,7 +122,8 @@ class PairDataset(Dataset[tuple[torch.Tensor, ...]]):
     def _view(self, j: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         f = int(self.idx[j])
         img = self.frames.images[f]
-        offset, angle = random_view(rng, img.shape[0], self.crop_px, self.frames.res_m, self.max_rot)
+        offset, angle = random_view(rng, img.shape[0], self.crop_px, self.frames.res_m, self.max_rot,
+                                    self.reverse_p)
         crop = crop_rotate(img, self.frames.res_m, self.crop_px, offset, angle)
         T = moved_pose(self.frames.T_map_base[f], offset, angle)
         p, q = pose_targets(T[None])

@@ -257,7 +257,7 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
             set_numpy_rng_state(state["numpy_rng"])
         log.info("resuming %s at stage %d after epoch %d", out, stage0, epoch0)
     dataset = PairDataset(frames, train_idx, cfg.crop_px, cfg.max_pair_gap, math.radians(cfg.max_rotation_deg),
-                          cfg.seed)
+                          cfg.seed, cfg.reverse_probability)
     sampler: DistributedSampler[int] = DistributedSampler(dataset, num_replicas=di.world, rank=di.rank,
                                                           shuffle=True, seed=cfg.seed)
     t0 = time.perf_counter()
