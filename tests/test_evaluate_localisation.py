@@ -28,7 +28,16 @@ from services.evaluate.attempt import (
     outcome,
     played_scans,
 )
-from services.evaluate.localisation import SessionFrames, method_figures, plan_attempts, tasks_of, wilson
+from services.evaluate.localisation import (
+    PAIRED_KEYS,
+    Planned,
+    SessionFrames,
+    method_figures,
+    paired,
+    plan_attempts,
+    tasks_of,
+    wilson,
+)
 from services.mcl.config import MclConfig
 from services.replayer.kidnap import Jump, kidnapped_sequence, play_sequence
 from services.replayer.nclt_source import SCAN, SCAN_ODOM, NcltSource
@@ -267,6 +276,48 @@ def test_aggregation_equals_a_slow_reference() -> None:
         float(np.median([o.updates_to_detect for o in before if o.detected])))
 
 
+def test_paired_compares_every_method_on_a_subset_methods_own_attempts() -> None:
+    """With sc on its first 30 and uniform on its first 10 of 100 attempts, `paired` holds, for N = 10 and 30,
+    each method that ran all N, figured over exactly attempts 0..N-1 (a slow count as the reference)."""
+    rng = np.random.default_rng(8)
+    limits = {"sc": 30, "uniform": 10}
+    outs = [fake_outcome(rng, i, m, "2012-02-12") for m in ("gp", "fixed", "sc", "uniform") for i in range(100)
+            if i < limits.get(m, 100)]
+    outs += [fake_outcome(rng, 100 + i, m, "2012-02-12", kidnapped=True) for m in ("gp", "sc") for i in range(5)]
+    doc = paired(outs, ["gp", "fixed", "sc", "uniform"], limits)
+    assert list(doc) == ["10", "30"]
+    assert list(doc["10"]) == ["gp", "fixed", "sc", "uniform"] and list(doc["30"]) == ["gp", "fixed", "sc"]
+    for n, rows in doc.items():
+        for m, f in rows.items():
+            mine = [o for o in outs if o.method == m and not o.kidnapped and o.index < int(n)]
+            assert f["attempts"] == int(n) == len(mine)
+            assert f["success_rate"] == pytest.approx(sum(o.success for o in mine) / len(mine))
+            assert f["held_success_rate"] == pytest.approx(sum(o.held for o in mine) / len(mine))
+            t = [float(o.time_s) for o in mine if o.success and o.time_s is not None]
+            assert f["median_time_s"] == pytest.approx(float(np.median(t)))
+            assert set(f) == set(PAIRED_KEYS)
+
+
+def test_method_attempts_limit_the_normal_attempts_not_the_kidnaps() -> None:
+    plan = [Planned(i, "2012-02-12", 20 + i) for i in range(8)]
+    plan += [Planned(8 + i, "2012-02-12", 30, Kidnap(3, 90)) for i in range(2)]
+    tasks = tasks_of(plan, ["gp", "sc", "uniform"], {"sc": 3, "uniform": 2}, seed=1)
+    runs = {m: [t.index for t in tasks if t.method == m] for m in ("gp", "sc", "uniform")}
+    assert runs == {"gp": list(range(10)), "sc": [0, 1, 2, 8, 9], "uniform": [0, 1]}
+
+
+def test_method_attempts_config_is_checked() -> None:
+    from pydantic import ValidationError
+
+    from services.evaluate.config import LocalisationEvalConfig
+    cfg = LocalisationEvalConfig.model_validate({"attempts": 100, "method_attempts": {"sc": 30, "gp_multi": 200},
+                                                 "uniform_attempts": 10})
+    assert cfg.attempt_limits() == {"sc": 30, "uniform": 10}  # 200 of 100 is no limit
+    for bad in ({"sc": 0}, {"uniform": 5}, {"scancontext": 3}):
+        with pytest.raises(ValidationError):
+            LocalisationEvalConfig.model_validate({"attempts": 100, "method_attempts": bad, "uniform_attempts": 10})
+
+
 def test_wilson_interval_known_values() -> None:
     z = 1.959963984540054
     assert wilson(0, 10) == pytest.approx([0.0, z * z / (10 + z * z)])  # the closed form at k = 0
@@ -296,7 +347,7 @@ def test_the_plan_has_room_and_depends_on_the_seed_only() -> None:
         g, left = p.kidnap.to_frame, p.start + 69
         assert g >= 0 and g + after - 70 <= lengths[p.session]
         assert np.linalg.norm(positions[p.session][g] - positions[p.session][left]) >= 5.0
-    tasks = tasks_of(plan, ["gp", "uniform"], 2000, 10, seed=7)
+    tasks = tasks_of(plan, ["gp", "uniform"], {"uniform": 10}, seed=7)
     assert sum(t.method == "uniform" for t in tasks) == 10 and sum(t.method == "gp" for t in tasks) == 2050
     assert all(t.seed == (7, t.index) for t in tasks)
 

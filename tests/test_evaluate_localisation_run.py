@@ -146,8 +146,8 @@ def two_runs(tiny: TinySim, model: Path, tmp_path_factory: pytest.TempPathFactor
         out = base / f"w{w}"
         rc = evaluate_main(["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map",
                             str(tiny.map_path), "--model", str(model), "--methods", "gp,fixed,uniform,sc",
-                            "--attempts", "3", "--uniform-attempts", "1", "--max-updates", "6", "--kidnaps", "1",
-                            "--kidnap-after", "3", "--workers", str(w), "--seed", "4", "-o", str(out), "--config",
+                            "--attempts", "3", "--uniform-attempts", "1", "--method-attempts", "sc=2",
+                            "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers", str(w), "--seed", "4", "-o", str(out), "--config",
                             str(cfg), "--no-progress"])
         assert rc == 0
         outs.append(out)
@@ -171,14 +171,20 @@ def test_the_command_writes_table2(two_runs: tuple[Path, Path], tiny: TinySim) -
         for key in ("attempts", "success_rate", "held_success_rate", "mean_time_s", "std_time_s", "median_time_s"):
             assert key in f, (m, key)
         assert sorted(f["per_session"]) == sorted(SIM_TEST)
-        assert f["attempts"] == (1 if m == "uniform" else 3)
+        assert f["attempts"] == {"uniform": 1, "sc": 2}.get(m, 3)
         assert sum(s["attempts"] for s in f["per_session"].values()) == f["attempts"]
         assert ("kidnap" in f) == (m != "uniform")
     lines = [json.loads(x) for x in (out / "attempts.jsonl").read_text().splitlines()]
-    assert len(lines) == 3 * 3 + 1 + 3  # 3 attempts x gp, fixed, sc + uniform's one + a kidnap each for gp, fixed, sc
+    assert len(lines) == 3 * 2 + 2 + 1 + 3  # 3 attempts x gp, fixed + sc's 2 + uniform's 1 + a kidnap each but uniform
     assert all(x["cpu_s"] > 0 and x["updates"] >= 6 for x in lines)
     md = (out / "table2.md").read_text()
     assert "Hybrid, GP covariance (paper)" in md and "| Hybrid, GP covariance |" in md and "Kidnaps" in md
+    # the subset methods' own attempts, every method on them: uniform's first 1, sc's first 2
+    assert list(doc["paired"]) == ["1", "2"] and list(doc["paired"]["2"]) == ["gp", "fixed", "sc"]
+    by_index = {(x["method"], x["index"]): x for x in lines}
+    for m in ("gp", "fixed", "sc"):
+        assert doc["paired"]["2"][m]["success_rate"] == sum(by_index[m, i]["success"] for i in range(2)) / 2
+    assert "The same first 2 attempts for every method that ran them" in md
     for png in ("table2_time_per_session.png", "table2_time_cdf.png"):
         assert (out / png).stat().st_size > 5_000
     assert doc["config"]["world_id"] == world_id(tiny.root, load_split(tiny.split))
@@ -187,14 +193,14 @@ def test_the_command_writes_table2(two_runs: tuple[Path, Path], tiny: TinySim) -
 def test_an_interrupted_run_resumes_to_the_same_table(two_runs: tuple[Path, Path], tiny: TinySim, model: Path,
                                                       monkeypatch: pytest.MonkeyPatch,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
-    """Killed after 5 of 13 runs (Ctrl-C in the middle of the 6th), the journal holds the 5; `--resume` runs
-    only the other 8 and the table equals the uninterrupted one's; a journal of another run is refused."""
+    """Killed after 5 of 12 runs (Ctrl-C in the middle of the 6th), the journal holds the 5; `--resume` runs
+    only the other 7 and the table equals the uninterrupted one's; a journal of another run is refused."""
     import services.evaluate.localisation as loc
 
     out = two_runs[0].parent / "resumed"
     args = ["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map", str(tiny.map_path),
             "--model", str(model), "--methods", "gp,fixed,uniform,sc", "--attempts", "3", "--uniform-attempts", "1",
-            "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers", "1", "--seed", "4", "-o",
+            "--method-attempts", "sc=2", "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers", "1", "--seed", "4", "-o",
             str(out), "--config", str(two_runs[0].parent / "cfg.json"), "--no-progress"]
     real_run_task, ran = loc.run_task, []
 
@@ -218,7 +224,7 @@ def test_an_interrupted_run_resumes_to_the_same_table(two_runs: tuple[Path, Path
 
     monkeypatch.setattr(loc, "run_task", counted)
     assert evaluate_main([*args, "--resume"]) == 0
-    assert len(ran) == 13 and len(set(ran)) == 13  # 5 before the interruption, the other 8 after it
+    assert len(ran) == 12 and len(set(ran)) == 12  # 5 before the interruption, the other 7 after it
     a, b = (json.loads((p / "table2.json").read_text()) for p in (two_runs[0], out))
     assert strip_timings(a) == strip_timings(b) and b["config"]["seconds"]["runs_resumed"] == 5
     assert not journal.exists()  # attempts.jsonl holds them all now

@@ -40,7 +40,8 @@ BEV + seed + NDT-MCL and succeeds when the estimate comes within 0.75 m (held: i
 Methods: gp (System 1's seeds), fixed (their mean with the fixed covariance), uniform (the paper's baseline,
 optionally on the first --uniform-attempts), sc (fixed mode seeded by Scan Context, bench/scancontext.py),
 gp_multi and fixed_multi (gp and fixed with System 1's multimodal seeds: up to K places from the model's place
-bank, `hyloc gp bank`; the filter draws its seeds across them by weight).
+bank, `hyloc gp bank`; the filter draws its seeds across them by weight). --method-attempts sc=300 runs a
+costly method on the first 300 attempts only; table2 then also compares every method on those same attempts.
 Times are CPU seconds on one thread per worker; results do not depend on --workers. OUTDIR gets table2.json
 (DESIGN §8), table2.md (the paper's rows beside), attempts.jsonl and PNGs (time per session, time CDF with
 failures censored). --kidnaps N adds N attempts that jump within the session after --kidnap-after updates.
@@ -76,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "gp_multi, fixed_multi (default gp,fixed,uniform)")
     loc.add_argument("--attempts", type=int, metavar="N", help="attempts, the same for every method (default 100)")
     loc.add_argument("--uniform-attempts", type=int, metavar="N", help="uniform on the first N attempts only")
+    loc.add_argument("--method-attempts", type=_method_attempts, metavar="M=N,M=N",
+                     help="these methods on their first N attempts only, e.g. sc=300,gp_multi=300 (table2 then "
+                          "also compares every method on the same first N)")
     loc.add_argument("-o", "--out", metavar="OUTDIR", help="output folder")
     loc.add_argument("--workers", type=int, metavar="W", help="worker processes (default 1)")
     loc.add_argument("--seed", type=int, metavar="S", help="base seed (default 0)")
@@ -91,6 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _methods(text: str) -> list[str]:
     return [m.strip() for m in text.split(",") if m.strip()]
+
+
+def _method_attempts(text: str) -> dict[str, int]:
+    """'sc=300,gp_multi=300' -> {"sc": 300, "gp_multi": 300} (the method names are checked by the config)."""
+    out: dict[str, int] = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        name, eq, n = item.partition("=")
+        if not eq or not n.strip().isdigit():
+            raise argparse.ArgumentTypeError(f"{item!r}: expected METHOD=N with N a whole number, e.g. sc=300")
+        out[name.strip()] = int(n)
+    return out
 
 
 def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
@@ -167,8 +182,8 @@ def _localisation(args: argparse.Namespace) -> int:
     from services.evaluate.localisation import METHOD_LABEL, evaluate_localisation
 
     overrides = {k: getattr(args, k) for k in ("data", "split", "map", "model", "methods", "attempts",
-                                                "uniform_attempts", "out", "workers", "seed", "max_updates",
-                                                "kidnaps", "kidnap_after", "progress", "resume")}
+                                                "uniform_attempts", "method_attempts", "out", "workers", "seed",
+                                                "max_updates", "kidnaps", "kidnap_after", "progress", "resume")}
     cfg = resolve_config(LocalisationEvalConfig, args, overrides)
     if maybe_dump(cfg, args):
         return 0

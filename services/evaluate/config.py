@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from common.config import ServiceConfig
 from services.gp.multimodal import MultimodalConfig
@@ -47,6 +47,10 @@ class LocalisationEvalConfig(ServiceConfig):
     attempts: int = Field(100, ge=1, description="attempts, the same starts for every method")
     uniform_attempts: int | None = Field(None, ge=1,
                                          description="uniform runs only the first N attempts (null: all of them)")
+    method_attempts: dict[Method, int] = Field(
+        default_factory=dict,
+        description="methods that run only the first N attempts, e.g. {\"sc\": 300} (their kidnap attempts all "
+                    "the same); table2 then also compares every method on the first N (`paired`)")
     max_updates: int = Field(140, ge=1, description="updates per attempt: success within these (the paper's 140)")
     kidnaps: int = Field(0, ge=0, description="extra attempts with a kidnap (every method but uniform)")
     kidnap_after: int = Field(70, ge=1, description="updates before the kidnap's jump")
@@ -61,3 +65,20 @@ class LocalisationEvalConfig(ServiceConfig):
     progress: bool = Field(True, description="show progress")
     resume: bool = Field(False, description="continue an interrupted run from OUT/attempts.partial.jsonl (the "
                          "same config, map and model; else refused)")
+
+    @model_validator(mode="after")
+    def _one_uniform_limit(self) -> LocalisationEvalConfig:
+        for m, n in self.method_attempts.items():
+            if n < 1:
+                raise ValueError(f"method_attempts.{m}: expected at least 1 attempt, found {n}")
+        u = self.method_attempts.get("uniform")
+        if u is not None and self.uniform_attempts is not None and u != self.uniform_attempts:
+            raise ValueError(f"uniform_attempts {self.uniform_attempts} and method_attempts.uniform {u} disagree")
+        return self
+
+    def attempt_limits(self) -> dict[str, int]:
+        """Method -> how many of the first normal attempts it runs (methods absent run all of them)."""
+        limits: dict[str, int] = {m: n for m, n in self.method_attempts.items() if n < self.attempts}
+        if self.uniform_attempts is not None and self.uniform_attempts < self.attempts:
+            limits["uniform"] = self.uniform_attempts
+        return limits

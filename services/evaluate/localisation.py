@@ -23,7 +23,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -111,15 +111,16 @@ def plan_attempts(lengths: dict[str, int], positions: dict[str, NDArray[np.float
     return out
 
 
-def tasks_of(plan: Sequence[Planned], methods: Sequence[str], attempts: int, uniform_attempts: int | None,
-             seed: int) -> list[AttemptSpec]:
-    """Every (attempt, method) to run: normal attempts for every method (`uniform`: the first
-    uniform_attempts), kidnap attempts for every method but `uniform`."""
+def tasks_of(plan: Sequence[Planned], methods: Sequence[str], limits: Mapping[str, int], seed: int
+             ) -> list[AttemptSpec]:
+    """Every (attempt, method) to run: the normal attempts for every method (a method in `limits`: its first N
+    of them), the kidnap attempts for every method but `uniform`."""
     out = []
     for m in methods:
         for p in plan:
-            if m == "uniform" and (p.kidnap is not None or (uniform_attempts is not None
-                                                            and p.index >= uniform_attempts)):
+            if p.kidnap is None and m in limits and p.index >= limits[m]:
+                continue
+            if p.kidnap is not None and m == "uniform":
                 continue
             out.append(AttemptSpec(p.index, p.session, p.start, m, (seed, p.index), p.kidnap))
     return out
@@ -331,6 +332,23 @@ def table2(outs: Sequence[Outcome], methods: Sequence[str], dates: Sequence[str]
     return {m: method_figures([o for o in outs if o.method == m], dates) for m in methods}
 
 
+PAIRED_KEYS = ("attempts", "success_rate", "success_rate_ci95", "held_success_rate", "mean_time_s",
+               "median_time_s", "localised_within_share", "false_localised_rate")
+
+
+def paired(outs: Sequence[Outcome], methods: Sequence[str], limits: Mapping[str, int]) -> dict[str, Any]:
+    """Every method on the same first N normal attempts, for each N a method was limited to (`method_attempts`):
+    {str(N): {method: PAIRED_KEYS figures}} over the methods that ran all N, so a subset method is compared with
+    the others on its own attempts, not on a larger, differently drawn set."""
+    doc: dict[str, Any] = {}
+    for n in sorted(set(limits.values())):
+        ran = [m for m in methods if limits.get(m, n) >= n]
+        doc[str(n)] = {m: {k: v for k, v in method_figures(
+            [o for o in outs if o.method == m and not o.kidnapped and o.index < n], []).items() if k in PAIRED_KEYS}
+            for m in ran}
+    return doc
+
+
 def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.1f}"
 
@@ -365,6 +383,17 @@ def table2_markdown(doc: dict[str, Any]) -> str:
                      f"{_pct(f['localised_correct_within_share'])} | {_num(f['median_time_to_localised_s'], '.3f')} | "
                      f"{_pct(f['false_localised_rate'])} | {_num(f['median_updates_to_success'], '.1f')} | "
                      f"{_num(f['median_tracking_error_m'], '.3f')} |")
+    for n, rows in doc.get("paired", {}).items():
+        lines += ["", f"The same first {n} attempts for every method that ran them:", "",
+                  "| method | attempts | success % | held % | mean time (s) | median time (s) | localised within (%) "
+                  "| false localised (%) |", "|---|---|---|---|---|---|---|---|"]
+        for m, f in rows.items():
+            ci = f["success_rate_ci95"]
+            lines.append(f"| {METHOD_LABEL.get(m, m)} | {f['attempts']} | {_pct(f['success_rate'])} "
+                         f"[{_pct(ci[0]) if ci else '-'}, {_pct(ci[1]) if ci else '-'}] | "
+                         f"{_pct(f['held_success_rate'])} | {_num(f['mean_time_s'])} | "
+                         f"{_num(f['median_time_s'], '.3f')} | {_pct(f['localised_within_share'])} | "
+                         f"{_pct(f['false_localised_rate'])} |")
     kid = {m: f["kidnap"] for m, f in methods.items() if "kidnap" in f}
     if kid:
         lines += ["", "Kidnaps (jump within the session; stamps monotonic, odometry continuous):", "",
@@ -440,7 +469,8 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
                          {d: s.T_map_base[:, :3, 3] for d, s in sessions.items()}, cfg.attempts, cfg.kidnaps,
                          k - 1, after, cfg.kidnap_after, cfg.kidnap_min_jump_m, cfg.seed)
     del sessions
-    tasks = tasks_of(plan, cfg.methods, cfg.attempts, cfg.uniform_attempts, cfg.seed)
+    limits: dict[str, int] = {m: n for m, n in cfg.attempt_limits().items() if m in cfg.methods}
+    tasks = tasks_of(plan, cfg.methods, limits, cfg.seed)
     # the journal first: one of another run is refused before minutes of Scan Context database are built
     out = Path(cfg.out)
     fp = fingerprint(cfg.model_dump(mode="json"), world, cfg.map, cfg.model if needs_model else None)
@@ -469,6 +499,8 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
         "seconds": {"attempts_wall": round(t_run, 2), "total_wall": round(time.perf_counter() - t_wall, 2),
                     "attempts_cpu": round(sum(o.cpu_s for o in outs), 2),
                     "runs_resumed": len(done)}}}
+    if limits:
+        doc["paired"] = paired(outs, cfg.methods, limits)
     (out / "table2.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out / "table2.md").write_text(table2_markdown(doc))
     with (out / "attempts.jsonl").open("w") as f:
