@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -96,7 +97,8 @@ def log_level_of(argv: Sequence[str]) -> str | None:
 
 
 def run_main(fn: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
-    """Run a command's main; a HylocError becomes a one-line message on stderr and exit code 1.
+    """Run a command's main; a HylocError becomes a one-line message on stderr and exit code 1, a reader
+    that closed stdout (a pipe into head) exit code 141 without a traceback.
 
     --log-level is applied here, before the command parses anything, so it also covers what happens
     while its config is resolved."""
@@ -108,3 +110,9 @@ def run_main(fn: Callable[[Sequence[str] | None], int], argv: Sequence[str] | No
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # the reader went away (`hyloc x --dump-config | head`): it has what it wanted. Point stdout at
+        # /dev/null so the interpreter's final flush does not raise again, and exit as a SIGPIPE'd tool does.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 128 + 13

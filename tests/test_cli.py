@@ -123,3 +123,20 @@ def test_logging_follows_the_current_stderr(capsys: pytest.CaptureFixture[str]) 
         sys.stderr = first
     assert "to the swapped stream" in swapped.getvalue()
     assert "to the swapped stream" not in capsys.readouterr().err
+
+
+def test_a_closed_pipe_is_no_traceback() -> None:
+    """`hyloc mcl --dump-config | head -1`: the reader is gone before the dump; one quiet exit, status 141."""
+    import os
+    import subprocess
+    import sys
+
+    r, w = os.pipe()
+    os.close(r)  # nobody will read: the first write fails with EPIPE
+    try:
+        proc = subprocess.run([sys.executable, "-m", "services.cli", "mcl", "--dump-config"], stdout=w,
+                              stderr=subprocess.PIPE, text=True, timeout=120, check=False)
+    finally:
+        os.close(w)
+    assert proc.returncode == 141, proc.stderr
+    assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr, proc.stderr
