@@ -32,6 +32,7 @@ from services.evaluate.localisation import (
     PAIRED_KEYS,
     Planned,
     SessionFrames,
+    execution_order,
     method_figures,
     paired,
     plan_attempts,
@@ -298,12 +299,28 @@ def test_paired_compares_every_method_on_a_subset_methods_own_attempts() -> None
             assert set(f) == set(PAIRED_KEYS)
 
 
-def test_method_attempts_limit_the_normal_attempts_not_the_kidnaps() -> None:
+def test_method_attempts_limit_the_attempts_and_the_kidnaps_by_the_same_share() -> None:
     plan = [Planned(i, "2012-02-12", 20 + i) for i in range(8)]
-    plan += [Planned(8 + i, "2012-02-12", 30, Kidnap(3, 90)) for i in range(2)]
-    tasks = tasks_of(plan, ["gp", "sc", "uniform"], {"sc": 3, "uniform": 2}, seed=1)
-    runs = {m: [t.index for t in tasks if t.method == m] for m in ("gp", "sc", "uniform")}
-    assert runs == {"gp": list(range(10)), "sc": [0, 1, 2, 8, 9], "uniform": [0, 1]}
+    plan += [Planned(8 + i, "2012-02-12", 30, Kidnap(3, 90)) for i in range(4)]
+    tasks = tasks_of(plan, ["gp", "sc", "fixed", "uniform"], {"sc": 3, "fixed": 4, "uniform": 2}, seed=1)
+    runs = {m: [t.index for t in tasks if t.method == m] for m in ("gp", "sc", "fixed", "uniform")}
+    # sc: 3 of 8 attempts, ceil(3 * 4 / 8) = 2 of 4 kidnaps; fixed: 4 of 8, 2 of 4; uniform never kidnapped
+    assert runs == {"gp": list(range(12)), "sc": [0, 1, 2, 8, 9], "fixed": [0, 1, 2, 3, 8, 9], "uniform": [0, 1]}
+
+
+def test_every_prefix_of_the_run_holds_each_methods_share() -> None:
+    specs = [AttemptSpec(i, "2012-02-12", 20, m, (0, i)) for m, n in (("gp", 1100), ("sc", 220), ("uniform", 50))
+             for i in range(n)]
+    order = execution_order(specs)
+    assert sorted(order) == list(range(len(specs)))
+    for m in ("gp", "sc", "uniform"):
+        mine = [k for k in order if specs[k].method == m]
+        assert mine == sorted(mine)  # each method in its own order
+    for cut in range(1, len(order) + 1, 37):
+        share = cut / len(order)
+        for m, n in (("gp", 1100), ("sc", 220), ("uniform", 50)):
+            got = sum(specs[k].method == m for k in order[:cut])
+            assert abs(got - share * n) <= 1, (cut, m, got, share * n)
 
 
 def test_method_attempts_config_is_checked() -> None:

@@ -147,8 +147,8 @@ def two_runs(tiny: TinySim, model: Path, tmp_path_factory: pytest.TempPathFactor
         rc = evaluate_main(["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map",
                             str(tiny.map_path), "--model", str(model), "--methods", "gp,fixed,uniform,sc",
                             "--attempts", "3", "--uniform-attempts", "1", "--method-attempts", "sc=2",
-                            "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers", str(w), "--seed", "4", "-o", str(out), "--config",
-                            str(cfg), "--no-progress"])
+                            "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers", str(w),
+                            "--seed", "4", "-o", str(out), "--config", str(cfg), "--no-progress"])
         assert rc == 0
         outs.append(out)
     return outs[0], outs[1]
@@ -175,7 +175,8 @@ def test_the_command_writes_table2(two_runs: tuple[Path, Path], tiny: TinySim) -
         assert sum(s["attempts"] for s in f["per_session"].values()) == f["attempts"]
         assert ("kidnap" in f) == (m != "uniform")
     lines = [json.loads(x) for x in (out / "attempts.jsonl").read_text().splitlines()]
-    assert len(lines) == 3 * 2 + 2 + 1 + 3  # 3 attempts x gp, fixed + sc's 2 + uniform's 1 + a kidnap each but uniform
+    # 3 attempts x gp, fixed + sc's 2 + uniform's 1 + the kidnap for each but uniform (sc: ceil(2 * 1 / 3) = 1)
+    assert len(lines) == 3 * 2 + 2 + 1 + 3
     assert all(x["cpu_s"] > 0 and x["updates"] >= 6 for x in lines)
     md = (out / "table2.md").read_text()
     assert "Hybrid, GP covariance (paper)" in md and "| Hybrid, GP covariance |" in md and "Kidnaps" in md
@@ -200,8 +201,8 @@ def test_an_interrupted_run_resumes_to_the_same_table(two_runs: tuple[Path, Path
     out = two_runs[0].parent / "resumed"
     args = ["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map", str(tiny.map_path),
             "--model", str(model), "--methods", "gp,fixed,uniform,sc", "--attempts", "3", "--uniform-attempts", "1",
-            "--method-attempts", "sc=2", "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers", "1", "--seed", "4", "-o",
-            str(out), "--config", str(two_runs[0].parent / "cfg.json"), "--no-progress"]
+            "--method-attempts", "sc=2", "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers",
+            "1", "--seed", "4", "-o", str(out), "--config", str(two_runs[0].parent / "cfg.json"), "--no-progress"]
     real_run_task, ran = loc.run_task, []
 
     def interrupted_after_5(spec: Any, max_updates: int) -> Any:

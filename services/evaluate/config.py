@@ -49,8 +49,8 @@ class LocalisationEvalConfig(ServiceConfig):
                                          description="uniform runs only the first N attempts (null: all of them)")
     method_attempts: dict[Method, int] = Field(
         default_factory=dict,
-        description="methods that run only the first N attempts, e.g. {\"sc\": 300} (their kidnap attempts all "
-                    "the same); table2 then also compares every method on the first N (`paired`)")
+        description="methods that run only the first N attempts, e.g. {\"sc\": 300}, and the same share of the "
+                    "kidnap attempts; table2 then also compares every method on the first N (`paired`)")
     max_updates: int = Field(140, ge=1, description="updates per attempt: success within these (the paper's 140)")
     kidnaps: int = Field(0, ge=0, description="extra attempts with a kidnap (every method but uniform)")
     kidnap_after: int = Field(70, ge=1, description="updates before the kidnap's jump")

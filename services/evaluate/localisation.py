@@ -113,15 +113,16 @@ def plan_attempts(lengths: dict[str, int], positions: dict[str, NDArray[np.float
 
 def tasks_of(plan: Sequence[Planned], methods: Sequence[str], limits: Mapping[str, int], seed: int
              ) -> list[AttemptSpec]:
-    """Every (attempt, method) to run: the normal attempts for every method (a method in `limits`: its first N
-    of them), the kidnap attempts for every method but `uniform`."""
+    """Every (attempt, method) to run: the normal attempts for every method, the kidnap attempts for every
+    method but `uniform`. A method in `limits` runs its first N normal attempts and the same share of the
+    kidnap attempts (the first ceil(N * kidnaps / attempts)), so a subset costs what its share says."""
+    normal = [p for p in plan if p.kidnap is None]
+    kidnapped = [p for p in plan if p.kidnap is not None]
     out = []
     for m in methods:
-        for p in plan:
-            if p.kidnap is None and m in limits and p.index >= limits[m]:
-                continue
-            if p.kidnap is not None and m == "uniform":
-                continue
+        n = limits.get(m, len(normal))
+        n_kid = 0 if m == "uniform" else min(len(kidnapped), math.ceil(n * len(kidnapped) / max(len(normal), 1)))
+        for p in normal[:n] + kidnapped[:n_kid]:
             out.append(AttemptSpec(p.index, p.session, p.start, m, (seed, p.index), p.kidnap))
     return out
 
@@ -206,15 +207,31 @@ def run_task(spec: AttemptSpec, max_updates: int) -> Outcome:
     return outcome(_RUNNER.run(spec, _SESSIONS[spec.session], max_updates))
 
 
+def execution_order(tasks: Sequence[AttemptSpec]) -> list[int]:
+    """Task positions, methods interleaved so that every method advances through its own list at the same
+    pace: any prefix of the run (a run stopped early, a journal part-way) holds the same share of each
+    method's attempts, and the long `uniform` attempts are spread over the run instead of queued at its end."""
+    count: dict[str, int] = {}
+    for t in tasks:
+        count[t.method] = count.get(t.method, 0) + 1
+    seen: dict[str, int] = {}
+    pace = []
+    for k, t in enumerate(tasks):
+        i = seen.get(t.method, 0)
+        seen[t.method] = i + 1
+        pace.append(((i + 0.5) / count[t.method], k))
+    return [k for _, k in sorted(pace)]
+
+
 def run_tasks(setup: WorkerSetup, tasks: Sequence[AttemptSpec], max_updates: int, workers: int,
               progress: bool = True, done: dict[int, Outcome] | None = None,
               journal: Journal | None = None) -> list[Outcome]:
-    """Run every task not in `done` (in this process when workers == 1, else in a spawned pool), each finished
-    one appended to `journal`; the outcomes in task order."""
+    """Run every task not in `done` (in this process when workers == 1, else in a spawned pool) in
+    execution_order, each finished one appended to `journal`; the outcomes in task order."""
     from common.progress import progress_bar
 
     out: dict[int, Outcome] = dict(done or {})
-    todo = [k for k in range(len(tasks)) if k not in out]
+    todo = [k for k in execution_order(tasks) if k not in out]
 
     def finished(k: int, o: Outcome) -> None:
         out[k] = o
