@@ -239,6 +239,43 @@ def test_an_interrupted_run_resumes_to_the_same_table(two_runs: tuple[Path, Path
     assert len(err) == 1 and str(journal) in err[0] and "another run" in err[0]
 
 
+def test_a_time_budget_gives_a_partial_table_and_resume_finishes_it(two_runs: tuple[Path, Path], tiny: TinySim,
+                                                                    model: Path, monkeypatch: pytest.MonkeyPatch
+                                                                    ) -> None:
+    """--budget-minutes: runs stop starting once it is spent; the table covers the finished ones, says so and
+    keeps the journal; the same command with --resume (no budget) ends at the uninterrupted run's table."""
+    import time as time_module
+
+    import services.evaluate.localisation as loc
+
+    out = two_runs[0].parent / "budget"
+    args = ["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map", str(tiny.map_path),
+            "--model", str(model), "--methods", "gp,fixed,uniform,sc", "--attempts", "3", "--uniform-attempts", "1",
+            "--method-attempts", "sc=2", "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--workers",
+            "1", "--seed", "4", "-o", str(out), "--config", str(two_runs[0].parent / "cfg.json"), "--no-progress"]
+    real_run_task = loc.run_task
+
+    def slow(spec: Any, max_updates: int) -> Any:
+        time_module.sleep(2.0)  # 12 runs of >= 2 s against a budget of 6 s: some finish, most do not
+        return real_run_task(spec, max_updates)
+
+    monkeypatch.setattr(loc, "run_task", slow)
+    assert evaluate_main([*args, "--budget-minutes", "0.1"]) == 0
+    doc = json.loads((out / "table2.json").read_text())
+    p = doc["partial"]
+    assert 0 < p["runs_done"] < p["runs_planned"] == 12
+    assert sum(done for done, _ in p["per_method"].values()) == p["runs_done"]
+    runs = sum(f["attempts"] + f.get("kidnap", {}).get("attempts", 0) for f in doc["methods"].values())
+    assert runs == p["runs_done"]
+    assert "Partial run" in (out / "table2.md").read_text()
+    assert (out / "attempts.partial.jsonl").exists()
+    monkeypatch.setattr(loc, "run_task", real_run_task)
+    assert evaluate_main([*args, "--resume"]) == 0
+    a, b = (json.loads((q / "table2.json").read_text()) for q in (two_runs[0], out))
+    assert "partial" not in b and strip_timings(a) == strip_timings(b)
+    assert b["config"]["seconds"]["runs_resumed"] == p["runs_done"]
+
+
 def test_another_worlds_map_or_model_is_refused(tiny: TinySim, tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     other = created_model(tmp_path / "other.pt", "elsewhere:0123456789abcdef", BEV,

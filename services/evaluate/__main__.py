@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--max-updates", type=int, metavar="U", help="updates per attempt (default 140)")
     loc.add_argument("--kidnaps", type=int, metavar="N", help="extra attempts with a kidnap (default 0)")
     loc.add_argument("--kidnap-after", type=int, metavar="U", help="updates before the kidnap's jump (default 70)")
+    loc.add_argument("--budget-minutes", type=float, metavar="MIN",
+                     help="start no attempt after MIN minutes: the tables cover the finished runs (marked partial, "
+                          "every method the same share) and --resume runs the rest")
     loc.add_argument("--resume", action="store_true", default=None,
                      help="continue an interrupted run from OUTDIR/attempts.partial.jsonl (same config, map, model)")
     loc.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress")
@@ -183,7 +186,8 @@ def _localisation(args: argparse.Namespace) -> int:
 
     overrides = {k: getattr(args, k) for k in ("data", "split", "map", "model", "methods", "attempts",
                                                 "uniform_attempts", "method_attempts", "out", "workers", "seed",
-                                                "max_updates", "kidnaps", "kidnap_after", "progress", "resume")}
+                                                "max_updates", "kidnaps", "kidnap_after", "progress", "resume",
+                                                "budget_minutes")}
     cfg = resolve_config(LocalisationEvalConfig, args, overrides)
     if maybe_dump(cfg, args):
         return 0

@@ -63,6 +63,10 @@ class LocalisationEvalConfig(ServiceConfig):
     components: MultimodalConfig = Field(default_factory=MultimodalConfig,
                                          description="System 1's multimodal seeds (methods gp_multi, fixed_multi)")
     progress: bool = Field(True, description="show progress")
+    budget_minutes: float | None = Field(None, gt=0,
+                                         description="start no attempt after this many minutes of wall clock: the "
+                                                     "tables then cover the runs that finished (marked partial, "
+                                                     "each method's share alike) and --resume runs the rest")
     resume: bool = Field(False, description="continue an interrupted run from OUT/attempts.partial.jsonl (the "
                          "same config, map and model; else refused)")
 

@@ -24,7 +24,7 @@ from services.evaluate.attempt import AttemptSpec, Outcome
 JOURNAL_NAME = "attempts.partial.jsonl"
 JOURNAL_VERSION = 1
 #: config keys that say how the run is carried out, not what it computes
-RUN_ONLY_KEYS = ("workers", "out", "progress", "resume")
+RUN_ONLY_KEYS = ("workers", "out", "progress", "resume", "budget_minutes")
 
 
 def file_digest(path: str | Path | None) -> str | None:

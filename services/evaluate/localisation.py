@@ -225,13 +225,18 @@ def execution_order(tasks: Sequence[AttemptSpec]) -> list[int]:
 
 def run_tasks(setup: WorkerSetup, tasks: Sequence[AttemptSpec], max_updates: int, workers: int,
               progress: bool = True, done: dict[int, Outcome] | None = None,
-              journal: Journal | None = None) -> list[Outcome]:
+              journal: Journal | None = None, budget_s: float | None = None) -> dict[int, Outcome]:
     """Run every task not in `done` (in this process when workers == 1, else in a spawned pool) in
-    execution_order, each finished one appended to `journal`; the outcomes in task order."""
+    execution_order, each finished one appended to `journal`; {task position: outcome}. With budget_s no task
+    starts after that many seconds: the ones running finish, the rest stay undone (fewer keys)."""
     from common.progress import progress_bar
 
     out: dict[int, Outcome] = dict(done or {})
     todo = [k for k in execution_order(tasks) if k not in out]
+    deadline = None if budget_s is None else time.perf_counter() + budget_s
+
+    def over() -> bool:
+        return deadline is not None and time.perf_counter() > deadline
 
     def finished(k: int, o: Outcome) -> None:
         out[k] = o
@@ -247,6 +252,8 @@ def run_tasks(setup: WorkerSetup, tasks: Sequence[AttemptSpec], max_updates: int
         elif workers == 1:
             init_worker(setup)
             for k in todo:
+                if over():
+                    break
                 finished(k, run_task(tasks[k], max_updates))
         else:
             # spawn: a fork would copy torch's and numba's thread pools mid-state
@@ -255,14 +262,19 @@ def run_tasks(setup: WorkerSetup, tasks: Sequence[AttemptSpec], max_updates: int
             try:
                 futs = {pool.submit(run_task, tasks[k], max_updates): k for k in todo}
                 for f in as_completed(futs):
+                    if f.cancelled():
+                        continue
                     finished(futs[f], f.result())
+                    if over():
+                        for g in futs:  # queued ones never start; the running ones still come in above
+                            g.cancel()
             except BaseException:
                 # Ctrl-C or a failed attempt: drop the queued runs (the journal keeps the finished ones)
                 # instead of waiting for every one of them, as leaving the pool's `with` would
                 pool.shutdown(wait=False, cancel_futures=True)
                 raise
             pool.shutdown()
-    return [out[k] for k in range(len(tasks))]
+    return {k: out[k] for k in sorted(out)}
 
 
 # ---------------------------------------------------------------------------------------------- figures
@@ -382,7 +394,12 @@ def table2_markdown(doc: dict[str, Any]) -> str:
     lines = [f"# Table II: localisation success and time ({cfg.get('world_id', '')})", "",
              f"Success: 3D position error < {SUCCESS_M} m within {cfg['evaluate']['max_updates']} updates; held: "
              f"it stays < {SUCCESS_M} m for the next {HELD_UPDATES}. Times: CPU seconds (one thread) of BEV + seed "
-             "+ MCL from the start to the first success, over the successes. [lo, hi]: Wilson 95 % interval.", "",
+             "+ MCL from the start to the first success, over the successes. [lo, hi]: Wilson 95 % interval.", ""]
+    if "partial" in doc:
+        p = doc["partial"]
+        lines += [f"**Partial run**: the time budget ran out after {p['runs_done']} of {p['runs_planned']} runs "
+                  "(every method the same share of its attempts, in plan order); `--resume` runs the rest.", ""]
+    lines += [
              "| method | " + " | ".join(dates) + " | attempts | success % | held % | mean time (s) | median time (s) |",
              "|---" * (len(dates) + 6) + "|"]
     for m, f in methods.items():
@@ -502,10 +519,17 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
         log.info("evaluate localisation: %d attempts (%d kidnapped) x %s = %d runs on %d worker(s)", cfg.attempts,
                  cfg.kidnaps, ",".join(cfg.methods), len(tasks), cfg.workers)
         t_run = time.perf_counter()
-        outs = run_tasks(setup, tasks, cfg.max_updates, cfg.workers, cfg.progress, done, journal)
+        budget_s = None if cfg.budget_minutes is None else 60.0 * cfg.budget_minutes
+        ran = run_tasks(setup, tasks, cfg.max_updates, cfg.workers, cfg.progress, done, journal, budget_s)
         t_run = time.perf_counter() - t_run
     finally:
         journal.close(remove=False)
+    outs = list(ran.values())
+    partial = len(ran) < len(tasks)
+    if partial:
+        log.warning("evaluate localisation: the budget of %.1f min ran out after %d of %d runs: the tables cover "
+                    "those (each method's share alike); the same command with --resume runs the rest",
+                    cfg.budget_minutes, len(ran), len(tasks))
     dates = list(split.test)
     doc: dict[str, Any] = {"methods": table2(outs, cfg.methods, dates), "config": {
         "evaluate": cfg.model_dump(mode="json"), "world_id": world, "success_m": SUCCESS_M,
@@ -518,12 +542,17 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
                     "runs_resumed": len(done)}}}
     if limits:
         doc["paired"] = paired(outs, cfg.methods, limits)
+    if partial:
+        doc["partial"] = {"runs_done": len(ran), "runs_planned": len(tasks),
+                          "per_method": {m: [sum(o.method == m for o in outs), sum(t.method == m for t in tasks)]
+                                         for m in cfg.methods}}
     (out / "table2.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out / "table2.md").write_text(table2_markdown(doc))
     with (out / "attempts.jsonl").open("w") as f:
         for o in outs:
             f.write(json.dumps(o.as_json()) + "\n")
-    journal.path.unlink()  # attempts.jsonl now holds every outcome
+    if not partial:
+        journal.path.unlink()  # attempts.jsonl now holds every outcome
     main = [o for o in outs if not o.kidnapped]
     time_per_session_png(main, cfg.methods, dates, out / "table2_time_per_session.png",
                          f"Time to localise per session ({Path(cfg.data).name})")
