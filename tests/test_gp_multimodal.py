@@ -21,6 +21,7 @@ from services.gp.multimodal import (
     add_place_bank,
     bank_rows,
     build_place_bank,
+    load_model_and_bank,
     load_place_bank,
     seed_components,
 )
@@ -161,6 +162,37 @@ def test_the_bank_round_trips_in_the_model_file(trained: tuple[Any, dict[str, An
     (tmp_path / "flipped.pt").write_bytes(bytes(raw))
     with pytest.raises(ModelError):
         load_place_bank(tmp_path / "flipped.pt", net.cfg.feature_dim)
+
+
+def test_model_and_bank_come_from_one_read(trained: tuple[Any, dict[str, Any], Any, Path], banked: Path,
+                                           monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """load_model_and_bank = load_model + load_place_bank, with one read and one SHA-256 check of the file."""
+    import common.gp_checkpoint as ckpt
+
+    net, _, _, path = trained
+    reads: list[str] = []
+    real = ckpt.load_checkpoint
+
+    def counted(p: Any) -> Any:
+        reads.append(str(p))
+        return real(p)
+
+    monkeypatch.setattr(ckpt, "load_checkpoint", counted)
+    net2, meta2, bank2 = load_model_and_bank(banked)
+    assert reads == [str(banked)]
+    net1, meta1 = load_model(banked)
+    bank1 = load_place_bank(banked, net.cfg.feature_dim)
+    assert meta1 == meta2 and bank1 is not None and bank2 is not None
+    for a, b in zip(net1.state_dict().values(), net2.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    np.testing.assert_array_equal(bank1.features, bank2.features)
+    np.testing.assert_array_equal(bank1.positions, bank2.positions)
+    assert load_model_and_bank(path)[2] is None  # a model without a bank
+    raw = bytearray(banked.read_bytes())
+    raw[len(raw) // 3] ^= 0x01
+    (tmp_path / "flipped.pt").write_bytes(bytes(raw))
+    with pytest.raises(ModelError, match=r"flipped\.pt"):
+        load_model_and_bank(tmp_path / "flipped.pt")
 
 
 def test_the_multimodal_seed_travels_as_poseseed_v2(trained: tuple[Any, dict[str, Any], Any, Path],

@@ -127,14 +127,14 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
         table1_markdown,
     )
     from services.gp.dataset import build_frames
-    from services.gp.multimodal import frame_components, load_place_bank
-    from services.gp.train import load_model, predict_frames
+    from services.gp.multimodal import frame_components, load_model_and_bank
+    from services.gp.train import predict_frames
 
     assert cfg.data and cfg.model and cfg.out
     torch.set_num_threads(cfg.threads)
     split = load_split(cfg.split)
     world = world_id(cfg.data, split)
-    net, meta = load_model(cfg.model)
+    net, meta, bank = load_model_and_bank(cfg.model)
     if meta.get("world_id") != world:
         raise ModelError(f"{cfg.model}: model of world {meta.get('world_id')!r}, but {cfg.data} with this split is "
                          f"world {world!r} (trained on another dataset or split)")
@@ -163,7 +163,6 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     md = table1_markdown(doc, paper=PAPER_TABLE1_OVERALL)
-    bank = load_place_bank(cfg.model, net.cfg.feature_dim)
     if bank is not None:  # the multimodal System 1 (issue 12): recall@1 and recall@K on the same frames
         t0 = time.perf_counter()
         comps = frame_components(net, frames.images, crop_px, bank, cfg.components, cfg.batch)

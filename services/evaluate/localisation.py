@@ -170,9 +170,8 @@ def init_worker(setup: WorkerSetup) -> None:
 
     from common.ndt_map import NdtMap
     from services.bev.config import BevConfig
-    from services.gp.multimodal import MultimodalConfig, load_place_bank
+    from services.gp.multimodal import MultimodalConfig, load_model_and_bank
     from services.gp.serve import SeedPredictor
-    from services.gp.train import load_model
     from services.mcl.config import MclConfig
 
     torch.set_num_threads(1)
@@ -184,13 +183,13 @@ def init_worker(setup: WorkerSetup) -> None:
         pass
     predictor = bev = multi = None
     if setup.model_path is not None:
-        net, meta = load_model(setup.model_path)
+        net, meta, bank = load_model_and_bank(setup.model_path)
         predictor = SeedPredictor(net, meta, setup.model_path)
         bev = BevConfig.model_validate(meta["bev_config"])
         if setup.components_json is not None:
             multi = SeedPredictor(net, meta, setup.model_path,
                                   multimodal=MultimodalConfig.model_validate_json(setup.components_json),
-                                  bank=load_place_bank(setup.model_path, net.cfg.feature_dim))
+                                  bank=bank)
     _RUNNER = AttemptRunner(NdtMap.load(setup.map_path), MclConfig.model_validate_json(setup.filter_json),
                             predictor, bev, setup.retriever, multi_predictor=multi)
     _DATA = setup.data
@@ -470,8 +469,7 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
     from common.ndt_map import NdtMap
     from common.splits import load_split, world_id
     from services.evaluate.plots import time_cdf_png, time_per_session_png
-    from services.gp.multimodal import load_place_bank
-    from services.gp.train import load_model
+    from services.gp.multimodal import load_model_and_bank
 
     assert cfg.data and cfg.map and cfg.out
     t_wall = time.perf_counter()
@@ -487,12 +485,12 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
     if needs_model:
         if not cfg.model:
             raise ConfigError("hyloc evaluate localisation: methods gp and fixed need --model MODEL")
-        net, meta = load_model(cfg.model)
+        _, meta, bank = load_model_and_bank(cfg.model)
         if meta.get("world_id") != world:
             raise ModelError(f"{cfg.model}: model of world {meta.get('world_id')!r}, but {cfg.data} with this split "
                              f"is world {world!r} (trained on another dataset or split)")
         k = int(meta["bev_config"]["k"])
-        if any(m.endswith("_multi") for m in cfg.methods) and load_place_bank(cfg.model, net.cfg.feature_dim) is None:
+        if any(m.endswith("_multi") for m in cfg.methods) and bank is None:
             raise ModelError(f"{cfg.model}: methods gp_multi and fixed_multi need the model's place bank, and it has "
                              f"none (add one: hyloc gp bank --model {cfg.model} --data DIR)")
     sessions = {d: SessionFrames(cfg.data, d) for d in split.test}

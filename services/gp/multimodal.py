@@ -237,9 +237,25 @@ def load_place_bank(path: str | os.PathLike[str], feature_dim: int) -> PlaceBank
     from common.gp_checkpoint import load_checkpoint
 
     _, state = load_checkpoint(path)
+    return _bank_of(state, path, feature_dim)
+
+
+def _bank_of(state: dict[str, Any], path: str | os.PathLike[str], feature_dim: int) -> PlaceBank | None:
     if "place_bank" not in state:
         return None
     return PlaceBank.from_state(state["place_bank"], str(path), feature_dim)
+
+
+def load_model_and_bank(path: str | os.PathLike[str], device: str = "cpu"
+                        ) -> tuple[PoseNet, dict[str, Any], PlaceBank | None]:
+    """load_model and load_place_bank of one file from one read and one SHA-256 check (a model file is
+    megabytes; gp serve and every evaluation worker want both)."""
+    from common.gp_checkpoint import load_checkpoint
+    from services.gp.train import model_from_checkpoint
+
+    meta, state = load_checkpoint(path)
+    net = model_from_checkpoint(path, meta, state, device)
+    return net, meta, _bank_of(state, path, net.cfg.feature_dim)
 
 
 def build_place_bank(net: PoseNet, frames: FrameSet, crop_px: int, stride_m: float = 1.0,

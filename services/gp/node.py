@@ -22,9 +22,8 @@ from common.errors import ModelError
 from common.log import get_logger
 from common.messages import BevImage
 from common.ndt_map import NdtMap
-from services.gp.multimodal import load_place_bank
+from services.gp.multimodal import load_model_and_bank
 from services.gp.serve import GpServeConfig, SeedPredictor
-from services.gp.train import load_model
 
 log = get_logger("gp")
 #: log a refused BEV the first time and then every this many
@@ -34,8 +33,8 @@ TIMING_WINDOW = 10_000  # latencies kept for the summary median (issue 11: bound
 
 def load_predictor(cfg: GpServeConfig) -> SeedPredictor:
     """The model of cfg.model as a SeedPredictor, checked against cfg.map's world (ModelError/MapError)."""
-    net, meta = load_model(cfg.model)
-    bank = load_place_bank(cfg.model, net.cfg.feature_dim) if cfg.multimodal else None
+    net, meta, bank = load_model_and_bank(cfg.model)
+    bank = bank if cfg.multimodal else None
     pred = SeedPredictor(net, meta, cfg.model, cfg.orientation_var_rad2,
                          cfg.components if cfg.multimodal else None, bank)
     if cfg.map:

@@ -356,6 +356,12 @@ def load_model(path: str | os.PathLike[str], device: str = "cpu") -> tuple[PoseN
     A matching SHA-256 (load_checkpoint) proves the bytes intact, not that `hyloc gp train` wrote them: a re-hashed
     file must still hold a stage, a config and a state_dict that fit each other, or it is refused here."""
     meta, state = load_checkpoint(path)
+    return model_from_checkpoint(path, meta, state, device), meta
+
+
+def model_from_checkpoint(path: str | os.PathLike[str], meta: dict[str, Any], state: dict[str, Any],
+                          device: str = "cpu") -> PoseNet:
+    """The PoseNet of a loaded checkpoint (load_checkpoint's meta, state), checked as load_model says."""
     if meta.get("kind") != KIND:
         raise ModelError(f"{path}: expected a {KIND} checkpoint, found kind {meta.get('kind')!r}")
     stage = meta.get("stage")
@@ -383,4 +389,4 @@ def load_model(path: str | os.PathLike[str], device: str = "cpu") -> tuple[PoseN
     except (KeyError, ValueError, TypeError, RuntimeError) as e:
         raise ModelError(f"{path}: checkpoint does not match its own config ({_one_line(e)})") from e
     net.stage = stage
-    return net.to(device).eval(), meta
+    return net.to(device).eval()
