@@ -76,15 +76,20 @@ def test_seed_fields_equal_the_models_prediction(trained: tuple[PoseNet, dict[st
     assert sp.world_id == WORLD and sp.crop_px == 32 and sp.geometry.pixels == 40 and sp.complete
     idx = np.arange(0, len(frames), 7, dtype=np.int64)
     want = predict_frames(net, frames, idx, sp.crop_px)
+    one = predict_frames(net, frames, idx, sp.crop_px, batch=1)  # the serve path's batch: the same kernels
     assert want.variance is not None
     for n, i in enumerate(idx):
         stamp = int(frames.stamps_ns[i]) + 1
         f = sp.predict_bev(bev_of(frames.images[i], stamp))
         assert f.source_stamp_ns == stamp and f.world_id == WORLD
+        # the same BEV through the message, the crop and the network as the evaluation's frames: bit for bit
+        # at the same batch size
+        np.testing.assert_allclose(f.position, one.position[n].double().numpy(), rtol=0, atol=1e-9)
         # float32 convolutions at batch 1 and batch 13 differ in the last bits of the features, and a GP
         # interpolating its training labels (gp_init: labels, a short lengthscale) scales that up: measured
-        # 2.7e-5 m. Bound: 0.1 mm, ten times tighter than DESIGN §6's 1 mm for "the same pose"
-        np.testing.assert_allclose(f.position, want.position[n].double().numpy(), rtol=0, atol=1e-4)
+        # 2.7e-5 m on an Intel Xeon, 1.07e-4 m on an AMD EPYC (other kernels). Bound: DESIGN §6's 1 mm for
+        # "the same pose"
+        np.testing.assert_allclose(f.position, want.position[n].double().numpy(), rtol=0, atol=1e-3)
         var = want.variance[n].double().numpy()
         np.testing.assert_allclose(np.diag(f.position_cov), var, rtol=1e-5, atol=1e-9)
         assert np.count_nonzero(f.position_cov - np.diag(np.diag(f.position_cov))) == 0 and var.min() > 0
