@@ -3,9 +3,13 @@
 1 mm, rotation within 0.01°. And each recording covers what it claims (tests.support.make_regression:
 tiny_pose tracks; tiny_kidnap goes initialising -> converging -> localised -> lost -> localised). System 1 in
 the loop: tiny_gp_kidnap's inputs (scans and odometry only) replayed through fresh `hyloc bev`, `hyloc gp serve`
-with the committed model and `hyloc mcl --init gp` give the recorded BEVs (exactly), seeds (1e-5 m) and poses
-(as above), through converging -> localised -> lost -> localised. Only committed files are used: no simulator
-run. Regenerate with `python -m tests.support.make_regression`
+with the committed model and `hyloc mcl --init gp` give the recorded BEVs (exactly) and seeds (1e-5 m), and a
+filter that goes converging -> localised -> lost -> localised, localised near the truth; its recorded seeds
+replayed through `hyloc mcl` give its recorded poses as above. (The poses of the whole pipeline are not
+compared to 1 mm: float32 kernels differ by CPU, and seeds within 1e-5 m of the recorded ones, made on an
+Intel Xeon, flipped one `localised` by an update on an AMD EPYC: the particle filter's discrete choices
+amplify the last bits. The filter's own regression, on the recorded seeds, is exact on both.) Only
+committed files are used: no simulator run. Regenerate with `python -m tests.support.make_regression`
 after an intentional change of the filter."""
 
 from __future__ import annotations
@@ -127,7 +131,7 @@ def test_the_kidnap_recording_is_seeded_kidnapped_and_relocalised() -> None:
             assert err < 0.75, f"scan {i}: localised {err:.2f} m from the truth"
 
 
-@pytest.mark.parametrize("reg", REGRESSIONS, ids=lambda r: r.name)
+@pytest.mark.parametrize("reg", (*REGRESSIONS, *PIPELINE_REGRESSIONS), ids=lambda r: r.name)
 def test_replayed_recording_gives_the_recorded_poses(reg: Regression, tmp_path: Path) -> None:
     meta = json.loads(reg.sidecar.read_text())
     recorded = recorded_poses(reg.mcap)
@@ -171,11 +175,17 @@ def test_the_system1_recording_is_kidnapped_and_relocalised(reg: Regression) -> 
     odom_steps = [np.linalg.norm(odom[b][:3, 3] - odom[a][:3, 3]) for a, b in itertools.pairwise(stamps)]
     assert gt_steps[jump - 1] > 10.0 and max(gt_steps[: jump - 1] + gt_steps[jump:]) < 1.0
     assert max(odom_steps) < 1.0
-    poses = recorded_poses(reg.mcap)
+    assert_kidnapped_and_relocalised(recorded_poses(reg.mcap), gt, jump)
+
+
+def assert_kidnapped_and_relocalised(poses: list[PoseEstimate], gt: dict[int, np.ndarray], jump: int) -> None:
+    """`lost` within 6 scans of the jump and never before it; every `localised` pose within 0.75 m of the truth
+    (but for the kidnapped scans before `lost`: the detection delay); `localised` again after `lost`."""
     statuses = [p.status for p in poses]
     assert "lost" not in statuses[:jump] and "lost" in statuses[jump:jump + 6], status_runs(statuses)
     lost = statuses.index("lost")
-    for i, p in enumerate(poses):  # the kidnapped scans before `lost` are the detection delay
+    assert "localised" in statuses[lost:], status_runs(statuses)
+    for i, p in enumerate(poses):
         if statuses[i] == "localised" and not jump <= i < lost:
             assert p.T_map_base is not None
             err = np.linalg.norm(p.T_map_base.matrix()[:3, 3] - gt[p.source_stamp_ns][:3, 3])
@@ -183,7 +193,8 @@ def test_the_system1_recording_is_kidnapped_and_relocalised(reg: Regression) -> 
 
 
 @pytest.mark.parametrize("reg", PIPELINE_REGRESSIONS, ids=lambda r: r.name)
-def test_system1_in_the_loop_gives_the_recorded_bevs_seeds_and_poses(reg: Regression, tmp_path: Path) -> None:
+def test_system1_in_the_loop_gives_the_recorded_bevs_and_seeds_and_relocalises(reg: Regression, tmp_path: Path
+                                                                                ) -> None:
     meta = json.loads(reg.sidecar.read_text())
     out = tmp_path / "again.mcap"
     run_through_pipeline(["mcap", str(reg.mcap), "--topics", *PIPELINE_INPUT_KEYS], out,
@@ -204,19 +215,11 @@ def test_system1_in_the_loop_gives_the_recorded_bevs_seeds_and_poses(reg: Regres
         np.testing.assert_allclose(r.position_cov, s.position_cov, rtol=1e-5, atol=1e-9, err_msg=f"seed {i}")
         np.testing.assert_allclose(r.quaternion, s.quaternion, rtol=0, atol=1e-6, err_msg=f"seed {i}")
         np.testing.assert_array_equal(r.orientation_cov, s.orientation_cov, err_msg=f"seed {i}")
-    hint = f" (filter defaults changed since the recording: {config_changes(meta)})"
     poses = {p.source_stamp_ns: p for p in (PoseEstimate.decode(m.payload) for m in again
                                              if m.key.endswith("/mcl/pose"))}
     recorded = recorded_poses(reg.mcap)
     assert sorted(poses) == [p.source_stamp_ns for p in recorded]
-    got, want = [poses[p.source_stamp_ns].status for p in recorded], [p.status for p in recorded]
-    assert got == want, f"runs {status_runs(got)}, recorded {status_runs(want)}{hint}"
-    for i, p in enumerate(recorded):
-        q = poses[p.source_stamp_ns]
-        assert q.n_particles == p.n_particles, f"scan {i}: {q.n_particles} particles, recorded {p.n_particles}{hint}"
-        assert (p.T_map_base is None) == (q.T_map_base is None)
-        if p.T_map_base is not None and q.T_map_base is not None:
-            a, b = p.T_map_base.matrix(), q.T_map_base.matrix()
-            dp = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
-            dr = float(np.degrees(rotation_angle(a[:3, :3], b[:3, :3])))
-            assert dp < POSITION_TOL_M and dr < ROTATION_TOL_DEG, f"scan {i} ({p.status}): {dp:.2e} m, {dr:.2e}°{hint}"
+    run = [poses[p.source_stamp_ns] for p in recorded]
+    assert covers_in_order([p.status for p in run], reg.covers), status_runs([p.status for p in run])
+    gt = {m.stamp_ns: m.T_map_base.matrix() for m in (PoseStamped.decode(b) for b in by_key(reg, "ground_truth"))}
+    assert_kidnapped_and_relocalised(run, gt, meta["inputs"]["kidnap_after_scans"])
