@@ -59,10 +59,11 @@ SESSION = SIM_TEST[0]
 POSITION_TOL_M, ROTATION_TOL_DEG = 1e-3, 0.01  # DESIGN §6
 SEED_POSITION_TOL_M = 1e-5  # the same BEV through the same model: float32 equality
 #: (attempt, max_updates): a plain gp attempt, and the same start and filter seed kidnapped after it is localised
-#: (the trusted flag declares after 12-16 updates on this world: the jump comes at 24)
+#: (the trusted flag declared after 12-16 updates on an Intel Xeon, later on an AMD EPYC, whose float32 kernels
+#: train the tiny model slightly differently: the jump comes at 36)
 ATTEMPTS = {
-    "gp": (AttemptSpec(3, SESSION, 40, "gp", (9, 3)), 25),
-    "gp_kidnap": (AttemptSpec(4, SESSION, 40, "gp", (9, 3), Kidnap(after=24, to_frame=220)), 60),
+    "gp": (AttemptSpec(3, SESSION, 40, "gp", (9, 3)), 36),
+    "gp_kidnap": (AttemptSpec(4, SESSION, 40, "gp", (9, 3), Kidnap(after=36, to_frame=220)), 72),
 }
 #: mcl node settings: generous waits so a loaded machine cannot pair a scan with another seed (exact pairing)
 NODE_CONFIG = {"seed_wait_s": 5.0, "odom_wait_s": 5.0}
