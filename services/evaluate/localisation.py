@@ -385,6 +385,12 @@ def _num(v: float | None, fmt: str = ".2f") -> str:
     return "-" if v is None else format(v, fmt)
 
 
+def _success(f: dict[str, Any]) -> str:
+    """A method's success rate (%) with its Wilson interval, "74.9 [72.1, 77.5]"."""
+    ci = f["success_rate_ci95"]
+    return f"{_pct(f['success_rate'])} [{_pct(ci[0]) if ci else '-'}, {_pct(ci[1]) if ci else '-'}]"
+
+
 def table2_markdown(doc: dict[str, Any]) -> str:
     """Table II as Markdown: per-session success (%), overall, held, times; the paper's rows beside."""
     methods: dict[str, Any] = doc["methods"]
@@ -402,11 +408,9 @@ def table2_markdown(doc: dict[str, Any]) -> str:
              "| method | " + " | ".join(dates) + " | attempts | success % | held % | mean time (s) | median time (s) |",
              "|---" * (len(dates) + 6) + "|"]
     for m, f in methods.items():
-        ci = f["success_rate_ci95"]
         lines.append(f"| {METHOD_LABEL.get(m, m)} | "
                      + " | ".join(_pct(f["per_session"][d]["success_rate"]) for d in dates)
-                     + f" | {f['attempts']} | {_pct(f['success_rate'])} [{_pct(ci[0]) if ci else '-'}, "
-                       f"{_pct(ci[1]) if ci else '-'}] | {_pct(f['held_success_rate'])} | "
+                     + f" | {f['attempts']} | {_success(f)} | {_pct(f['held_success_rate'])} | "
                        f"{_num(f['mean_time_s'])} ± {_num(f['std_time_s'])} | {_num(f['median_time_s'], '.3f')} |")
     lines += ["", "| method | localised within (%) | first declaration right (%) | median CPU to localised (s) | "
               "false localised (%) | median updates to success | tracking error median (m) |",
@@ -421,9 +425,7 @@ def table2_markdown(doc: dict[str, Any]) -> str:
                   "| method | attempts | success % | held % | mean time (s) | median time (s) | localised within (%) "
                   "| false localised (%) |", "|---|---|---|---|---|---|---|---|"]
         for m, f in rows.items():
-            ci = f["success_rate_ci95"]
-            lines.append(f"| {METHOD_LABEL.get(m, m)} | {f['attempts']} | {_pct(f['success_rate'])} "
-                         f"[{_pct(ci[0]) if ci else '-'}, {_pct(ci[1]) if ci else '-'}] | "
+            lines.append(f"| {METHOD_LABEL.get(m, m)} | {f['attempts']} | {_success(f)} | "
                          f"{_pct(f['held_success_rate'])} | {_num(f['mean_time_s'])} | "
                          f"{_num(f['median_time_s'], '.3f')} | {_pct(f['localised_within_share'])} | "
                          f"{_pct(f['false_localised_rate'])} |")
