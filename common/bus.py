@@ -9,14 +9,20 @@ Zenoh's transport/auth/usrpwd) is applied last: `user` and `password_file` (flag
 $HYLOC_ZENOH_PASSWORD_FILE), else the password in $HYLOC_ZENOH_PASSWORD; `dictionary_file` makes every listener
 require a login. README "Deployment and security" and config/zenoh/ show the secured deployment.
 
+Zenoh's own log (a transport closed, a link refused) is silent unless $RUST_LOG is set (e.g. RUST_LOG=warn): it goes
+to stdout, where `hyloc status --json` and the --dump-config commands print their output.
+
 Subscriptions never block the Zenoh callback thread: samples go into a bounded in-process queue;
-when it is full the sample is dropped and counted (the recorder reports those counts).
+when it is full the sample is dropped and counted (the recorder reports those counts). What the bus itself loses
+on the way (a router closes a transport whose receiver stalls past Zenoh's `wait_before_close`, and what it held
+is gone, unannounced) shows as a gap in the publisher's header seq: counted `lost` per key, and logged.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import os
 import signal
@@ -36,7 +42,8 @@ from common import topics
 from common.config import validation_fields
 from common.errors import BusError, ConfigError, DecodeError
 from common.log import get_logger
-from common.messages import Message
+from common.messages import Message, parse_encoding, peek_header
+from common.seq_gaps import SeqGaps
 
 log = get_logger("bus")
 
@@ -45,11 +52,21 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:0"
 PASSWORD_ENV = "HYLOC_ZENOH_PASSWORD"  # the password of BusConfig.user, when no password_file is given
 MODES = ("peer", "client", "router")
 BAD_LOG_PERIOD_S = 10.0  # a flood of bad messages on one key logs once per this, with the count
+LOST_LOG_PERIOD_S = 10.0  # messages lost in transit on one key: logged once per this, with the count
 # The largest legitimate message is a scan: an HDL-32E revolution (NCLT's lidar) is <= ~70 000 points at 14 bytes
 # on the wire, ~1 MB; 8 MiB leaves 8x margin (a 128-beam lidar's 262 144-point scan is 3.7 MB).
 DEFAULT_MAX_MESSAGE_BYTES = 8 * 2**20
 
 T = TypeVar("T")
+_zenoh_log_started = False
+
+
+def _start_zenoh_log() -> None:
+    """Zenoh's log on, once per process, when $RUST_LOG asks for it (see the module docstring)."""
+    global _zenoh_log_started
+    if not _zenoh_log_started and os.environ.get("RUST_LOG"):
+        zenoh.try_init_log_from_env()
+    _zenoh_log_started = True
 
 
 class BusConfig(BaseModel):
@@ -266,7 +283,10 @@ class ServiceStats:
     outbound: dict[str, KeyCounters] = field(default_factory=lambda: collections.defaultdict(KeyCounters))
     dropped: int = 0
     bad: int = 0
+    #: gaps in the publishers' seq on each key received (common.seq_gaps): messages the bus lost on the way
+    seq: SeqGaps = field(default_factory=SeqGaps)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _lost_logged: dict[str, tuple[float, int]] = field(default_factory=dict, repr=False)
 
     def count_in(self, key: str, nbytes: int) -> None:
         with self._lock:
@@ -280,6 +300,25 @@ class ServiceStats:
             c.messages += 1
             c.bytes += nbytes
 
+    def count_seq(self, key: str, seq: int, clock: Callable[[], float] = time.monotonic) -> int:
+        """The header seq of a message received on `key`: a forward gap counts its messages lost, logged once
+        per key every LOST_LOG_PERIOD_S with the count since. Returns the number this message shows lost."""
+        with self._lock:
+            gap = self.seq.add(key, seq)
+            if not gap:
+                return 0
+            lost = self.seq.keys[key].lost
+            now = clock()
+            last = self._lost_logged.get(key)
+            if last is not None and now - last[0] < LOST_LOG_PERIOD_S:
+                return gap
+            self._lost_logged[key] = (now, lost)
+        since = lost - (last[1] if last else 0)
+        log.warning("%s: %d messages lost on the way (a gap in the publisher's seq before %d; %d on this key in all): "
+                    "a Zenoh transport closed under load drops what it held (RUST_LOG=warn shows Zenoh's log), or a "
+                    "replayed recording lacks them", key, since, seq, lost)
+        return gap
+
     def count_dropped(self, n: int = 1) -> None:
         with self._lock:
             self.dropped += n
@@ -292,11 +331,21 @@ class ServiceStats:
         with self._lock:
             return {"in": sum(c.messages for c in self.inbound.values()),
                     "out": sum(c.messages for c in self.outbound.values()),
-                    "dropped": self.dropped, "bad": self.bad}
+                    "dropped": self.dropped, "bad": self.bad, "lost": self.seq.lost()}
+
+    def received(self) -> dict[str, int]:
+        """Messages in per key (the `in` total split by key: which stream a loss or a flood is on)."""
+        with self._lock:
+            return {k: c.messages for k, c in sorted(self.inbound.items())}
+
+    def lost_by_key(self) -> dict[str, int]:
+        with self._lock:
+            return {k: q.lost for k, q in sorted(self.seq.keys.items()) if q.lost}
 
     def summary(self, service: str) -> str:
         t = self.totals()
-        return f"{service}: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}"
+        return (f"{service}: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}, "
+                f"lost {t['lost']}")
 
 
 # ---------------------------------------------------------------- publish / subscribe
@@ -384,6 +433,9 @@ class Subscription:
         """What the Zenoh callback does with a sample (tests hand samples in here without a network)."""
         payload = rec.payload
         self._stats.count_in(rec.key, len(payload))
+        if parse_encoding(rec.encoding) is not None:  # a hyloc message: its seq shows what the bus lost
+            with contextlib.suppress(DecodeError):  # a bad header: the typed decoder (or the consumer) counts it
+                self._stats.count_seq(rec.key, peek_header(payload)["seq"])
         if self._on_sample is not None:
             try:
                 self._on_sample(rec)
@@ -535,6 +587,7 @@ class Bus:
         self._closables: list[Any] = []
         self._old_handlers: dict[int, Any] = {}
         self._conf = zenoh_config(config)
+        _start_zenoh_log()
         try:
             self.session = zenoh.open(self._conf)
         except ConfigError:
@@ -565,7 +618,8 @@ class Bus:
         """This service's self-description, as `hyloc status` shows it."""
         return {"service": self.service, "robot": self.robot, "pid": os.getpid(), "started_ns": self.started_ns,
                 "zid": str(self.session.info.zid()), "publishes": sorted(set(self._publishes)),
-                "subscribes": sorted(set(self._subscribes)), "counters": self.stats.totals()}
+                "subscribes": sorted(set(self._subscribes)), "counters": self.stats.totals(),
+                "received": self.stats.received(), "lost": self.stats.lost_by_key()}
 
     def _on_info(self, query: zenoh.Query) -> None:
         # reply on the concrete key: replies on the query's wildcard would be consolidated into one

@@ -60,6 +60,8 @@ def test_handler_gets_decoded_messages_and_bad_ones_are_counted(buses, caplog) -
     assert isinstance(got[0][0], Odometry) and got[1][0].T_odom_base.position[0] == 3.0
     assert got[0][1].key == key and got[0][1].encoding == Odometry.encoding()
     assert sub_bus.stats.totals()["in"] == 4
+    info = pub_bus.service_infos(timeout=2.0)  # @info splits `in` by key: which stream a loss is on
+    assert [(i["service"], i["counters"]["in"], i["received"]) for i in info] == [("typedsub", 4, {key: 4})]
     warnings = [r.getMessage() for r in caplog.records if "bad message" in r.getMessage()]
     assert len(warnings) == 1 and key in warnings[0]  # once per key within the period: no log flood
     assert "msgpack" in warnings[0]  # the DecodeError's text

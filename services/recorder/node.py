@@ -31,11 +31,14 @@ def run_recorder(cfg: RecorderConfig, bus_cfg: BusConfig) -> int:
             try:
                 writer.add_metadata("hyloc.recorder.stats", {
                     "recorded": str(c.recorded), "bytes": str(c.bytes), "dropped": str(c.dropped),
-                    "foreign": str(writer.stats.foreign), "bad_header": str(writer.stats.bad_header)})
+                    "foreign": str(writer.stats.foreign), "bad_header": str(writer.stats.bad_header),
+                    # messages the bus lost before they reached the recorder (seq gaps per key): not in the file
+                    "lost": str(bus.stats.totals()["lost"]), "lost_by_key": json.dumps(bus.stats.lost_by_key())})
             finally:
                 core.finish()
             t = bus.stats.totals()
             print(f"recorder: done: messages in {t['in']}, recorded {c.recorded}, "
-                  f"dropped {c.dropped}, bad {writer.stats.bad_header}, foreign {writer.stats.foreign} "
+                  f"dropped {c.dropped}, bad {writer.stats.bad_header}, foreign {writer.stats.foreign}, "
+                  f"lost {t['lost']} "
                   f"-> {cfg.output}", flush=True)
     return 0

@@ -1,15 +1,16 @@
 """Status core: message rates and bandwidth per key over a time window, from receive events.
 
 Bad input (issue 11): every message on a key counts for its rate, whatever its payload (a payload whose
-header does not decode is counted bad by the node and has no seq here). From the header seq: a forward gap
-counts as lost; the same seq again as a duplicate; a lower seq as a restart of the publisher (its counter
-started again: nothing is counted lost, the sequence goes on from there).
+header does not decode is counted bad by the node and has no seq here). From the header seq (common.seq_gaps):
+a forward gap counts as lost, the same seq again as a duplicate, a lower seq as a restart of the publisher.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any
+
+from common.seq_gaps import SeqGaps
 
 
 @dataclass
@@ -31,30 +32,23 @@ class RateTracker:
     def __init__(self, start_ns: int) -> None:
         self.start_ns = start_ns
         self._counts: dict[str, list[int]] = {}
-        self._seq: dict[str, int] = {}
-        self._lost: dict[str, int] = {}
-        self._dup: dict[str, int] = {}
-        self._restarts: dict[str, int] = {}
+        self._seq = SeqGaps()
 
     def add(self, key: str, nbytes: int, seq: int | None = None) -> None:
         c = self._counts.setdefault(key, [0, 0])
         c[0] += 1
         c[1] += nbytes
         if seq is not None:
-            prev = self._seq.get(key)
-            if prev is not None and seq > prev + 1:
-                self._lost[key] = self._lost.get(key, 0) + seq - prev - 1
-            elif prev is not None and seq == prev:
-                self._dup[key] = self._dup.get(key, 0) + 1
-            elif prev is not None and seq < prev:
-                self._restarts[key] = self._restarts.get(key, 0) + 1
-            self._seq[key] = seq
+            self._seq.add(key, seq)
 
     def report(self, now_ns: int) -> list[KeyRate]:
         span = max((now_ns - self.start_ns) / 1e9, 1e-9)
-        return [KeyRate(k, n, b, n / span, b / span, self._seq.get(k), self._lost.get(k, 0), self._dup.get(k, 0),
-                        self._restarts.get(k, 0))
-                for k, (n, b) in sorted(self._counts.items())]
+        out = []
+        for k, (n, b) in sorted(self._counts.items()):
+            q = self._seq.keys.get(k)
+            out.append(KeyRate(k, n, b, n / span, b / span, None if q is None else q.last, 0 if q is None else q.lost,
+                               0 if q is None else q.duplicates, 0 if q is None else q.restarts))
+        return out
 
 
 def format_rate(bytes_per_s: float) -> str:
@@ -84,8 +78,9 @@ def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s
             continue
         for info in found:
             c = info.get("counters", {})
+            lost = f" lost {c['lost']}" if c.get("lost") else ""  # older services send no `lost`
             lines.append(f"  {robot}/{svc}  pid {info.get('pid')}  in {c.get('in', 0)} out {c.get('out', 0)} "
-                         f"dropped {c.get('dropped', 0)} bad {c.get('bad', 0)}")
+                         f"dropped {c.get('dropped', 0)} bad {c.get('bad', 0)}{lost}")
             lines.append(f"      publishes {_short(info.get('publishes', []), robot)}; "
                          f"subscribes {_short(info.get('subscribes', []), robot)}")
     if not services:

@@ -153,7 +153,7 @@ def info_value(name: str, value: Any) -> str:
     if isinstance(value, list):
         return ", ".join(clip(str(v)) for v in value) or "none"
     if isinstance(value, Mapping):
-        return clip(", ".join(f"{k} {v}" for k, v in value.items()))
+        return clip(", ".join(f"{k} {v}" for k, v in value.items()) or "none")
     if isinstance(value, int) and not isinstance(value, bool) and name.endswith("_ns"):
         return stamp(value)
     return clip(str(value))

@@ -12,11 +12,14 @@ Asserted:
   more than ~DRIFT/(LOAD_S/3) MiB/s would fail it);
 - accounting, exactly, from the services' own counters (`hyloc status --json`, i.e. @info, and their exit
   summaries) against what the replayer published (its timeline's first `out` items, counted per key):
-  every scan reaching bev/mcl is either processed, dropped from its bounded queue (counted) or skipped for
-  lack of odometry (counted); every BEV reaching gp is a seed, a drop or a refusal; the slow subscriber's
-  intake is what was published and equals taken + dropped + left queued;
+  every message published reaches each subscriber or is counted `lost` by it (a gap in the publisher's seq:
+  Zenoh closes the transport to a receiver stalled past its wait_before_close, 5 s, which a loaded 2-core CI
+  machine once did to mcl: tests/integration/test_bus_loss.py reproduces it); every scan reaching bev/mcl is
+  either processed, dropped from its bounded queue (counted) or skipped for lack of odometry (counted); every
+  BEV reaching gp is a seed, a drop or a refusal; the slow subscriber's intake is taken + dropped + left queued;
 - the recorder: per key, what the recording holds is what was published, and the difference summed over all
-  keys equals the recorder's `dropped` counter (in its summary and in the MCAP's hyloc.recorder.stats).
+  keys equals the recorder's `dropped` plus `lost` counters (in its summary and in the MCAP's
+  hyloc.recorder.stats); every process's Zenoh warnings (RUST_LOG=warn) are printed.
 """
 
 from __future__ import annotations
@@ -148,10 +151,17 @@ def counters(infos: list[dict], service: str) -> dict[str, int]:
     return dict(info["counters"])
 
 
+def lost_on(infos: list[dict], service: str) -> dict[str, int]:
+    """Messages `service` counted lost on the way, per key (its @info `lost`)."""
+    [info] = [i for i in infos if i["service"] == service]
+    return dict(info["lost"])
+
+
 def status_infos(port: int) -> list[dict]:
     """`hyloc status --json`: what a user sees of the services (their @info)."""
     r = subprocess.run([sys.executable, "-m", "services.cli", "status", "--json", "--window", "1"],
-                       env={**os.environ, "HYLOC_CONNECT": f"tcp/127.0.0.1:{port}"}, capture_output=True, text=True,
+                       env={**{k: v for k, v in os.environ.items() if k != "RUST_LOG"},  # stdout is JSON
+                            "HYLOC_CONNECT": f"tcp/127.0.0.1:{port}"}, capture_output=True, text=True,
                        timeout=60, cwd=Path(__file__).resolve().parents[2])
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     return list(json.loads(r.stdout.strip().splitlines()[-1])["infos"])
@@ -187,8 +197,14 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> TinySim:
     return make_tiny_sim(tmp_path_factory.getbasetemp() / "mcl_tiny_sim")
 
 
-def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accounted(tiny: TinySim,
-                                                                                     tmp_path: Path) -> None:
+def zenoh_warnings(output: str) -> list[str]:
+    """The lines of Zenoh's own log (RUST_LOG=warn) at WARN or ERROR in a process's output."""
+    plain = (re.sub(r"\x1b\[[0-9;]*m", "", ln) for ln in output.splitlines())  # its log is coloured
+    return [ln for ln in plain if "zenoh" in ln and re.search(r"\s(WARN|ERROR)\s", ln)]
+
+
+def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accounted(
+        tiny: TinySim, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from tests.test_gp_serve import created_model
     from tests.test_gp_synth import BEV
 
@@ -199,6 +215,8 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     (tmp_path / "mcl.json").write_text(json.dumps(MCL_CONFIG))
     out = tmp_path / "load.mcap"
     port = free_port()
+    # every process logs Zenoh's warnings: a transport Zenoh closes under load would lose messages no counter sees
+    monkeypatch.setenv("RUST_LOG", "warn")
     rss = RssSampler(RSS_PERIOD_S)
     r = router(port)
     procs: dict[str, Proc] = {}
@@ -244,6 +262,8 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
         for p in procs.values():
             p.kill()
         r.stop()
+        warned = {name: zenoh_warnings(p.output()) for name, p in {"router": r, **procs}.items()}
+        print(f"zenoh warnings: {json.dumps({k: v[-10:] for k, v in warned.items() if v})}")
 
     # ---- what was published, per key
     pub = published_per_key(tiny.root, rep_out)
@@ -256,6 +276,8 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     bev, gp, mcl, rec, slow = (counters(infos, s) for s in ("bev", "gp", "mcl", "recorder", "slowsub"))
     pub[key[topics.BEV]] += bev["out"]
     pub[key[topics.GP_SEED]] += gp["out"]
+    lost = {s: lost_on(infos, s) for s in ("bev", "gp", "mcl", "recorder", "slowsub")}  # seq gaps: the bus's loss
+    scans_lost = {s: lost[s].get(key[topics.LIDAR_POINTS], 0) for s in ("bev", "mcl")}
     mcl_keys = [topics.key(k) for k in (topics.MCL_POSE, topics.MCL_PARTICLES, topics.TF_MAP_ODOM)]
     total = sum(pub.values()) + mcl["out"]
 
@@ -266,29 +288,34 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     report = json.dumps({k: {f: round(v, 1) for f, v in d.items()} for k, d in figs.items()})
     print(f"load: {rep_out} items + {rep_status} replay/status in {LOAD_S:g} s: published {dict(pub)} + mcl "
           f"{mcl['out']}; recorded {dict(got)}; missing {missing}; bev {bev}, gp {gp}, mcl {mcl}, recorder {rec}, "
-          f"slowsub {slow}; RSS MiB {report}")
+          f"slowsub {slow}; lost on the way {lost}; RSS MiB {report}")
 
-    # ---- every scan and BEV is processed, dropped (counted) or skipped without odometry (counted)
+    # ---- every message published reaches each subscriber or is counted lost on the way (a gap in its seq: a
+    # transport the router closed when the receiver stalled past Zenoh's wait_before_close, test_bus_loss);
+    # every scan and BEV received is processed, dropped (counted) or skipped without odometry (counted)
     images, bev_no_odom = summary_ints(summaries["bev"], r"; (\d+) images, \d+ window resets, (\d+) scans without")
-    assert bev["in"] == n_scans + n_odom and bev["bad"] == 0, bev
-    assert bev["out"] == images and images + bev["dropped"] + bev_no_odom == n_scans, (bev, images, bev_no_odom)
+    assert bev["in"] + bev["lost"] == n_scans + n_odom and bev["bad"] == 0, bev
+    assert bev["out"] == images and images + bev["dropped"] + bev_no_odom + scans_lost["bev"] == n_scans, \
+        (bev, images, bev_no_odom)
     seeds, refused = summary_ints(summaries["gp"], r"; (\d+) seeds, (\d+) BEVs refused")
-    assert gp["in"] == bev["out"] and gp["out"] == seeds and refused == gp["bad"] == 0, gp
+    assert gp["in"] + gp["lost"] == bev["out"] and gp["out"] == seeds and refused == gp["bad"] == 0, gp
     assert seeds + gp["dropped"] == gp["in"], gp
     updates, mcl_no_odom = summary_ints(summaries["mcl"], r"; (\d+) updates .*?, (\d+) scans without odometry")
-    assert mcl["in"] == n_scans + n_odom + gp["out"] and mcl["bad"] == 0, mcl
-    assert updates + mcl["dropped"] + mcl_no_odom == n_scans, (mcl, updates, mcl_no_odom)
+    assert mcl["in"] + mcl["lost"] == n_scans + n_odom + gp["out"] and mcl["bad"] == 0, mcl
+    assert updates + mcl["dropped"] + mcl_no_odom + scans_lost["mcl"] == n_scans, (mcl, updates, mcl_no_odom)
     s_in, s_taken, s_left, s_dropped = summary_ints(
         summaries["slowsub"], r"slowsub: done: in (\d+), taken (\d+), left (\d+), dropped (\d+)")
-    assert slow["in"] == s_in == total, (slow, total)
+    assert slow["in"] == s_in and s_in + slow["lost"] == total, (slow, total)
     assert s_taken + s_left + s_dropped == s_in and s_dropped == slow["dropped"] > 0, (slow, s_taken, s_left)
 
-    # ---- the recorder: what it holds per key is what was published; the rest is exactly its dropped count
-    r_in, recorded, r_dropped = summary_ints(summaries["recorder"],
-                                             r"recorder: done: messages in (\d+), recorded (\d+), dropped (\d+)")
-    assert r_in == rec["in"] == total and r_dropped == rec["dropped"], (rec, r_in, total)
-    assert sum(got.values()) == recorded and recorded + r_dropped == total, (recorded, r_dropped, total)
-    assert all(v >= 0 for v in missing.values()) and sum(missing.values()) == r_dropped, (missing, r_dropped)
+    # ---- the recorder: what it holds per key is what was published; the rest is exactly its dropped count and
+    # what the bus lost on the way to it
+    r_in, recorded, r_dropped, r_lost = summary_ints(
+        summaries["recorder"], r"recorder: done: messages in (\d+), recorded (\d+), dropped (\d+), .*lost (\d+)")
+    assert r_in == rec["in"] and r_in + r_lost == total and r_dropped == rec["dropped"], (rec, r_in, total)
+    assert r_lost == rec["lost"] == sum(lost["recorder"].values()), (r_lost, rec)
+    assert sum(got.values()) == recorded and recorded + r_dropped + r_lost == total, (recorded, r_dropped, total)
+    assert all(v >= 0 for v in missing.values()) and sum(missing.values()) == r_dropped + r_lost, (missing, r_dropped)
     assert set(got) <= set(pub) | set(mcl_keys), set(got)
 
     # ---- memory: bounded after the warm-up
