@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--device", choices=["cpu", "cuda"], help="training device (default cpu)")
     t.add_argument("--resume", action="store_true", help="continue the run checkpointed in MODEL")
     t.add_argument("--cache", metavar="DIR", help="BEV frame cache (default: bev_cache/ beside MODEL)")
+    t.add_argument("--init-from", metavar="CKPT",
+                   help="start the network (backbone, context, MLP, branches) at another checkpoint's weights: "
+                        "fine-tune a model of this world under other settings, or start from a backbone trained "
+                        "on other worlds; the GP head, the normalisation and the schedule start fresh")
     t.add_argument("--epochs1", type=int, metavar="N", help="stage-1 epochs (overrides the preset)")
     t.add_argument("--epochs2", type=int, metavar="N", help="stage-2 epochs (overrides the preset)")
     t.add_argument("--seed", type=int, help="seed of initial weights, data order and augmentation")
@@ -136,7 +140,8 @@ def _train(args: argparse.Namespace) -> int:
         log.info("%d training frames of %d sessions, world %s", len(frames), len(split.train), world)
     meta = {"world_id": world, "split": split.to_json(), "bev_config": json.loads(bev.model_dump_json()),
             "frames": len(frames)}
-    net = train(frames, cfg, out, meta, resume=args.resume, progress=not args.no_progress, di=di)
+    net = train(frames, cfg, out, meta, resume=args.resume, progress=not args.no_progress, di=di,
+                init_from=args.init_from)
     if di.rank == 0 and net.stage == 2:
         _add_bank(out, net, frames, cfg.crop_px, BANK_STRIDE_M, BANK_YAW_STRIDE_DEG)
     if di.rank == 0:

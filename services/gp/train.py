@@ -16,6 +16,7 @@ independent of the split.
 from __future__ import annotations
 
 import gc
+import hashlib
 import math
 import os
 import time
@@ -97,6 +98,42 @@ def build_model(cfg: ModelConfig, pos_mean: torch.Tensor, pos_std: torch.Tensor,
     """A fresh model; the seed fixes its initial weights (the same on every DDP process)."""
     torch.manual_seed(seed)
     return PoseNet(cfg, pos_mean, pos_std)
+
+
+#: the network's parts `init_from` copies: everything but the GP head, its likelihood and the position
+#: normalisation, which belong to the training frames of this run
+NETWORK_PARTS = ("backbone.", "context.", "mlp.", "pos_branch.", "pos_head.", "quat_branch.")
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def init_network_from(net: PoseNet, path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Start `net`'s network (NETWORK_PARTS) at the weights of the checkpoint at `path` (a model of this run's
+    world to fine-tune, or a backbone trained on other worlds); the GP head and the normalisation stay this run's
+    (stage 2 starts the GP at this run's features anyway). ModelError naming the file and the tensor when the
+    architectures differ. Returns what the run's meta records of the source: path, SHA-256, world, stage, epoch."""
+    meta, state = load_checkpoint(path)
+    src = model_from_checkpoint(path, meta, state).state_dict()
+    own = net.state_dict()
+    names = [k for k in own if k.startswith(NETWORK_PARTS)]
+    for k in names:
+        if k not in src:
+            raise ModelError(f"{path}: --init-from: expected network tensor {k!r} (the model's architecture), "
+                             "found none: the checkpoint's ModelConfig differs")
+        if src[k].shape != own[k].shape:
+            raise ModelError(f"{path}: --init-from: tensor {k!r} expected shape {tuple(own[k].shape)}, found "
+                             f"{tuple(src[k].shape)}: the checkpoint's ModelConfig differs")
+    with torch.no_grad():
+        for k in names:
+            own[k].copy_(src[k])
+    return {"path": str(Path(path).resolve()), "file_sha256": file_sha256(path), "world_id": meta.get("world_id"),
+            "stage": meta.get("stage"), "epoch": meta.get("epoch"), "tensors": len(names)}
 
 
 def make_optimizer(net: PoseNet, stage: int, cfg: GpTrainConfig) -> torch.optim.Adam:
@@ -227,11 +264,14 @@ def run_meta(cfg: GpTrainConfig, extra: dict[str, Any], net: PoseNet, stage: int
 
 def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], extra_meta: dict[str, Any],
           resume: bool = False, progress: bool = True, di: DistInfo | None = None,
-          stop_after_epochs: int | None = None, on_epoch: Callable[[dict[str, Any]], None] | None = None) -> PoseNet:
+          stop_after_epochs: int | None = None, on_epoch: Callable[[dict[str, Any]], None] | None = None,
+          init_from: str | os.PathLike[str] | None = None) -> PoseNet:
     """Train both stages on `frames`; checkpoint to `out` every epoch. Returns the trained net.
 
     extra_meta (world_id, split, bev_config, ...) is stored in every checkpoint. stop_after_epochs
-    ends the run after that many epochs of this call (an interruption, for the resume test).
+    ends the run after that many epochs of this call (an interruption, for the resume test). init_from: a
+    checkpoint whose network weights the run starts from (init_network_from; recorded as meta `init_from`);
+    a resumed run must name the same one, and takes its weights from its own checkpoint.
     """
     di = di or DistInfo()
     out = Path(out)
@@ -249,6 +289,11 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
         for k in ("world_id", "split"):
             if k in extra_meta and meta.get(k) != extra_meta[k]:
                 raise ModelError(f"{out}: --resume: checkpoint {k} {meta.get(k)!r}, this run {extra_meta[k]!r}")
+        recorded = (meta.get("init_from") or {}).get("path")
+        if recorded != (None if init_from is None else str(Path(init_from).resolve())):
+            raise ConfigError(f"{out}: --resume with --init-from {init_from}, the checkpoint's run started from "
+                              f"{recorded} (expected the same)")
+        extra_meta = {**extra_meta, **({"init_from": meta["init_from"]} if recorded else {})}
         net.load_state_dict(state["model"])
         stage0, epoch0, history = int(meta["stage"]), int(meta["epoch"]), list(meta["history"])
         opt_state = state.get("optimizer")
@@ -256,6 +301,11 @@ def train(frames: FrameSet, cfg: GpTrainConfig, out: str | os.PathLike[str], ext
         if "numpy_rng" in state:
             set_numpy_rng_state(state["numpy_rng"])
         log.info("resuming %s at stage %d after epoch %d", out, stage0, epoch0)
+    elif init_from is not None:
+        source = init_network_from(net, init_from)
+        extra_meta = {**extra_meta, "init_from": source}
+        log.info("network started from %s (%d tensors, world %s, stage %s epoch %s)", init_from, source["tensors"],
+                 source["world_id"], source["stage"], source["epoch"])
     dataset = PairDataset(frames, train_idx, cfg.crop_px, cfg.max_pair_gap, math.radians(cfg.max_rotation_deg),
                           cfg.seed, cfg.reverse_probability)
     sampler: DistributedSampler[int] = DistributedSampler(dataset, num_replicas=di.world, rank=di.rank,
