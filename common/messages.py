@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -121,6 +122,9 @@ def encode_array(a: NDArray[Any]) -> dict[str, Any]:
     return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
 
 
+_DTYPE_STR = re.compile(r"[<>|=]?[a-zA-Z]\d{0,2}")
+
+
 def decode_array(obj: Any, where: str) -> NDArray[Any]:
     """The wire map -> a read-only numpy view of its bytes. DecodeError names `where`."""
     if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
@@ -129,6 +133,9 @@ def decode_array(obj: Any, where: str) -> NDArray[Any]:
     if not isinstance(dt, str) or not isinstance(shape, list) or not isinstance(data, bytes):
         raise DecodeError(f"{where}: array map has wrong member types "
                           f"(dtype {type(dt).__name__}, shape {type(shape).__name__}, data {type(data).__name__})")
+    # only what encode_array writes (numpy's dtype parser takes far more, and raises SyntaxError on some: ",")
+    if not _DTYPE_STR.fullmatch(dt):
+        raise DecodeError(f"{where}: unknown dtype {dt!r} (expected a numpy dtype string such as '<f4' or '|u1')")
     try:
         dtype = np.dtype(dt)
     except (TypeError, ValueError) as e:

@@ -283,6 +283,16 @@ def test_arrays_whose_shape_or_dtype_disagrees_with_their_bytes(schema: str, dat
             assert getattr(got, name).dtype == np.dtype(spec_shape.dtype)
 
 
+@pytest.mark.parametrize("dtype", [",", "(", "i4,", "f8,f8", "(2,)f4", "<f4 ", "O", "U8", "V4"])
+def test_dtype_strings_numpy_parses_otherwise_are_refused(dtype: str) -> None:
+    """Found by the fuzz above: numpy's dtype parser raises SyntaxError on ","; and "f8,f8" or "(2,)f4" would
+    be structured or sub-array types. Only a plain little-endian numeric dtype string decodes."""
+    from common.messages import decode_array
+
+    with pytest.raises(DecodeError, match=r"where: (unknown dtype|expected a little-endian numeric dtype)"):
+        decode_array({"dtype": dtype, "shape": [1], "data": b"\0" * 8}, "where")
+
+
 def float_places(w: dict[str, Any], schema: str) -> list[tuple[str, tuple[Any, ...]]]:
     """('scalar' | 'pose' | 'array', path) of every float a wire map carries."""
     cls = MESSAGE_TYPES[schema]

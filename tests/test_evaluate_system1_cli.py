@@ -38,11 +38,11 @@ def root_and_split(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path
     return root, split
 
 
-def online_errors(root: Path, model: Path) -> list[float]:
+def online_errors(root: Path, model: Path, turned_choice: bool = False) -> list[float]:
     """What the services would compute, scan by scan: the BEV node's window, the gp node's seed; the error of
     each seed's position against ground truth."""
     net, meta = load_model(model)
-    sp = SeedPredictor(net, meta, str(model))
+    sp = SeedPredictor(net, meta, str(model), turned_choice=turned_choice)
     out = []
     for d in TEST:
         s = NcltSession.open(root, d)
@@ -79,6 +79,24 @@ def test_table1_of_a_model_on_the_test_sessions(root_and_split: tuple[Path, Path
     assert "| overall |" in md and "paper (NCLT)" in md
     for png in ("system1_error_cdf.png", "system1_uncertainty.png"):
         assert (out / png).stat().st_size > 10_000
+
+
+def test_the_turned_choice_scores_what_gp_serve_turned_choice_publishes(root_and_split: tuple[Path, Path],
+                                                                       tmp_path: Path) -> None:
+    root, split = root_and_split
+    world = world_id(root, load_split(split))
+    images = np.random.default_rng(1).integers(0, 255, (64, BEV.pixels, BEV.pixels), dtype=np.uint8)
+    model = created_model(tmp_path / "m.pt", world, BEV, images)
+    out = tmp_path / "eval"
+    assert evaluate_main(["system1", "--data", str(root), "--split", str(split), "--model", str(model), "-o",
+                          str(out), "--no-progress", "--cache", str(tmp_path / "cache"), "--turned-choice"]) == 0
+    doc = json.loads((out / "table1.json").read_text())
+    online = online_errors(root, model, turned_choice=True)
+    assert doc["overall"]["mean_trans_m"] == pytest.approx(float(np.mean(online)), abs=1e-4)
+    assert doc["config"]["evaluate"]["turned_choice"] is True
+    t = doc["turned_choice"]
+    assert 0 <= t["frames_turned"] <= doc["overall"]["frames"] and t["share_turned"] == pytest.approx(
+        t["frames_turned"] / doc["overall"]["frames"])
 
 
 def test_a_model_with_a_place_bank_reports_recall_at_1_and_k(root_and_split: tuple[Path, Path],

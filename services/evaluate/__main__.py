@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--cache", metavar="DIR", help="BEV frame cache (default: bev_cache/ beside the model)")
     s.add_argument("--batch", type=int, metavar="B", help="frames per forward pass (default 64)")
     s.add_argument("--threads", type=int, metavar="T", help="torch CPU threads (default 1)")
+    s.add_argument("--turned-choice", action="store_true", default=None,
+                   help="System 1 as `gp serve --turned-choice` serves it (the BEV turned 180° too)")
     s.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress")
     add_common_arguments(s)
     loc = sub.add_parser("localisation", help="System 1 + System 2: Table II", description=DESCRIPTION,
@@ -86,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--max-updates", type=int, metavar="U", help="updates per attempt (default 140)")
     loc.add_argument("--kidnaps", type=int, metavar="N", help="extra attempts with a kidnap (default 0)")
     loc.add_argument("--kidnap-after", type=int, metavar="U", help="updates before the kidnap's jump (default 70)")
+    loc.add_argument("--turned-choice", action="store_true", default=None,
+                     help="System 1's seeds as `gp serve --turned-choice` serves them (the BEV turned 180° too)")
     loc.add_argument("--budget-minutes", type=float, metavar="MIN",
                      help="start no attempt after MIN minutes: the tables cover the finished runs (marked partial, "
                           "every method the same share) and --resume runs the rest")
@@ -149,7 +153,8 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
     frames = build_frames(cfg.data, split.test, bev, world, cfg.stride, cache, progress=cfg.progress)
     t_frames = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pred = predict_frames(net, frames, np.arange(len(frames)), crop_px, batch=cfg.batch)
+    pred = predict_frames(net, frames, np.arange(len(frames)), crop_px, batch=cfg.batch,
+                          turned_choice=cfg.turned_choice)
     t_pred = time.perf_counter() - t0
     sessions = np.array([frames.dates[i] for i in frames.session])
     pos, quat = pred.position.double().numpy(), pred.quaternion.double().numpy()
@@ -160,6 +165,9 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
                      "model_epoch": meta.get("epoch"), "bev_config": meta["bev_config"], "crop_px": crop_px,
                      "seconds": {"bev_frames": round(t_frames, 2), "prediction": round(t_pred, 2)},
                      "prediction_ms_per_frame": 1e3 * t_pred / max(len(frames), 1)}
+    if pred.turned is not None:  # --turned-choice: how often the turned view was the GP's more certain answer
+        doc["turned_choice"] = {"frames_turned": int(pred.turned.sum()),
+                                "share_turned": float(pred.turned.float().mean())}
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     md = table1_markdown(doc, paper=PAPER_TABLE1_OVERALL)
@@ -186,7 +194,7 @@ def _localisation(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in ("data", "split", "map", "model", "methods", "attempts",
                                                 "uniform_attempts", "method_attempts", "out", "workers", "seed",
                                                 "max_updates", "kidnaps", "kidnap_after", "progress", "resume",
-                                                "budget_minutes")}
+                                                "budget_minutes", "turned_choice")}
     cfg = resolve_config(LocalisationEvalConfig, args, overrides)
     if maybe_dump(cfg, args):
         return 0
@@ -207,7 +215,7 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.what == "localisation":
         return _localisation(args)
     overrides = {k: getattr(args, k) for k in ("data", "split", "model", "out", "stride", "cache", "batch",
-                                                "threads", "progress")}
+                                                "threads", "progress", "turned_choice")}
     cfg = resolve_config(System1EvalConfig, args, overrides)
     if maybe_dump(cfg, args):
         return 0

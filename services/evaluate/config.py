@@ -28,6 +28,8 @@ class System1EvalConfig(ServiceConfig):
     components: MultimodalConfig = Field(default_factory=MultimodalConfig,
                                          description="the multimodal System 1's components (recall@1 and recall@K, "
                                                      "reported when the model has a place bank)")
+    turned_choice: bool = Field(False, description="System 1 as `gp serve --turned-choice` serves it: each BEV "
+                                "turned 180° predicted too, the GP's more certain answer kept")
     progress: bool = Field(True, description="show progress")
 
 
@@ -62,6 +64,9 @@ class LocalisationEvalConfig(ServiceConfig):
                                description="ScanContextConfig overrides for method sc (bench/scancontext.py)")
     components: MultimodalConfig = Field(default_factory=MultimodalConfig,
                                          description="System 1's multimodal seeds (methods gp_multi, fixed_multi)")
+    turned_choice: bool = Field(False, description="System 1's seeds as `gp serve --turned-choice` serves them: the "
+                                "BEV turned 180° predicted too, the GP's more certain answer kept (every method that "
+                                "seeds from System 1)")
     progress: bool = Field(True, description="show progress")
     budget_minutes: float | None = Field(None, gt=0,
                                          description="start no attempt after this many minutes of wall clock: the "

@@ -156,6 +156,7 @@ class WorkerSetup:
     filter_json: str
     retriever: Any = None  # bench/scancontext.py ScanContextDb, built once in the parent
     components_json: str | None = None  # MultimodalConfig for the _multi methods (None: none of them run)
+    turned_choice: bool = False  # System 1's seeds with the turned view too (services.gp.turned)
 
 
 _RUNNER: AttemptRunner | None = None
@@ -184,12 +185,12 @@ def init_worker(setup: WorkerSetup) -> None:
     predictor = bev = multi = None
     if setup.model_path is not None:
         net, meta, bank = load_model_and_bank(setup.model_path)
-        predictor = SeedPredictor(net, meta, setup.model_path)
+        predictor = SeedPredictor(net, meta, setup.model_path, turned_choice=setup.turned_choice)
         bev = BevConfig.model_validate(meta["bev_config"])
         if setup.components_json is not None:
             multi = SeedPredictor(net, meta, setup.model_path,
                                   multimodal=MultimodalConfig.model_validate_json(setup.components_json),
-                                  bank=bank)
+                                  bank=bank, turned_choice=setup.turned_choice)
     _RUNNER = AttemptRunner(NdtMap.load(setup.map_path), MclConfig.model_validate_json(setup.filter_json),
                             predictor, bev, setup.retriever, multi_predictor=multi)
     _DATA = setup.data
@@ -515,7 +516,7 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
         retriever = scan_context_database(cfg, split.train) if "sc" in cfg.methods else None
         multi = any(m.endswith("_multi") for m in cfg.methods)
         setup = WorkerSetup(cfg.data, cfg.map, cfg.model if needs_model else None, cfg.filter.model_dump_json(),
-                            retriever, cfg.components.model_dump_json() if multi else None)
+                            retriever, cfg.components.model_dump_json() if multi else None, cfg.turned_choice)
         log.info("evaluate localisation: %d attempts (%d kidnapped) x %s = %d runs on %d worker(s)", cfg.attempts,
                  cfg.kidnaps, ",".join(cfg.methods), len(tasks), cfg.workers)
         t_run = time.perf_counter()

@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--multimodal", action="store_true", default=None,
                    help="multimodal seeds (PoseSeed version 2): the GP's prediction and up to K-1 more places "
                         "retrieved from the model's place bank, weighted (needs a bank: hyloc gp bank)")
+    s.add_argument("--turned-choice", action="store_true", default=None,
+                   help="also predict on the BEV turned 180° and serve the prediction the GP is more certain of, "
+                        "its heading turned back: streets driven the other way round (twice the network's work)")
     add_bus_arguments(s)
     add_common_arguments(s)
     b = sub.add_parser("bank", help="add a place bank to a trained model (for multimodal seeds)",
@@ -204,7 +207,8 @@ def _serve(args: argparse.Namespace) -> int:
     from services.gp.serve import GpServeConfig  # torch only for the command that needs it
 
     cfg = resolve_config(GpServeConfig, args, {"model": args.model, "map": args.map, "threads": args.threads,
-                                               "queue": args.queue, "multimodal": args.multimodal})
+                                               "queue": args.queue, "multimodal": args.multimodal,
+                                               "turned_choice": args.turned_choice})
     bus_cfg = resolve_bus(args)
     if maybe_dump(cfg, args, bus_cfg):
         return 0

@@ -182,6 +182,7 @@ class Prediction:
     quaternion: Tensor
     latent_variance: Tensor | None = None
     features: Tensor | None = None  # (N, feature_dim): the GP's input, when asked for (the multimodal seed)
+    turned: Tensor | None = None  # (N,) bool: served from the BEV turned 180° (services.gp.turned), when chosen
 
 
 class PoseNet(nn.Module):

@@ -39,6 +39,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from common.config import ServiceConfig
 from common.errors import ModelError
+from common.geometry import quat_multiply
+from services.gp.turned import HALF_TURN_Z
 
 if TYPE_CHECKING:
     from services.gp.dataset import FrameSet
@@ -161,18 +163,6 @@ class Component:
     quaternion: F64
 
 
-#: x, y, z, w of a half turn about the body's z axis: a turned query's match has the bank frame's heading + 180°
-HALF_TURN_Z = np.array([0.0, 0.0, 1.0, 0.0])
-
-
-def _quat_mul(a: F64, b: F64) -> F64:
-    """Hamilton products a ⊗ b of (N, 4) and (4,) xyzw quaternions (the rotation R_a · R_b)."""
-    ax, ay, az, aw = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-    bx, by, bz, bw = b
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=1)
-
-
 def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feature: NDArray[np.floating],
                     bank: PlaceBank, lengthscale: float, cfg: MultimodalConfig,
                     turned_feature: NDArray[np.floating] | None = None) -> list[Component]:
@@ -188,7 +178,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
         idx_t, dist_t = bank.nearest(turned_feature, cfg.neighbours)
         order = np.argsort(np.concatenate([dist, dist_t]), kind="stable")[: cfg.neighbours]
         dist = np.concatenate([dist, dist_t])[order]
-        nn_quat = np.concatenate([nn_quat, _quat_mul(bank.quaternions[idx_t], HALF_TURN_Z)])[order]
+        nn_quat = np.concatenate([nn_quat, quat_multiply(bank.quaternions[idx_t], HALF_TURN_Z)])[order]
         idx = np.concatenate([idx, idx_t])[order]
     tau = cfg.temperature * lengthscale
     w_nn = np.exp(-0.5 * (dist ** 2 - dist[0] ** 2) / tau ** 2)

@@ -36,7 +36,7 @@ def load_predictor(cfg: GpServeConfig) -> SeedPredictor:
     net, meta, bank = load_model_and_bank(cfg.model)
     bank = bank if cfg.multimodal else None
     pred = SeedPredictor(net, meta, cfg.model, cfg.orientation_var_rad2,
-                         cfg.components if cfg.multimodal else None, bank)
+                         cfg.components if cfg.multimodal else None, bank, turned_choice=cfg.turned_choice)
     if cfg.map:
         pred.require_world(NdtMap.load(cfg.map).world_id, f"map {cfg.map}")
     return pred

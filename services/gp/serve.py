@@ -37,6 +37,7 @@ from common.messages import BevImage, PoseSeed, SeedComponent
 from services.gp.dataset import centre_crop
 from services.gp.model import PoseNet
 from services.gp.multimodal import Component, MultimodalConfig, PlaceBank, seed_components
+from services.gp.turned import choose_turned, split_batch, turn_images
 
 #: DESIGN §7: the paper's orientation σ² for seeds, roll = pitch = 0.0225, yaw = 0.25 (rad²)
 ORIENTATION_VAR_RAD2 = (0.0225, 0.0225, 0.25)
@@ -56,6 +57,9 @@ class GpServeConfig(ServiceConfig):
                              "the places the model's place bank retrieves (PoseSeed version 2, issue 12)")
     components: MultimodalConfig = Field(default_factory=MultimodalConfig,
                                          description="how the multimodal seed's components are made")
+    turned_choice: bool = Field(default=False, description="also predict on the BEV turned 180° and serve whichever "
+                                "prediction the GP is more certain of, its heading turned back (services.gp.turned: "
+                                "streets driven the other way round; twice the network's work)")
 
 
 @dataclass(frozen=True)
@@ -125,7 +129,8 @@ class SeedPredictor:
 
     def __init__(self, net: PoseNet, meta: dict[str, Any], name: str = "GP model",
                  orientation_var_rad2: tuple[float, ...] | list[float] = ORIENTATION_VAR_RAD2,
-                 multimodal: MultimodalConfig | None = None, bank: PlaceBank | None = None) -> None:
+                 multimodal: MultimodalConfig | None = None, bank: PlaceBank | None = None,
+                 turned_choice: bool = False) -> None:
         if net.stage != 2:
             raise ModelError(f"{name}: expected a stage-2 model (the SVGP gives the seed's covariance), found a "
                              f"stage-{net.stage} checkpoint: finish `hyloc gp train` first")
@@ -152,6 +157,7 @@ class SeedPredictor:
             raise ModelError(f"{name}: multimodal seeds need the model's place bank, and this model has none "
                              f"(add one: hyloc gp bank --model {name} --data DIR)")
         self.multimodal, self.bank = multimodal, bank if multimodal is not None else None
+        self.turned_choice = turned_choice
         self.lengthscale = net.lengthscale
 
     def require_world(self, world_id: str, what: str) -> None:
@@ -179,12 +185,16 @@ class SeedPredictor:
         """One BEV (H, W) u8 -> its seed (ModelError when its geometry is not the model's)."""
         self.check_geometry(image.shape, resolution_m, size_m, z_min_m, z_max_m, f"BEV of scan {source_stamp_ns}")
         img = np.asarray(image, np.uint8)
-        turned = self.multimodal is not None and self.bank is not None and self.multimodal.turned_query
+        turned_bank = self.multimodal is not None and self.bank is not None and self.multimodal.turned_query
+        turned = turned_bank or self.turned_choice
         # the turned BEV rides in the same forward pass (a batch of 2 costs less than two of 1)
-        batch = np.stack([img, np.rot90(img, 2)]) if turned else img[None]
-        pred = self.net.predict(model_input(batch, self.crop_px), with_features=self.bank is not None)
-        if pred.variance is None:  # a stage-2 net always has one; this guards a net changed after __init__
+        batch = np.stack([img, turn_images(img)]) if turned else img[None]
+        both = self.net.predict(model_input(batch, self.crop_px), with_features=self.bank is not None)
+        if both.variance is None or both.latent_variance is None:  # a stage-2 net has them; a net changed since?
             raise ModelError(f"{self.name}: the model gave no GP variance (expected a stage-2 model)")
+        plain, turned_pred = split_batch(both, 1) if turned else (both, None)
+        pred = choose_turned(plain, turned_pred)[0] if self.turned_choice and turned_pred is not None else plain
+        assert pred.variance is not None  # both halves of `both` carry it
         q = pred.quaternion[0].double().numpy()
         position, variance = pred.position[0].double().numpy(), pred.variance[0].double().numpy()
         q_norm = float(np.linalg.norm(q))
@@ -194,10 +204,11 @@ class SeedPredictor:
                              f"(expected finite position and variance >= 0 and a non-zero quaternion, found position "
                              f"{position}, variance {variance}, quaternion norm {q_norm:.3g})")
         comps: tuple[Component, ...] = ()
-        if self.bank is not None and self.multimodal is not None and pred.features is not None:
-            comps = tuple(seed_components(position, variance, q / q_norm, pred.features[0].numpy(), self.bank,
+        if self.bank is not None and self.multimodal is not None and plain.features is not None:
+            turned_feature = turned_pred.features if turned_bank and turned_pred is not None else None
+            comps = tuple(seed_components(position, variance, q / q_norm, plain.features[0].numpy(), self.bank,
                                           self.lengthscale, self.multimodal,
-                                          pred.features[1].numpy() if turned else None))
+                                          None if turned_feature is None else turned_feature[0].numpy()))
         top = comps[0] if comps else None
         return SeedFields(source_stamp_ns=int(source_stamp_ns), position=position if top is None else top.position,
                           position_cov=np.diag(variance) if top is None else top.position_cov,

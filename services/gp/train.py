@@ -41,6 +41,7 @@ from services.gp.config import GpTrainConfig, ModelConfig
 from services.gp.dataset import FrameSet, PairDataset, centre_crop, split_train_val
 from services.gp.losses import lr_at, stage1_loss, stage2_feature_loss, stage2_loss, stage_param_groups
 from services.gp.model import PoseNet, Prediction
+from services.gp.turned import choose_turned, split_batch, turn_images
 
 log = get_logger("gp.train")
 KIND = "hyloc-gp-model"
@@ -173,12 +174,19 @@ def train_step(model: Any, net: PoseNet, opt: torch.optim.Optimizer, batch: tupl
 
 
 def predict_frames(net: PoseNet, frames: FrameSet, idx: NDArray[np.int64], crop_px: int, batch: int = 64,
-                   device: torch.device | None = None) -> Prediction:
-    """Centre-crop predictions for frames[idx]: position (N, 3) m, variance (N, 3) or None, quat (N, 4)."""
+                   device: torch.device | None = None, turned_choice: bool = False) -> Prediction:
+    """Centre-crop predictions for frames[idx]: position (N, 3) m, variance (N, 3) or None, quat (N, 4).
+    turned_choice: each frame's BEV turned 180° is predicted too and the GP's more certain answer kept
+    (services.gp.turned; `turned` says which; a stage-2 model)."""
     dev = device or torch.device("cpu")
     outs: list[Prediction] = []
     for a in range(0, len(idx), batch):
-        imgs = torch.from_numpy(np.ascontiguousarray(centre_crop(frames.images[idx[a:a + batch]], crop_px)))
+        crops = centre_crop(frames.images[idx[a:a + batch]], crop_px)
+        if turned_choice:
+            both = net.predict(torch.from_numpy(np.concatenate([crops, turn_images(crops)]))[:, None].to(dev))
+            outs.append(choose_turned(*split_batch(both, len(crops)))[0])
+            continue
+        imgs = torch.from_numpy(np.ascontiguousarray(crops))
         outs.append(net.predict(imgs[:, None].to(dev)))
     if not outs:
         return Prediction(torch.zeros(0, 3), None, torch.zeros(0, 4))
@@ -188,7 +196,7 @@ def predict_frames(net: PoseNet, frames: FrameSet, idx: NDArray[np.int64], crop_
         return None if parts[0] is None else torch.cat(parts).cpu()
 
     return Prediction(torch.cat([o.position for o in outs]).cpu(), cat("variance"),
-                      torch.cat([o.quaternion for o in outs]).cpu(), cat("latent_variance"))
+                      torch.cat([o.quaternion for o in outs]).cpu(), cat("latent_variance"), turned=cat("turned"))
 
 
 def pose_errors(pred: Prediction, T_map_base: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
