@@ -57,15 +57,21 @@ def online_errors(root: Path, model: Path, turned_choice: bool = False) -> list[
     return out
 
 
+def table1_of_untrained_model(root: Path, split: Path, tmp_path: Path, seed: int,
+                              *flags: str) -> tuple[Path, Path, dict]:
+    """`hyloc evaluate system1` of an untrained model of the handmade world: (model, out folder, table1.json)."""
+    images = np.random.default_rng(seed).integers(0, 255, (64, BEV.pixels, BEV.pixels), dtype=np.uint8)
+    model = created_model(tmp_path / "m.pt", world_id(root, load_split(split)), BEV, images)
+    out = tmp_path / "eval"
+    assert evaluate_main(["system1", "--data", str(root), "--split", str(split), "--model", str(model), "-o",
+                          str(out), "--no-progress", "--cache", str(tmp_path / "cache"), *flags]) == 0
+    return model, out, json.loads((out / "table1.json").read_text())
+
+
 def test_table1_of_a_model_on_the_test_sessions(root_and_split: tuple[Path, Path], tmp_path: Path) -> None:
     root, split = root_and_split
     world = world_id(root, load_split(split))
-    images = np.random.default_rng(0).integers(0, 255, (64, BEV.pixels, BEV.pixels), dtype=np.uint8)
-    model = created_model(tmp_path / "m.pt", world, BEV, images)
-    out = tmp_path / "eval"
-    assert evaluate_main(["system1", "--data", str(root), "--split", str(split), "--model", str(model), "-o",
-                          str(out), "--no-progress", "--cache", str(tmp_path / "cache")]) == 0
-    doc = json.loads((out / "table1.json").read_text())
+    model, out, doc = table1_of_untrained_model(root, split, tmp_path, 0)
     assert sorted(doc["sessions"]) == TEST
     n = {d: len(NcltSession.open(root, d)) for d in TEST}
     assert {d: doc["sessions"][d]["frames"] for d in TEST} == n and doc["overall"]["frames"] == sum(n.values())
@@ -84,13 +90,7 @@ def test_table1_of_a_model_on_the_test_sessions(root_and_split: tuple[Path, Path
 def test_the_turned_choice_scores_what_gp_serve_turned_choice_publishes(root_and_split: tuple[Path, Path],
                                                                        tmp_path: Path) -> None:
     root, split = root_and_split
-    world = world_id(root, load_split(split))
-    images = np.random.default_rng(1).integers(0, 255, (64, BEV.pixels, BEV.pixels), dtype=np.uint8)
-    model = created_model(tmp_path / "m.pt", world, BEV, images)
-    out = tmp_path / "eval"
-    assert evaluate_main(["system1", "--data", str(root), "--split", str(split), "--model", str(model), "-o",
-                          str(out), "--no-progress", "--cache", str(tmp_path / "cache"), "--turned-choice"]) == 0
-    doc = json.loads((out / "table1.json").read_text())
+    model, _, doc = table1_of_untrained_model(root, split, tmp_path, 1, "--turned-choice")
     online = online_errors(root, model, turned_choice=True)
     assert doc["overall"]["mean_trans_m"] == pytest.approx(float(np.mean(online)), abs=1e-4)
     assert doc["config"]["evaluate"]["turned_choice"] is True
