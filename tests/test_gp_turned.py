@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.errors import ModelError
 from common.geometry import quat_to_matrix, rotation_angle
 from services.gp.dataset import FrameSet
 from services.gp.model import PoseNet, Prediction
@@ -42,7 +43,7 @@ def test_the_more_certain_view_is_kept_and_a_turned_heading_is_turned_back() -> 
     R = quat_to_matrix(q[1])
     assert np.degrees(np.arctan2(R[1, 0], R[0, 0])) == pytest.approx(np.degrees(0.4 + np.pi) - 360.0, abs=1e-4)
     assert np.allclose(HALF_TURN_Z, [0, 0, 1, 0])
-    with pytest.raises(ValueError, match="stage-2"):
+    with pytest.raises(ModelError, match="stage-2"):
         choose_turned(Prediction(plain.position, None, plain.quaternion), turned)
 
 

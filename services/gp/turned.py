@@ -16,6 +16,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from common.errors import ModelError
 from common.geometry import quat_multiply
 from services.gp.model import Prediction
 
@@ -31,10 +32,10 @@ def turn_images(images: NDArray[np.uint8]) -> NDArray[np.uint8]:
 def choose_turned(plain: Prediction, turned: Prediction) -> tuple[Prediction, Tensor]:
     """Per frame, the prediction of the plain or of the turned view, whichever has the smaller latent variance
     (summed over x, y, z); a turned one's quaternion turned back by HALF_TURN_Z. Returns (prediction, (N,) bool:
-    the turned view was chosen). Both need the GP's variances (stage 2): ValueError otherwise."""
+    the turned view was chosen). Both need the GP's variances (stage 2): ModelError otherwise."""
     if plain.latent_variance is None or turned.latent_variance is None or plain.variance is None \
             or turned.variance is None:
-        raise ValueError("the turned choice needs the GP's variances (a stage-2 model)")
+        raise ModelError("the turned choice needs the GP's variances: expected a stage-2 model, found none")
     pick = turned.latent_variance.sum(-1) < plain.latent_variance.sum(-1)
     col = pick[:, None]
     q = turned.quaternion
