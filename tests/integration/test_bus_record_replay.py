@@ -167,11 +167,16 @@ def test_services_started_before_and_after_the_router_connect(tmp_path: Path) ->
     try:
         pub = publisher(port, 50)  # started after the router
         assert pub.wait(60) == 0, pub.output()
-        time.sleep(0.5)
-        status = hyloc("status", "--window", "1", port=port)
-        assert status.wait(30) == 0
-        assert "robot0/recorder" in status.output()
-        assert "subscribes hyloc/**" in status.output()  # its hyloc/@info answer
+        # The recorder's token and @info answer reach `status` once its retry loop has linked it to the
+        # router: on a loaded machine that can take longer than one report's 1-s queries, so ask again.
+        deadline, seen = time.monotonic() + 20.0, ""
+        while time.monotonic() < deadline:
+            status = hyloc("status", "--window", "0.5", port=port)
+            assert status.wait(30) == 0, status.output()
+            seen = status.output()
+            if "robot0/recorder" in seen and "subscribes hyloc/**" in seen:  # token and its hyloc/@info answer
+                break
+        assert "robot0/recorder" in seen and "subscribes hyloc/**" in seen, seen
         assert early.stop(signal.SIGINT) == 0
     finally:
         early.kill()
