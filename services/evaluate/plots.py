@@ -27,13 +27,17 @@ def _axes(width_in: float = 7.5) -> tuple[Any, Any]:
 
 
 def _save(fig: Any, ax: Any, path: Path, title: str, legend_size: float | None = 8,
-          grid_axis: str = "both") -> Path:
-    """The common finish of every figure here: title, light grid, legend, PNG at 110 dpi; closes it."""
+          grid_axis: str = "both", empty_note: str = "nothing to draw") -> Path:
+    """The common finish of every figure here: title, light grid, legend, PNG at 110 dpi; closes it. A figure
+    with nothing drawn (e.g. a partial Table II with no success yet) says so on its face instead of a legend."""
     import matplotlib.pyplot as plt
 
     ax.set_title(title)
     ax.grid(alpha=0.3, axis=grid_axis)
-    ax.legend(**({} if legend_size is None else {"fontsize": legend_size}))
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**({} if legend_size is None else {"fontsize": legend_size}))
+    else:
+        ax.text(0.5, 0.5, empty_note, transform=ax.transAxes, ha="center", va="center", color="grey")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -97,7 +101,7 @@ def time_per_session_png(outcomes: Sequence[Outcome], methods: Sequence[str], da
     ax.set_xticks(range(len(dates)), list(dates), rotation=30)
     ax.set_yscale("log")
     ax.set_ylabel("CPU time to localise (s)")
-    return _save(fig, ax, path, title, grid_axis="y")
+    return _save(fig, ax, path, title, grid_axis="y", empty_note="no attempt localised")
 
 
 def time_cdf_png(outcomes: Sequence[Outcome], methods: Sequence[str], path: Path, title: str,
@@ -117,4 +121,4 @@ def time_cdf_png(outcomes: Sequence[Outcome], methods: Sequence[str], path: Path
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("CPU time to localise (s)")
     ax.set_ylabel("share of attempts")
-    return _save(fig, ax, path, title)
+    return _save(fig, ax, path, title, empty_note="no attempt localised")
