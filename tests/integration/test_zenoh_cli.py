@@ -63,6 +63,11 @@ def test_zenoh_cli_decodes_a_running_pipeline(tmp_path: Path) -> None:
             assert rep.wait(60) == 0, rep.output()
             sub.wait_for("PoseEstimate/1", timeout=20)
             bev_line = sub.wait_for(f"BevImage/1 #{N_SCANS - 1} ", timeout=20)
+            # the replayer's and bev's samples come over different links in no set order, and the big clouds
+            # take the subscriber longest to print: wait for the last of every key counted below (seq per key)
+            for last in (f"hyloc/robot0/lidar/points PointCloud/1 #{N_SCANS - 1} ",
+                         f"hyloc/robot0/ground_truth PoseStamped/1 #{N_SCANS - 1} ", "state finished"):
+                sub.wait_for(last, timeout=20)
 
             alive = zenoh_once(port, "liveliness", "get", "-k", topics.ALIVE_ALL, "-t", "3")
             info = zenoh_once(port, "get", "-s", topics.INFO_ALL, "--decoder", "hyloc")
