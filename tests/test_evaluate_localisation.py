@@ -6,7 +6,8 @@ kidnap jumps far enough, drawn from the seed alone)."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, ClassVar, cast
@@ -236,6 +237,26 @@ def fake_outcome(rng: np.random.Generator, i: int, method: str, session: str, ki
                    time_to_localised_s=float(rng.exponential(1.0)) if loc else None,
                    false_localised=bool(rng.random() < 0.1), false_localised_updates=0,
                    tracking_error_m=float(rng.exponential(0.1)) if ok else None, **kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("any_success", [True, False], ids=["some", "none"])
+def test_table2_figures_are_written_without_warnings(tmp_path: Path, any_success: bool) -> None:
+    """With successes the figures carry a legend; with none (a partial table) they say so on their face, not
+    through matplotlib's empty-legend warning."""
+    from services.evaluate.plots import time_cdf_png, time_per_session_png
+
+    rng = np.random.default_rng(5)
+    dates = ["2012-02-12", "2012-04-29"]
+    outs = [fake_outcome(rng, i, m, dates[i % 2]) for m in ("gp", "sc") for i in range(8)]
+    if not any_success:
+        outs = [replace(o, success=False, held=False, updates_to_success=None, time_s=None) for o in outs]
+    assert any(o.success for o in outs) == any_success
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. matplotlib's "No artists with labels found to put in legend"
+        paths = [time_per_session_png(outs, ["gp", "sc"], dates, tmp_path / "per_session.png", "t"),
+                 time_cdf_png(outs, ["gp", "sc"], tmp_path / "cdf.png", "t", success_m=0.75)]
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_aggregation_equals_a_slow_reference() -> None:
