@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from common.geometry import euler_to_matrix, invert_transform, make_transform, rotation_angle
 from common.nclt import NcltSession
 from common.ndt_map import NdtMap
-from services.mcl.config import MclConfig
+from services.mcl.config import LookalikeConfig, MclConfig
 from services.mcl.core import NdtMcl
 from services.mcl.seeding import PosePrior, uniform_particles
 from tests.mcl_fixtures import TinySim, make_tiny_sim, sim_available
@@ -123,18 +124,19 @@ def test_fixed_seeds_10m_off_localise_within_140_updates_in_19_of_20(ndt_map: Nd
 
 class ScoredCounter:
     """Counts the particles the filter really weighs, independently of what it reports: a spy on the D2D
-    kernel that sums the particles of every call made with the full scan (the screening of seed candidates
-    runs on a smaller cell subset and is not counted)."""
+    kernel that sums the particles of every call made while weighing (NdtMcl._weigh; the screening of seed
+    candidates and the look-alike check score poses too, and are not counted)."""
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        import sys
+
         import services.mcl.core as core
 
         self.calls: list[int] = []
         real = core.score_particles
-        screen_cells = MclConfig().seed_screen_cells
 
         def spy(R, t, soa, *args, **kwargs):  # type: ignore[no-untyped-def]
-            if soa.shape[1] != screen_cells:
+            if sys._getframe(2).f_code.co_name == "_weigh":  # kernel <- NdtMcl._score <- NdtMcl._weigh
                 self.calls.append(len(t))
             return real(R, t, soa, *args, **kwargs)
 
@@ -346,25 +348,47 @@ def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: Ndt
     T0 = winter.T_map_base[start]
     T_behind = make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0])
 
-    def run(prior_sigma: float) -> list[tuple[str, float]]:
-        rng = np.random.default_rng(start)
-        # the score floor and confirm_sharp off, the estimate by the heaviest particle: the agreement alone decides
-        cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=prior_sigma, confirm_sharp=False,
-                        mode_keep=False)
-        mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
-        mcl.reset(PosePrior.from_pose(T_behind, np.diag([0.01, 0.01, 0.0025]), np.diag([1e-5, 1e-5, 1e-4]), 0))
-        out = []
-        for k in range(start, start + 40):
-            s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
-            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
-            out.append((est.status, winter.error(est.T_map_base, k)[0]))  # type: ignore[arg-type]
-        return out
+    # the score floor, confirm_sharp and the look-alike check off, the estimate by the heaviest particle: the
+    # agreement alone decides
+    without = run_behind(ndt_map, winter, start, T_behind, prior_sigma=0.0, lookalike_m=0.0)
+    assert sum(st == "localised" and e > 15.0 for st, e, _ in without) >= 20  # the look-alike is trusted
+    gated = run_behind(ndt_map, winter, start, T_behind, prior_sigma=1.75, lookalike_m=0.0)
+    assert not [(i, round(e, 1)) for i, (st, e, _) in enumerate(gated) if st == "localised" and e > 0.75]
+    assert sum(st == "localised" for st, _, _ in gated[20:]) >= 15  # and it localised at the truth
 
-    without = run(0.0)
-    assert sum(st == "localised" and e > 15.0 for st, e in without) >= 20  # the look-alike is trusted
-    gated = run(1.75)
-    assert not [(i, round(e, 1)) for i, (st, e) in enumerate(gated) if st == "localised" and e > 0.75]
-    assert sum(st == "localised" for st, _ in gated[20:]) >= 15  # and it localised at the truth
+
+def run_behind(ndt_map: NdtMap, winter: Drive, start: int, T_start: NDArray[np.float64], prior_sigma: float,
+               lookalike_m: float) -> list[tuple[str, float, float]]:
+    """40 updates of a `fixed` filter started as a tight set at T_start, seeds 10 m around the truth; the score
+    floor and confirm_sharp off, the estimate by the heaviest particle. (status, error m, lookalike_margin)."""
+    rng = np.random.default_rng(start)
+    cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=prior_sigma, confirm_sharp=False,
+                    mode_keep=False, lookalike=LookalikeConfig(radius_m=lookalike_m))
+    mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
+    mcl.reset(PosePrior.from_pose(T_start, np.diag([0.01, 0.01, 0.0025]), np.diag([1e-5, 1e-5, 1e-4]), 0))
+    out = []
+    for k in range(start, start + 40):
+        s = noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI)
+        est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+        out.append((est.status, winter.error(est.T_map_base, k)[0], est.lookalike_margin))  # type: ignore[arg-type]
+    return out
+
+
+def test_the_look_alike_check_refuses_a_tight_lock_20_m_off_and_moves_to_the_truth(ndt_map: NdtMap,
+                                                                                   winter: Drive) -> None:
+    """The same tight look-alike 20 m behind, System 1's agreement gate off: the look-alike check finds the
+    truth scoring better at the declaration, refuses it and moves the set there; nothing wrong is declared and
+    the filter is localised at the truth from then on, within a few updates."""
+    start = 160
+    T0 = winter.T_map_base[start]
+    T_behind = make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0])
+    checked = run_behind(ndt_map, winter, start, T_behind, prior_sigma=0.0, lookalike_m=40.0)
+    assert not [(i, round(e, 1)) for i, (st, e, _) in enumerate(checked) if st == "localised" and e > 0.75]
+    refused = [i for i, (_, _, m) in enumerate(checked) if m > LookalikeConfig().margin]
+    assert refused and refused[0] < 10, refused  # refused at its first declaration
+    first_right = next(i for i, (st, e, _) in enumerate(checked) if st == "localised" and e < 0.75)
+    assert first_right < refused[0] + 8
+    assert all(st == "localised" and e < 0.75 for st, e, _ in checked[first_right:])
 
 
 def test_a_right_lock_among_unmapped_structure_is_kept_above_lost_min_score(ndt_map: NdtMap, spring: Drive) -> None:

@@ -57,6 +57,25 @@ class ScoreConfig(ServiceConfig):
     threads: int = Field(default=1, ge=1, description="numba threads of the kernel (1: the CPU-time figure)")
 
 
+class LookalikeConfig(ServiceConfig):
+    """The look-alike check before `localised` is declared (services.mcl.lookalike); hyloc's addition."""
+
+    radius_m: float = Field(
+        default=40.0, ge=0,
+        description="search the lock's pose shifted by up to this (m) for a place that explains the scan better "
+                    "(0: off). Why: on the yard a tight lock on the container row next to the true one scores "
+                    "0.06-0.16 below the true row, and nothing else tells them apart; 40 m covers two rows")
+    step_m: float = Field(default=1.0, gt=0, description="the coarse grid's step (m); smoothed by half of it")
+    coarse_cells: int = Field(default=64, ge=8, description="scan cells the coarse grid is scored on")
+    candidates: int = Field(default=8, ge=1, description="best distinct grid places refined by pattern search")
+    refine_cells: int = Field(default=128, ge=8, description="scan cells the pattern search scores on")
+    margin: float = Field(
+        default=0.03, ge=0,
+        description="a place wins when its score (fraction of the scan) beats the lock's by more than this. "
+                    "hyloc's choice, bench/RESULTS.md: on the yard the true row beat every wrong lock by >= 0.057, "
+                    "and no place beat a right lock by more than 0.015")
+
+
 class MclConfig(ServiceConfig):
     """The NDT-MCL filter (Algorithm 1 of the paper, in the order DESIGN §7 gives)."""
 
@@ -147,5 +166,6 @@ class MclConfig(ServiceConfig):
         description="lost when the best score falls below this fraction of its running value while localised")
     lost_patience: int = Field(default=3, ge=1, description="consecutive collapsed updates that mean lost")
     lost_spread_m: float = Field(default=2.0, gt=0, description="also lost when a localised set spreads past this")
+    lookalike: LookalikeConfig = Field(default_factory=LookalikeConfig)
     motion: MotionConfig = Field(default_factory=MotionConfig)
     score: ScoreConfig = Field(default_factory=ScoreConfig)

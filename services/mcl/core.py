@@ -95,7 +95,7 @@ import time
 from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -105,6 +105,7 @@ from common.geometry import make_transform, matrix_to_euler, matrix_to_quat
 from common.ndt_cells import ScanVoxeliser
 from common.ndt_map import NdtMap
 from services.mcl.config import MclConfig
+from services.mcl.lookalike import lookalike_check
 from services.mcl.motion import motion_noise_std, propagate, relative_motion
 from services.mcl.ndt_score import ScoreMap, d2d_constants, scan_soa, score_particles
 from services.mcl.resampling import effective_sample_size, low_variance_resample, normalise_log_weights
@@ -114,7 +115,7 @@ F64 = NDArray[np.float64]
 
 STATUSES = ("initialising", "converging", "localised", "lost")
 #: Phases of `update`, in `Estimate.timings_ms` (compute time, for diagnostics and bench/mcl.py).
-PHASES = ("scan_cells", "motion", "seeds", "likelihood", "estimate", "resampling")
+PHASES = ("scan_cells", "motion", "seeds", "likelihood", "estimate", "resampling", "lookalike")
 #: Once localised, the score counts as sharp (fit to set the lost reference) when its translation smoothing
 #: is at most this (m): the set has contracted to a 1σ spread of twice this.
 SHARP_SMOOTHING_M = 0.1
@@ -156,7 +157,10 @@ class Estimate:
     the dominant mode's 1σ spreads (largest position axis, yaw); mode_weight the share of the weight in
     that mode; n_scan_cells the cells scored; resampled whether the set was resampled;
     timings_ms the compute time per phase (see PHASES); prior_offset_sigma System 1's disagreement with the mode
-    (NdtMcl.prior_offset_sigma, σ; nan without priors); sharp whether the score was exact (see status).
+    (NdtMcl.prior_offset_sigma, σ; nan without priors); sharp whether the score was exact (see status);
+    lookalike_margin, on an update that would declare `localised`, how much better (fraction of the scan) the
+    best place near the lock explains the scan than the lock (nan: no check; > MclConfig.lookalike.margin: the
+    declaration was refused and the set moved there, see _check_lookalike).
     """
 
     stamp_ns: int
@@ -175,6 +179,7 @@ class Estimate:
     timings_ms: dict[str, float] = field(default_factory=dict)
     prior_offset_sigma: float = float("nan")
     sharp: bool = False
+    lookalike_margin: float = float("nan")
 
     @property
     def update_ms(self) -> float:
@@ -317,6 +322,7 @@ class NdtMcl:
         self.orientation_cov = np.diag(cfg.orientation_var)
         self.updates = 0  # counters survive resets
         self.seedless_updates = 0  # gp/fixed updates that had no seed
+        self.lookalike_moves = 0  # declarations a better place nearby refused (the set moved there)
         self.counters = MclCounters()
         self._last_stamp_ns: int | None = None  # of the last update: the stream's order, across resets
         self._clear()
@@ -427,12 +433,42 @@ class NdtMcl:
         self._last_spread = (mode.spread_m, float(np.sqrt(max(mode.covariance[5, 5], 0.0))))
         sharp = scan.smoothing_m <= SHARP_SMOOTHING_M
         offset = self.prior_offset_sigma(mode.T_map_base, np.asarray(T_odom_base, float))
+        before = self.status
         self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset)
+        margin = float("nan")
+        if self.status == "localised" and before != "localised":  # a declaration: it must pass the check
+            with clock("lookalike"):
+                mode, margin = self._check_lookalike(scan, mode, weighed.best, np.asarray(T_odom_base, float))
         return Estimate(stamp_ns=int(stamp_ns), status=self.status, T_map_base=mode.T_map_base,
                         covariance=mode.covariance, n_particles=len(weighed.t), n_eff=weighed.n_eff,
                         score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
                         mode_weight=mode.weight, n_scan_cells=scan.n_cells, resampled=resampled,
-                        n_seeds=weighed.n_seeds, timings_ms=clock.ms, prior_offset_sigma=offset, sharp=sharp)
+                        n_seeds=weighed.n_seeds, timings_ms=clock.ms, prior_offset_sigma=offset, sharp=sharp,
+                        lookalike_margin=margin)
+
+    def _check_lookalike(self, scan: ScanCells, mode: ModeEstimate, best: float,
+                         T_odom: F64) -> tuple[ModeEstimate, float]:
+        """The look-alike check of a declaration (services.mcl.lookalike, MclConfig.lookalike): when a place
+        away from the lock explains this scan better by more than the margin, the lock is not declared: the
+        set moves there rigidly (T_place · T_lock⁻¹, its spread kept) and converges on (`converging`, annealed
+        score, screened seeds), so the next declaration is tested the same way. Returns this update's mode (moved
+        if so) and the margin (the place's score − best)."""
+        cfg = self.cfg
+        res = lookalike_check(self._score, scan.soa, scan.n_cells, mode.T_map_base, best, cfg.lookalike,
+                              exclude_m=max(cfg.mode_radius_m, 2.0 * cfg.lookalike.step_m))
+        if not res.wins(cfg.lookalike):
+            return mode, res.margin
+        assert res.T_map_base is not None
+        C = res.T_map_base @ np.linalg.inv(mode.T_map_base)  # map-frame correction
+        self.R = np.einsum("ij,njk->nik", C[:3, :3], self.R)
+        self.t = self.t @ C[:3, :3].T + C[:3, 3]
+        self.status = "converging"
+        self._tracking = self._proven = False
+        self._ref_score = None
+        self._collapsed = self._tight = 0
+        self._last_mode = (C @ mode.T_map_base, T_odom)
+        self.lookalike_moves += 1
+        return replace(mode, T_map_base=C @ mode.T_map_base), res.margin
 
     def _check_input(self, stamp_ns: int, T_odom_base: F64, points_base: NDArray[np.floating]) -> None:
         """Refuse a stale scan or a bad odometry pose before anything changes; note a time jump backwards

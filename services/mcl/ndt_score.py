@@ -255,6 +255,14 @@ def scan_soa(means: F64, covs6: F64, trans_std: float = 0.0, rot_std: float = 0.
     return sc
 
 
+def resmoothed(sc: F32, trans_std: float, rot_std: float) -> F32:
+    """The same scan cells (10, C) with another smoothing (row 9, see scan_soa): a new array, sc untouched."""
+    out = np.array(sc, np.float32, order="C", copy=True)
+    u2 = np.einsum("ij,ij->j", sc[0:3].astype(np.float64), sc[0:3].astype(np.float64))
+    out[9] = trans_std**2 + rot_std**2 * u2
+    return out
+
+
 def score_particles(R: F64, t: F64, sc: F32, smap: ScoreMap, d1: float, d2: float, threads: int = 1,
                     out: F64 | None = None) -> F64:
     """D2D scores (P,) f8 of particles T_map_base = (R (P, 3, 3), t (P, 3)) for scan cells `sc` (10, C).

@@ -1,0 +1,125 @@
+"""The look-alike check: before a lock is declared `localised`, search the ground around it for a pose that
+explains the same scan better.
+
+Why: among repeated structure (the yard's container rows, 21 m apart) the filter can converge on a look-alike
+row, tight and with a good score, and System 1's vote (its errors are as large as the row spacing) cannot tell
+the rows apart. The scan can: containers move between sessions and rows end differently, so at the true row the
+exact score is higher (on the yard's wrong declarations by 0.06–0.16 of the scan, bench/RESULTS.md). The filter
+never sees that, because once tight its particles only cover the look-alike. So the declaring update scores the
+lock's pose shifted over a grid of offsets (a coarse, smoothed score on a few cells), refines the best places by
+a deterministic pattern search and compares the best one's score with the lock's on the update's own cells and
+smoothing. A place more than `margin` better wins: the lock is not declared, and the set moves there.
+
+Deterministic on purpose: it draws no random numbers (cells are taken evenly from the update's, the grid and the
+pattern are fixed), so a filter whose declarations all pass behaves exactly as without the check.
+
+    check = lookalike_check(score, soa, n_cells, T_lock, best, cfg.lookalike)   # -> LookalikeResult
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from common.geometry import make_transform
+from services.mcl.config import LookalikeConfig
+from services.mcl.ndt_score import resmoothed
+
+F64 = NDArray[np.float64]
+#: score(R (P, 3, 3), t (P, 3), soa (10, C), C) -> (P,) normalised scores (NdtMcl._score)
+ScoreFn = Callable[[F64, F64, NDArray[np.float32], int], F64]
+
+#: the pattern search's rounds: step in x, y (m), z (m), yaw (rad), and the smoothing the round scores with
+#: (translation m, rotation rad): coarse and smoothed first, so a grid pose within ~1 m climbs into the basin
+PATTERN_ROUNDS = ((0.5, 0.2, np.radians(2.0), 0.5, 0.03),
+                  (0.25, 0.1, np.radians(1.0), 0.25, 0.015),
+                  (0.12, 0.05, np.radians(0.5), 0.12, 0.008),
+                  (0.06, 0.03, np.radians(0.25), 0.0, 0.0))
+_STENCIL = np.stack(np.meshgrid(*([np.array([-1.0, 0.0, 1.0])] * 4), indexing="ij"), -1).reshape(-1, 4)  # (81, 4)
+
+
+@dataclass(frozen=True, eq=False)
+class LookalikeResult:
+    """The best place found away from the lock: T_map_base (4, 4) (None: none searched), its score on the
+    update's cells (the lock's `best` is on the same), and the margin score − best."""
+
+    T_map_base: F64 | None
+    score: float
+    margin: float
+
+    def wins(self, cfg: LookalikeConfig) -> bool:
+        return self.T_map_base is not None and self.margin > cfg.margin
+
+
+def _yaw(a: F64) -> F64:
+    """Rotations (P, 3, 3) about z by angles a (P,) rad."""
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros((len(a), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def grid_offsets(cfg: LookalikeConfig, exclude_m: float) -> F64:
+    """The x/y offsets (G, 2) m of the coarse search: a square grid of cfg.step_m within cfg.radius_m, without
+    the lock's own basin (|offset| <= exclude_m)."""
+    g = np.arange(-cfg.radius_m, cfg.radius_m + 1e-9, cfg.step_m)
+    xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    r2 = np.einsum("ij,ij->i", xy, xy)
+    return xy[(r2 <= cfg.radius_m**2) & (r2 > exclude_m**2)]
+
+
+def _distinct_best(xy: F64, s: F64, k: int, apart_m: float) -> NDArray[np.intp]:
+    """Indices of up to k best-scoring offsets, one per apart_m × apart_m square (a cheap non-maximum
+    suppression: neighbours of one peak share its square or the next)."""
+    order = np.argsort(-s, kind="stable")
+    cells = np.floor(xy[order] / apart_m).astype(np.int64)
+    _, first = np.unique(cells, axis=0, return_index=True)  # the best offset of each square
+    return order[np.sort(first)[:k]]
+
+
+def _even_subset(soa: NDArray[np.float32], n_cells: int, m: int) -> NDArray[np.float32]:
+    """m of the cells taken evenly (the update's cells are already a random draw): no random numbers."""
+    if m >= n_cells:
+        return soa[:, :n_cells]
+    return np.ascontiguousarray(soa[:, np.linspace(0, n_cells - 1, m).astype(np.intp)])
+
+
+def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lock: F64, best: float,
+                    cfg: LookalikeConfig, exclude_m: float) -> LookalikeResult:
+    """Search within cfg.radius_m of the lock T_lock (4, 4) for a pose that explains the scan (cells `soa`
+    (10, C) as the update scored them, its best particle scoring `best`) better. Places within exclude_m of the
+    lock are its own basin, not a look-alike. Returns the best refined place beyond exclude_m."""
+    if cfg.radius_m <= 0 or n_cells == 0:
+        return LookalikeResult(None, float("nan"), float("nan"))
+    # 1. coarse: the lock's attitude shifted over the grid, smoothed by half a step, on a few cells
+    xy = grid_offsets(cfg, exclude_m)
+    if len(xy) == 0:
+        return LookalikeResult(None, float("nan"), float("nan"))
+    coarse = resmoothed(_even_subset(soa, n_cells, cfg.coarse_cells), max(0.5 * cfg.step_m, 0.3), 0.03)
+    t = T_lock[:3, 3] + np.column_stack([xy, np.zeros(len(xy))])
+    R = np.broadcast_to(T_lock[:3, :3], (len(xy), 3, 3))
+    s = score(np.ascontiguousarray(R), t, coarse, coarse.shape[1])
+    picks = _distinct_best(xy, s, cfg.candidates, 3.0)
+    # 2. refine every pick at once: a 3⁴ pattern (x, y, z, yaw) around each, steps and smoothing shrinking
+    fine = _even_subset(soa, n_cells, cfg.refine_cells)
+    k = len(picks)
+    pos, yaw = t[picks].copy(), np.zeros(k)
+    for sx, sz, sa, st, sr in PATTERN_ROUNDS:
+        step = _STENCIL * np.array([sx, sx, sz, sa])
+        p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
+        a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
+        cells = resmoothed(fine, st, sr)
+        sc = score(_yaw(a) @ T_lock[:3, :3], p, cells, cells.shape[1]).reshape(k, len(step))
+        j = np.argmax(sc, axis=1)
+        pos, yaw = p.reshape(k, -1, 3)[np.arange(k), j], a.reshape(k, -1)[np.arange(k), j]
+    # 3. the refined places on the update's own cells and smoothing (where `best` was scored), away from the lock
+    Rk = _yaw(yaw) @ T_lock[:3, :3]
+    final = score(Rk, pos, soa, n_cells)
+    away = np.linalg.norm(pos[:, :2] - T_lock[:2, 3], axis=1) > exclude_m
+    if not away.any():
+        return LookalikeResult(None, float("nan"), float("nan"))
+    i = int(np.flatnonzero(away)[np.argmax(final[away])])
+    return LookalikeResult(make_transform(Rk[i], pos[i]), float(final[i]), float(final[i] - best))
