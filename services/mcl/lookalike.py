@@ -87,6 +87,23 @@ def _even_subset(soa: NDArray[np.float32], n_cells: int, m: int) -> NDArray[np.f
     return np.ascontiguousarray(soa[:, np.linspace(0, n_cells - 1, m).astype(np.intp)])
 
 
+def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64) -> tuple[F64, F64]:
+    """Refine places (K, 3) of attitude R0 (3, 3) at once: each round moves every place to the best of the 3⁴
+    pattern (x, y, z, yaw) around it (itself included; the first on ties), steps and smoothing shrinking
+    (PATTERN_ROUNDS). Returns the positions (K, 3) and yaw offsets (K,) rad (the attitudes are Rz(yaw) R0)."""
+    k = len(pos)
+    pos, yaw = np.array(pos, float), np.zeros(k)
+    rows = np.arange(k)
+    for sx, sz, sa, st, sr in PATTERN_ROUNDS:
+        step = _STENCIL * np.array([sx, sx, sz, sa])
+        p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
+        a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
+        cells = resmoothed(soa, st, sr)
+        j = np.argmax(score(_yaw(a) @ R0, p, cells, cells.shape[1]).reshape(k, len(step)), axis=1)
+        pos, yaw = p.reshape(k, -1, 3)[rows, j], a.reshape(k, -1)[rows, j]
+    return pos, yaw
+
+
 def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lock: F64, best: float,
                     cfg: LookalikeConfig, exclude_m: float) -> LookalikeResult:
     """Search within cfg.radius_m of the lock T_lock (4, 4) for a pose that explains the scan (cells `soa`
@@ -103,18 +120,8 @@ def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lo
     R = np.broadcast_to(T_lock[:3, :3], (len(xy), 3, 3))
     s = score(np.ascontiguousarray(R), t, coarse, coarse.shape[1])
     picks = _distinct_best(xy, s, cfg.candidates, 3.0)
-    # 2. refine every pick at once: a 3⁴ pattern (x, y, z, yaw) around each, steps and smoothing shrinking
-    fine = _even_subset(soa, n_cells, cfg.refine_cells)
-    k = len(picks)
-    pos, yaw = t[picks].copy(), np.zeros(k)
-    for sx, sz, sa, st, sr in PATTERN_ROUNDS:
-        step = _STENCIL * np.array([sx, sx, sz, sa])
-        p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
-        a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
-        cells = resmoothed(fine, st, sr)
-        sc = score(_yaw(a) @ T_lock[:3, :3], p, cells, cells.shape[1]).reshape(k, len(step))
-        j = np.argmax(sc, axis=1)
-        pos, yaw = p.reshape(k, -1, 3)[np.arange(k), j], a.reshape(k, -1)[np.arange(k), j]
+    # 2. refine every pick at once
+    pos, yaw = pattern_search(score, _even_subset(soa, n_cells, cfg.refine_cells), T_lock[:3, :3], t[picks])
     # 3. the refined places on the update's own cells and smoothing (where `best` was scored), away from the lock
     Rk = _yaw(yaw) @ T_lock[:3, :3]
     final = score(Rk, pos, soa, n_cells)

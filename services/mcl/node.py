@@ -141,6 +141,10 @@ class MclNode:
             return None
         self.updates += 1
         self.status_counts[est.status] = self.status_counts.get(est.status, 0) + 1
+        if est.lookalike_margin > self.cfg.filter.lookalike.margin:
+            log.info("scan %d: a look-alike refused: a place near the lock explains the scan %.2f better; "
+                     "not declared localised, the set moved there (%d so far)", t, est.lookalike_margin,
+                     self.core.lookalike_moves)
         self.pub_pose.publish(estimate_message(est, t))
         if est.T_map_base is not None:
             T_map_odom = est.T_map_base @ invert_transform(T_odom)
@@ -160,7 +164,7 @@ class MclNode:
     def summary(self) -> str:
         c = self.core.counters
         return (self.bus.stats.summary("mcl") + "; "
-                f"{self.updates} updates {self.status_counts}, "
+                f"{self.updates} updates {self.status_counts}, {self.core.lookalike_moves} look-alikes refused, "
                 f"{self.odom.scans_without_odometry} scans without odometry, "
                 f"{self.seeds_of_other_world} seeds of another world; bad input: {c.stale_scans} stale scans, "
                 f"{c.rejected_odometry} refused odometry poses, {c.empty_scans} empty scans, "
