@@ -70,7 +70,12 @@ bench/RESULTS.md; each an MclConfig option):
 - a lower floor to keep than to declare (lost_min_score): a right lock on a route the map saw only in part
   scores 0.40-0.46 exact, under the declaring floor; the kidnap is the relative fall's job;
 - mode_keep: the estimate follows the heavier of the heaviest particle's mode and the last estimate's mode
-  carried by odometry, so one fresh seed on a look-alike does not move the published pose for an update.
+  carried by odometry, so one fresh seed on a look-alike does not move the published pose for an update;
+- the look-alike check (lookalike, services.mcl.lookalike): the update that would declare `localised` first
+  searches within 40 m of the lock for a place that explains the same scan better; if one does by more than
+  the margin, nothing is declared and the set moves there rigidly (it converges on and is tested again). Where
+  System 1's errors are as large as the spacing of repeated structure, its vote cannot tell the yard's rows
+  apart; the scan can (containers moved, rows end differently), but a tight set only ever scores its own row.
 Lost triggers re-seeding: in `gp`/`fixed` the next update starts from its seed alone; `uniform`
 re-initialises over the explored positions; `pose` goes on converging from its set (nothing to re-seed
 from) until `reset`.
