@@ -74,6 +74,14 @@ class LookalikeConfig(ServiceConfig):
         description="a place wins when its score (fraction of the scan) beats the lock's by more than this. "
                     "hyloc's choice, bench/RESULTS.md: on the yard the true row beat every wrong lock by >= 0.057, "
                     "and no place beat a right lock by more than 0.015")
+    lead: float = Field(
+        default=0.03, ge=0,
+        description="declare only when the lock beats every place within the radius by more than this; a "
+                    "place nearly as good (within lead) withholds the declaration until a later check. Why: on "
+                    "the yard a lock on a row 40-230 m off, beyond the radius, still has rows around it scoring "
+                    "within 0.025 of it, while right locks led by 0.14 (median)")
+    recheck_after: int = Field(default=5, ge=1,
+                               description="updates an ambiguous candidate waits before it is checked again")
 
 
 class MclConfig(ServiceConfig):

@@ -73,7 +73,8 @@ bench/RESULTS.md; each an MclConfig option):
   carried by odometry, so one fresh seed on a look-alike does not move the published pose for an update;
 - the look-alike check (lookalike, services.mcl.lookalike): the update that would declare `localised` first
   searches within 40 m of the lock for a place that explains the same scan better; if one does by more than
-  the margin, nothing is declared and the set moves there rigidly (it converges on and is tested again). Where
+  the margin, nothing is declared and the set moves there rigidly (it converges on and is tested again); if
+  one comes within `lead` of the lock, the declaration waits for a decisive check on a later scan. Where
   System 1's errors are as large as the spacing of repeated structure, its vote cannot tell the yard's rows
   apart; the scan can (containers moved, rows end differently), but a tight set only ever scores its own row.
 Lost triggers re-seeding: in `gp`/`fixed` the next update starts from its seed alone; `uniform`
@@ -165,7 +166,8 @@ class Estimate:
     (NdtMcl.prior_offset_sigma, σ; nan without priors); sharp whether the score was exact (see status);
     lookalike_margin, on an update that would declare `localised`, how much better (fraction of the scan) the
     best place near the lock explains the scan than the lock (nan: no check; > MclConfig.lookalike.margin: the
-    declaration was refused and the set moved there, see _check_lookalike).
+    declaration was refused and the set moved there; >= −lookalike.lead: withheld as ambiguous; see
+    _check_lookalike).
     """
 
     stamp_ns: int
@@ -328,6 +330,7 @@ class NdtMcl:
         self.updates = 0  # counters survive resets
         self.seedless_updates = 0  # gp/fixed updates that had no seed
         self.lookalike_moves = 0  # declarations a better place nearby refused (the set moved there)
+        self.lookalike_deferred = 0  # declarations withheld as ambiguous (a place nearly as good nearby)
         self.counters = MclCounters()
         self._last_stamp_ns: int | None = None  # of the last update: the stream's order, across resets
         self._clear()
@@ -353,6 +356,7 @@ class NdtMcl:
         self._reseed = False
         self._n_target = self.cfg.n_sys2
         self._disagree = 0
+        self._lookalike_next = 0  # updates (count) before which a declaration is withheld (an ambiguous check)
         self._last_mode: tuple[F64, F64] | None = None  # (T_map_base, T_odom_base) of the last estimate
         # System 1's recent priors: (T_odom_base (4, 4) at their scan, x/y position (2,) in map, the (2, 2)
         # whitening L⁻¹ of the x/y covariance seeds are drawn with); for the agreement test (prior_offset_sigma)
@@ -442,8 +446,13 @@ class NdtMcl:
         self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset)
         margin = float("nan")
         if self.status == "localised" and before != "localised":  # a declaration: it must pass the check
-            with clock("lookalike"):
-                mode, margin = self._check_lookalike(scan, mode, weighed.best, np.asarray(T_odom_base, float))
+            if self.updates < self._lookalike_next:  # ambiguous at the last check: withheld until the next
+                self.status = "converging"
+            else:
+                with clock("lookalike"):
+                    mode, margin = self._check_lookalike(scan, mode, weighed.best, np.asarray(T_odom_base, float))
+        if not self._tracking:  # the candidate is gone: the next one is checked at its first declaration
+            self._lookalike_next = 0
         return Estimate(stamp_ns=int(stamp_ns), status=self.status, T_map_base=mode.T_map_base,
                         covariance=mode.covariance, n_particles=len(weighed.t), n_eff=weighed.n_eff,
                         score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
@@ -453,15 +462,26 @@ class NdtMcl:
 
     def _check_lookalike(self, scan: ScanCells, mode: ModeEstimate, best: float,
                          T_odom: F64) -> tuple[ModeEstimate, float]:
-        """The look-alike check of a declaration (services.mcl.lookalike, MclConfig.lookalike): when a place
-        away from the lock explains this scan better by more than the margin, the lock is not declared: the
-        set moves there rigidly (T_place · T_lock⁻¹, its spread kept) and converges on (`converging`, annealed
-        score, screened seeds), so the next declaration is tested the same way. Returns this update's mode (moved
-        if so) and the margin (the place's score − best)."""
+        """The look-alike check of a declaration (services.mcl.lookalike, MclConfig.lookalike), by the margin m
+        = the best place's score − the lock's on this scan:
+        - m > margin: a place away from the lock explains the scan better. The lock is not declared; the set
+          moves there rigidly (T_place · T_lock⁻¹, its spread kept) and converges on (`converging`, annealed
+          score, screened seeds), so its declaration is tested the same way;
+        - −lead <= m <= margin: ambiguous (a place nearly as good: repeated structure, where a far look-alike
+          lock has look-alikes of its own around it). Not declared yet: the candidate stays on probation and is
+          checked again, on another scan, after recheck_after updates;
+        - m < −lead: the lock leads every place within the radius: declared.
+        Returns this update's mode (moved if so) and m."""
         cfg = self.cfg
-        res = lookalike_check(self._score, scan.soa, scan.n_cells, mode.T_map_base, best, cfg.lookalike,
-                              exclude_m=max(cfg.mode_radius_m, 2.0 * cfg.lookalike.step_m))
-        if not res.wins(cfg.lookalike):
+        la = cfg.lookalike
+        res = lookalike_check(self._score, scan.soa, scan.n_cells, mode.T_map_base, best, la,
+                              exclude_m=max(cfg.mode_radius_m, 2.0 * la.step_m))
+        if res.T_map_base is None or res.margin < -la.lead:
+            return mode, res.margin
+        if not res.wins(la):
+            self.status = "converging"
+            self._lookalike_next = self.updates + la.recheck_after
+            self.lookalike_deferred += 1
             return mode, res.margin
         assert res.T_map_base is not None
         C = res.T_map_base @ np.linalg.inv(mode.T_map_base)  # map-frame correction
