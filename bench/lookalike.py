@@ -97,8 +97,9 @@ def main() -> int:
         print(f"look-alike check on {len(m)} scans of {a.data.name}: {out['check_ms_median']:.1f} ms median "
               f"(p95 {out['check_ms_p95']:.1f}) against one converging update {out['update_ms_median']:.1f} ms "
               f"(x{out['check_per_update']:.2f})")
-        print(f"margin at the truth: median {out['margin_at_truth_median']:+.3f}, p99 {out['margin_at_truth_p99']:+.3f},"
-              f" max {out['margin_at_truth_max']:+.3f}; over the threshold {cfg.lookalike.margin}: "
+        print(f"margin at the truth: median {out['margin_at_truth_median']:+.3f}, "
+              f"p99 {out['margin_at_truth_p99']:+.3f}, max {out['margin_at_truth_max']:+.3f}; "
+              f"over the threshold {cfg.lookalike.margin}: "
               f"{100 * out['would_refuse_right_lock']:.1f} % of scans")
         for d, v in out["per_session_max_margin"].items():
             print(f"  {d}: max margin {v:+.3f}")

@@ -491,3 +491,80 @@ def test_prior_keep_loses_a_lock_on_a_look_alike_system_1_disagrees_with(ndt_map
     lost_at = st.index("lost")
     assert not [(i, round(e, 1)) for i, (s, e) in enumerate(zip(st, er, strict=True))
                 if i > lost_at and s == "localised" and e > 0.75]
+
+
+def run_seeded(ndt_map: NdtMap, d: Drive, cfg: MclConfig, start: int = 20,
+               n: int = 60) -> list[tuple[str, NDArray[np.float64] | None, float]]:
+    """n updates of a filter from seeds 10 m around the truth (new noise per scan, the same for every config):
+    (status, published pose, lookalike_margin) per update."""
+    rng = np.random.default_rng(start)
+    mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
+    out = []
+    for k in range(start, start + n):
+        est = mcl.update(d.scans[k], int(d.stamps_ns[k]), d.T_odom_base[k],
+                         noisy_seed(d, k, rng, 10.0, FIXED_POS, FIXED_ORI))
+        out.append((est.status, est.T_map_base, est.lookalike_margin))
+    return out
+
+
+def test_a_decisive_look_alike_check_changes_nothing(ndt_map: NdtMap, winter: Drive) -> None:
+    """Where every declaration's lock leads the places around it (the tiny world has no look-alikes), the
+    filter with the check equals the filter without it, status for status and pose for pose: the check draws
+    no random numbers and leaves the set alone."""
+    on = run_seeded(ndt_map, winter, MclConfig(init="fixed"))
+    off = run_seeded(ndt_map, winter, MclConfig(init="fixed", lookalike=LookalikeConfig(radius_m=0.0)))
+    checks = [m for _, _, m in on if np.isfinite(m)]
+    assert checks and max(checks) < -LookalikeConfig().lead  # it ran, and every check was decisive
+    assert [s for s, _, _ in on] == [s for s, _, _ in off]
+    assert "localised" in [s for s, _, _ in on]
+    for (_, a, _), (_, b, _) in zip(on, off, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            np.testing.assert_array_equal(a, b)
+
+
+def test_an_ambiguous_check_withholds_the_declaration_and_is_repeated_every_recheck_after(
+        ndt_map: NdtMap, winter: Drive, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The search replaced by one that always finds a place as good as the lock (an exact copy of the world
+    30 m away; the filter runs for real): `localised` is never declared, the lock is checked again every
+    recheck_after updates (not every update: 20 ms each), each withheld declaration is counted, and the set is
+    not moved. A place that wins (margin 0.2) is counted as a move instead, and the set goes to it."""
+    import services.mcl.core as core
+    from services.mcl.lookalike import LookalikeResult
+
+    calls: list[int] = []
+    gain = {"margin": 0.0}
+
+    def twin(score, soa, n_cells, T_lock, best, cfg, exclude_m):  # type: ignore[no-untyped-def]
+        calls.append(len(calls))
+        T = T_lock.copy()
+        T[0, 3] += 30.0
+        return LookalikeResult(T, best + gain["margin"], gain["margin"])
+
+    monkeypatch.setattr(core, "lookalike_check", twin)
+    cfg = MclConfig(init="fixed")
+    rng = np.random.default_rng(20)
+    mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(20))
+    checked_at, statuses, errors = [], [], []
+    for n, k in enumerate(range(20, 80)):
+        est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k],
+                         noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI))
+        statuses.append(est.status)
+        errors.append(winter.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+        if np.isfinite(est.lookalike_margin):
+            checked_at.append(n)
+    assert "localised" not in statuses
+    assert len(checked_at) >= 3 and mcl.lookalike_deferred == len(checked_at) == len(calls)
+    assert min(np.diff(checked_at)) >= cfg.lookalike.recheck_after
+    assert mcl.lookalike_moves == 0 and min(errors[checked_at[0]:]) < 0.75  # the set stayed on the truth
+    # a winning place: the set moves 30 m to it at the first declaration
+    gain["margin"] = 0.2
+    mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(20))
+    rng = np.random.default_rng(20)
+    for k in range(20, 80):
+        est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k],
+                         noisy_seed(winter, k, rng, 10.0, FIXED_POS, FIXED_ORI))
+        if mcl.lookalike_moves:
+            assert est.status == "converging" and 29.0 < winter.error(est.T_map_base, k)[0] < 31.0
+            break
+    assert mcl.lookalike_moves == 1
