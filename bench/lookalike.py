@@ -4,8 +4,8 @@ For scans drawn evenly over the test sessions of a world, at the true pose (grou
 be): the check's CPU time against one converging filter update in the same run (500 propagated + 500 seeds,
 screened, the path the declaring updates take), and its margin at the truth, the score of the best place within
 the radius minus the truth's own on the same cells. A margin over MclConfig.lookalike.margin there would refuse a
-right declaration, so its distribution is the false-refusal side of the margin's calibration (the wrong-lock
-side is Table II's false `localised`). The truth's score is the best of a small search around ground truth (as
+right declaration and one over −lead would withhold it, so its distribution is the right-lock side of their
+calibration (the wrong-lock side is Table II's false `localised`). The truth's score is the best of a small search around ground truth (as
 the converged set's best particle is), not ground truth itself, which the map's 1 m cells need not score best.
 
     .venv/bin/python bench/lookalike.py --data /tmp/yard/yard_world --map /tmp/yard/yard_map.npz [--scans 200] [--json]
@@ -88,6 +88,7 @@ def main() -> int:
         "margin_at_truth_median": float(np.median(m)), "margin_at_truth_p99": float(np.percentile(m, 99)),
         "margin_at_truth_max": float(np.max(m)),
         "would_refuse_right_lock": float(np.mean(m > cfg.lookalike.margin)),
+        "would_withhold_right_lock": float(np.mean(m >= -cfg.lookalike.lead)),
         "per_session_max_margin": {d: float(np.max(v)) for d, v in by_session.items()},
         "best_place_distance_m_median": float(np.median(found_m)) if found_m else None,
     }
@@ -100,7 +101,8 @@ def main() -> int:
         print(f"margin at the truth: median {out['margin_at_truth_median']:+.3f}, "
               f"p99 {out['margin_at_truth_p99']:+.3f}, max {out['margin_at_truth_max']:+.3f}; "
               f"over the threshold {cfg.lookalike.margin}: "
-              f"{100 * out['would_refuse_right_lock']:.1f} % of scans")
+              f"{100 * out['would_refuse_right_lock']:.1f} % of scans; ambiguous (>= -{cfg.lookalike.lead}): "
+              f"{100 * out['would_withhold_right_lock']:.1f} %")
         for d, v in out["per_session_max_margin"].items():
             print(f"  {d}: max margin {v:+.3f}")
     return 0
