@@ -5,8 +5,10 @@ be): the check's CPU time against one converging filter update in the same run (
 screened, the path the declaring updates take), and its margin at the truth, the score of the best place within
 the radius minus the truth's own on the same cells. A margin over MclConfig.lookalike.margin there would refuse a
 right declaration and one over −lead would withhold it, so its distribution is the right-lock side of their
-calibration (the wrong-lock side is Table II's false `localised`). The truth's score is the best of a small search around ground truth (as
-the converged set's best particle is), not ground truth itself, which the map's 1 m cells need not score best.
+calibration (the wrong-lock side is Table II's false `localised`). Scans where the truth scores under
+localised_min_score are left out: a lock there is never declared, so never checked (the map does not cover the
+place as the scan sees it). The truth's score is the best of a small search around ground truth (as the converged
+set's best particle is), not ground truth itself, which the map's 1 m cells need not score best.
 
     .venv/bin/python bench/lookalike.py --data /tmp/yard/yard_world --map /tmp/yard/yard_map.npz [--scans 200] [--json]
 """
@@ -48,6 +50,7 @@ def main() -> int:
     tests = load_split(None).test
     per = max(1, a.scans // len(tests))
     margins, check_ms, update_ms, found_m = [], [], [], []
+    undeclarable = 0
     by_session: dict[str, list[float]] = {}
     for date in tests:
         s = NcltSession.open(a.data, date)
@@ -68,6 +71,9 @@ def main() -> int:
             res = lookalike_check(mcl._score, soa, len(cells), T, best, cfg.lookalike,
                                   exclude_m=max(cfg.mode_radius_m, 2 * cfg.lookalike.step_m))
             check_ms.append(1e3 * (time.thread_time() - t0))
+            if best < cfg.localised_min_score:  # a lock here could not be declared: no check would run
+                undeclarable += 1
+                continue
             margins.append(res.margin)
             by_session.setdefault(date, []).append(res.margin)
             if res.T_map_base is not None:
@@ -82,6 +88,7 @@ def main() -> int:
     m = np.asarray(margins)
     out = {
         "machine": machine(), "world": str(a.data), "scans": len(m), "margin_threshold": cfg.lookalike.margin,
+        "scans_under_the_declaring_floor": undeclarable,
         "check_ms_median": float(np.median(check_ms)), "check_ms_p95": float(np.percentile(check_ms, 95)),
         "update_ms_median": float(np.median(update_ms)),
         "check_per_update": float(np.median(check_ms) / np.median(update_ms)),
@@ -95,6 +102,7 @@ def main() -> int:
     if a.json:
         print(json.dumps(out, indent=2))
     else:
+        print(f"({undeclarable} scans left out: the truth scores under localised_min_score there)")
         print(f"look-alike check on {len(m)} scans of {a.data.name}: {out['check_ms_median']:.1f} ms median "
               f"(p95 {out['check_ms_p95']:.1f}) against one converging update {out['update_ms_median']:.1f} ms "
               f"(x{out['check_per_update']:.2f})")
