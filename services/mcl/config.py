@@ -79,7 +79,7 @@ class LookalikeConfig(ServiceConfig):
         description="declare only when the lock beats every place within the radius by more than this; a "
                     "place nearly as good (within lead) withholds the declaration until a later check. Why: on "
                     "the yard a lock on a row 40-230 m off, beyond the radius, still has rows around it scoring "
-                    "within 0.025 of it, while right locks led by 0.14 (median)")
+                    "within 0.025 of it, while at the truth the lock leads by a median 0.12 (bench/lookalike.py)")
     recheck_after: int = Field(default=5, ge=1,
                                description="updates an ambiguous candidate waits before it is checked again")
 

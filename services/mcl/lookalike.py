@@ -13,7 +13,10 @@ smoothing. A place more than `margin` better wins: the lock is not declared, and
 Deterministic on purpose: it draws no random numbers (cells are taken evenly from the update's, the grid and the
 pattern are fixed), so a filter whose declarations all pass behaves exactly as without the check.
 
-    check = lookalike_check(score, soa, n_cells, T_lock, best, cfg.lookalike)   # -> LookalikeResult
+    res = lookalike_check(score, soa, n_cells, T_lock, best, cfg.lookalike, exclude_m=2.0)
+    res.wins(cfg.lookalike)  # a place better by more than the margin: res.T_map_base, res.margin
+
+(what the filter does with the margin, including withholding ambiguous declarations: NdtMcl._check_lookalike)
 """
 
 from __future__ import annotations

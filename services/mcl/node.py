@@ -165,6 +165,7 @@ class MclNode:
         c = self.core.counters
         return (self.bus.stats.summary("mcl") + "; "
                 f"{self.updates} updates {self.status_counts}, {self.core.lookalike_moves} look-alikes refused, "
+                f"{self.core.lookalike_deferred} declarations withheld as ambiguous, "
                 f"{self.odom.scans_without_odometry} scans without odometry, "
                 f"{self.seeds_of_other_world} seeds of another world; bad input: {c.stale_scans} stale scans, "
                 f"{c.rejected_odometry} refused odometry poses, {c.empty_scans} empty scans, "
