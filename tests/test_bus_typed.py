@@ -5,7 +5,6 @@ the service goes on receiving."""
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 import pytest
@@ -13,21 +12,13 @@ import pytest
 from common.bus import Bus, BusConfig, Received, TypedDecoder
 from common.geometry import Pose
 from common.messages import Odometry, PointCloud, PoseStamped
-from tests.support.procs import free_port
+from tests.support.procs import free_port, wait_until
 
 
 def odom(stamp_ns: int) -> Odometry:
     return Odometry(stamp_ns=stamp_ns, T_odom_base=Pose(np.array([stamp_ns * 1.0, 2.0, 3.0]),
                                                         np.array([0.0, 0.0, 0.0, 1.0])), covariance=None)
 
-
-def wait_until(cond, timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 @pytest.fixture

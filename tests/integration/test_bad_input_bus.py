@@ -27,7 +27,7 @@ from common.geometry import Pose
 from common.gp_checkpoint import load_checkpoint
 from common.messages import BevImage, Odometry, PointCloud, PoseEstimate, PoseSeed
 from common.recording import read_recording
-from tests.support.procs import Proc, free_port, hyloc, router
+from tests.support.procs import Proc, free_port, hyloc, router, wait_until
 
 pytestmark = pytest.mark.integration
 REG = Path(__file__).resolve().parents[2] / "recordings" / "regression"
@@ -37,14 +37,6 @@ M = TypeVar("M")
 DUPLICATE = 2  # scan index published twice
 NAN_SCAN = 4  # scan index published with NaN rows mixed in
 
-
-def wait_until(cond: Callable[[], bool], timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def at_least(sub: Subscription, n: int) -> Callable[[], bool]:

@@ -9,10 +9,20 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def wait_until(cond: Callable[[], bool], timeout: float = 5.0, step_s: float = 0.02) -> bool:
+    """Poll cond every step_s until it holds (True) or timeout seconds pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step_s)
+    return False
 
 
 def free_port() -> int:
