@@ -41,10 +41,13 @@ def main() -> int:
     ap.add_argument("--data", type=Path, required=True, help="NCLT root (simulated or real)")
     ap.add_argument("--map", type=Path, required=True, help="its NDT map (hyloc map build)")
     ap.add_argument("--scans", type=int, default=200, help="scans, spread evenly over the test sessions")
+    ap.add_argument("--radius-m", type=float, help="the search radius (default: MclConfig's)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     ndt_map = NdtMap.load(a.map)
     cfg = MclConfig(init="fixed")
+    if a.radius_m is not None:
+        cfg = cfg.model_copy(update={"lookalike": cfg.lookalike.model_copy(update={"radius_m": a.radius_m})})
     mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(0))
     rng = np.random.default_rng(1)
     tests = load_split(None).test
@@ -88,7 +91,7 @@ def main() -> int:
     m = np.asarray(margins)
     out = {
         "machine": machine(), "world": str(a.data), "scans": len(m), "margin_threshold": cfg.lookalike.margin,
-        "scans_under_the_declaring_floor": undeclarable,
+        "scans_under_the_declaring_floor": undeclarable, "radius_m": cfg.lookalike.radius_m,
         "check_ms_median": float(np.median(check_ms)), "check_ms_p95": float(np.percentile(check_ms, 95)),
         "update_ms_median": float(np.median(update_ms)),
         "check_per_update": float(np.median(check_ms) / np.median(update_ms)),

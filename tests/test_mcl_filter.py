@@ -382,7 +382,7 @@ def test_the_look_alike_check_refuses_a_tight_lock_20_m_off_and_moves_to_the_tru
     start = 160
     T0 = winter.T_map_base[start]
     T_behind = make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0])
-    checked = run_behind(ndt_map, winter, start, T_behind, prior_sigma=0.0, lookalike_m=40.0)
+    checked = run_behind(ndt_map, winter, start, T_behind, prior_sigma=0.0, lookalike_m=50.0)
     assert not [(i, round(e, 1)) for i, (st, e, _) in enumerate(checked) if st == "localised" and e > 0.75]
     refused = [i for i, (_, _, m) in enumerate(checked) if m > LookalikeConfig().margin]
     assert refused and refused[0] < 10, refused  # refused at its first declaration

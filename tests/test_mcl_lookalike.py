@@ -60,11 +60,11 @@ def test_a_better_place_a_row_away_is_found_and_wins() -> None:
 
 
 def test_a_worse_look_alike_does_not_win_and_one_beyond_the_radius_is_not_seen() -> None:
-    """A look-alike scoring less than the lock does not win; a better one 50 m away lies outside the 40 m
+    """A look-alike scoring less than the lock does not win; a better one 55 m away lies outside the 50 m
     search; the lock's own bump (within exclude_m) is never reported as a place."""
     soa = cells()
     T = lock_at(5.0, -3.0, 0.0)
-    for far in [(5.0, 18.0, 0.0, 0.55), (55.0, -3.0, 0.0, 0.9)]:
+    for far in [(5.0, 18.0, 0.0, 0.55), (60.0, -3.0, 0.0, 0.9)]:
         score = peaks_score([(5.0, -3.0, 0.0, 0.6), far])
         best = float(score(T[None, :3, :3], T[None, :3, 3], soa, soa.shape[1])[0])
         res = lookalike_check(score, soa, soa.shape[1], T, best, LookalikeConfig(), exclude_m=2.0)

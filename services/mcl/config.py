@@ -61,10 +61,11 @@ class LookalikeConfig(ServiceConfig):
     """The look-alike check before `localised` is declared (services.mcl.lookalike); hyloc's addition."""
 
     radius_m: float = Field(
-        default=40.0, ge=0,
+        default=50.0, ge=0,
         description="search the lock's pose shifted by up to this (m) for a place that explains the scan better "
                     "(0: off). Why: on the yard a tight lock on the container row next to the true one scores "
-                    "0.06-0.16 below the true row, and nothing else tells them apart; 40 m covers two rows")
+                    "0.06-0.16 below the true row, and nothing else tells them apart. 50 m covers two rows either side "
+                    "(42 m): at 40 m locks two rows off were declared (bench/RESULTS.md)")
     step_m: float = Field(default=1.0, gt=0, description="the coarse grid's step (m); smoothed by half of it")
     coarse_cells: int = Field(default=64, ge=8, description="scan cells the coarse grid is scored on")
     candidates: int = Field(default=8, ge=1, description="best distinct grid places refined by pattern search")

@@ -72,7 +72,7 @@ bench/RESULTS.md; each an MclConfig option):
 - mode_keep: the estimate follows the heavier of the heaviest particle's mode and the last estimate's mode
   carried by odometry, so one fresh seed on a look-alike does not move the published pose for an update;
 - the look-alike check (lookalike, services.mcl.lookalike): the update that would declare `localised` first
-  searches within 40 m of the lock for a place that explains the same scan better; if one does by more than
+  searches within 50 m of the lock for a place that explains the same scan better; if one does by more than
   the margin, nothing is declared and the set moves there rigidly (it converges on and is tested again); if
   one comes within `lead` of the lock, the declaration waits for a decisive check on a later scan. Where
   System 1's errors are as large as the spacing of repeated structure, its vote cannot tell the yard's rows
