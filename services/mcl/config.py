@@ -80,7 +80,7 @@ class LookalikeConfig(ServiceConfig):
         description="declare only when the lock beats every place within the radius by more than this; a "
                     "place nearly as good (within lead) withholds the declaration until a later check. Why: on "
                     "the yard locks 40-230 m off, beyond a 40 m radius, still had rows around them scoring "
-                    "within 0.025 of it, while at the truth the lock leads by a median 0.12 (bench/lookalike.py)")
+                    "within 0.025 of them, while at the truth the lock leads by a median 0.12 (bench/lookalike.py)")
     recheck_after: int = Field(default=5, ge=1,
                                description="updates an ambiguous candidate waits before it is checked again")
 
