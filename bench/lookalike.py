@@ -26,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.machine_info import machine
+from common.geometry import euler_to_matrix, make_transform
 from common.nclt import NcltSession
 from common.ndt_map import NdtMap
 from common.splits import load_split
@@ -65,10 +66,7 @@ def main() -> int:
                 continue
             soa = scan_soa(cells.means, cells.covs, 0.05, 0.0025)  # a tight lock's sharp score (SHARP_SMOOTHING_M)
             pos, yaw = pattern_search(mcl._score, resmoothed(soa, 0.0, 0.0), G[:3, :3], G[None, :3, 3])
-            c, sn = np.cos(yaw[0]), np.sin(yaw[0])
-            T = G.copy()
-            T[:3, :3] = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]]) @ G[:3, :3]
-            T[:3, 3] = pos[0]
+            T = make_transform(euler_to_matrix(0.0, 0.0, yaw[0]) @ G[:3, :3], pos[0])
             best = float(mcl._score(T[None, :3, :3], T[None, :3, 3], soa, len(cells))[0])
             t0 = time.thread_time()
             res = lookalike_check(mcl._score, soa, len(cells), T, best, cfg.lookalike,
@@ -91,7 +89,8 @@ def main() -> int:
     m = np.asarray(margins)
     out = {
         "machine": machine(), "world": str(a.data), "scans": len(m), "margin_threshold": cfg.lookalike.margin,
-        "scans_under_the_declaring_floor": undeclarable, "radius_m": cfg.lookalike.radius_m,
+        "scans_under_the_declaring_floor": undeclarable, "scans_timed": len(check_ms),
+        "radius_m": cfg.lookalike.radius_m,
         "check_ms_median": float(np.median(check_ms)), "check_ms_p95": float(np.percentile(check_ms, 95)),
         "update_ms_median": float(np.median(update_ms)),
         "check_per_update": float(np.median(check_ms) / np.median(update_ms)),
@@ -106,7 +105,8 @@ def main() -> int:
         print(json.dumps(out, indent=2))
     else:
         print(f"({undeclarable} scans left out: the truth scores under localised_min_score there)")
-        print(f"look-alike check on {len(m)} scans of {a.data.name}: {out['check_ms_median']:.1f} ms median "
+        print(f"look-alike check on {len(m)} scans of {a.data.name} (timed on all {len(check_ms)} drawn): "
+              f"{out['check_ms_median']:.1f} ms median "
               f"(p95 {out['check_ms_p95']:.1f}) against one converging update {out['update_ms_median']:.1f} ms "
               f"(x{out['check_per_update']:.2f})")
         print(f"margin at the truth: median {out['margin_at_truth_median']:+.3f}, "

@@ -20,7 +20,6 @@ def odom(stamp_ns: int) -> Odometry:
                                                         np.array([0.0, 0.0, 0.0, 1.0])), covariance=None)
 
 
-
 @pytest.fixture
 def buses():
     """Two peers on loopback: one listens on a free port, the other connects to it."""

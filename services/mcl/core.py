@@ -485,15 +485,16 @@ class NdtMcl:
             return mode, res.margin
         assert res.T_map_base is not None
         C = res.T_map_base @ np.linalg.inv(mode.T_map_base)  # map-frame correction
+        moved = C @ mode.T_map_base
         self.R = np.einsum("ij,njk->nik", C[:3, :3], self.R)
         self.t = self.t @ C[:3, :3].T + C[:3, 3]
         self.status = "converging"
         self._tracking = self._proven = False
         self._ref_score = None
         self._collapsed = self._tight = 0
-        self._last_mode = (C @ mode.T_map_base, T_odom)
+        self._last_mode = (moved, T_odom)
         self.lookalike_moves += 1
-        return replace(mode, T_map_base=C @ mode.T_map_base), res.margin
+        return replace(mode, T_map_base=moved), res.margin
 
     def _check_input(self, stamp_ns: int, T_odom_base: F64, points_base: NDArray[np.floating]) -> None:
         """Refuse a stale scan or a bad odometry pose before anything changes; note a time jump backwards

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from common.geometry import make_transform
+from common.geometry import euler_to_matrix, make_transform
 from services.mcl.config import LookalikeConfig
 from services.mcl.ndt_score import resmoothed
 
@@ -53,16 +53,13 @@ class LookalikeResult:
     score: float
     margin: float
 
+    @staticmethod
+    def nothing() -> LookalikeResult:
+        """No place searched (the check off, no cells, or nothing beyond the lock's basin)."""
+        return LookalikeResult(None, float("nan"), float("nan"))
+
     def wins(self, cfg: LookalikeConfig) -> bool:
         return self.T_map_base is not None and self.margin > cfg.margin
-
-
-def _yaw(a: F64) -> F64:
-    """Rotations (P, 3, 3) about z by angles a (P,) rad."""
-    c, s = np.cos(a), np.sin(a)
-    R = np.zeros((len(a), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
-    return R
 
 
 def grid_offsets(cfg: LookalikeConfig, exclude_m: float) -> F64:
@@ -102,7 +99,7 @@ def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64) 
         p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
         a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
         cells = resmoothed(soa, st, sr)
-        j = np.argmax(score(_yaw(a) @ R0, p, cells, cells.shape[1]).reshape(k, len(step)), axis=1)
+        j = np.argmax(score(euler_to_matrix(0.0, 0.0, a) @ R0, p, cells, cells.shape[1]).reshape(k, len(step)), axis=1)
         pos, yaw = p.reshape(k, -1, 3)[rows, j], a.reshape(k, -1)[rows, j]
     return pos, yaw
 
@@ -113,11 +110,11 @@ def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lo
     (10, C) as the update scored them, its best particle scoring `best`) better. Places within exclude_m of the
     lock are its own basin, not a look-alike. Returns the best refined place beyond exclude_m."""
     if cfg.radius_m <= 0 or n_cells == 0:
-        return LookalikeResult(None, float("nan"), float("nan"))
+        return LookalikeResult.nothing()
     # 1. coarse: the lock's attitude shifted over the grid, smoothed by half a step, on a few cells
     xy = grid_offsets(cfg, exclude_m)
     if len(xy) == 0:
-        return LookalikeResult(None, float("nan"), float("nan"))
+        return LookalikeResult.nothing()
     coarse = resmoothed(_even_subset(soa, n_cells, cfg.coarse_cells), max(0.5 * cfg.step_m, 0.3), 0.03)
     t = T_lock[:3, 3] + np.column_stack([xy, np.zeros(len(xy))])
     R = np.broadcast_to(T_lock[:3, :3], (len(xy), 3, 3))
@@ -126,10 +123,10 @@ def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lo
     # 2. refine every pick at once
     pos, yaw = pattern_search(score, _even_subset(soa, n_cells, cfg.refine_cells), T_lock[:3, :3], t[picks])
     # 3. the refined places on the update's own cells and smoothing (where `best` was scored), away from the lock
-    Rk = _yaw(yaw) @ T_lock[:3, :3]
+    Rk = euler_to_matrix(0.0, 0.0, yaw) @ T_lock[:3, :3]
     final = score(Rk, pos, soa, n_cells)
     away = np.linalg.norm(pos[:, :2] - T_lock[:2, 3], axis=1) > exclude_m
     if not away.any():
-        return LookalikeResult(None, float("nan"), float("nan"))
+        return LookalikeResult.nothing()
     i = int(np.flatnonzero(away)[np.argmax(final[away])])
     return LookalikeResult(make_transform(Rk[i], pos[i]), float(final[i]), float(final[i] - best))

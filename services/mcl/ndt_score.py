@@ -258,7 +258,8 @@ def scan_soa(means: F64, covs6: F64, trans_std: float = 0.0, rot_std: float = 0.
 def resmoothed(sc: F32, trans_std: float, rot_std: float) -> F32:
     """The same scan cells (10, C) with another smoothing (row 9, see scan_soa): a new array, sc untouched."""
     out = np.array(sc, np.float32, order="C", copy=True)
-    u2 = np.einsum("ij,ij->j", sc[0:3].astype(np.float64), sc[0:3].astype(np.float64))
+    u = sc[0:3].astype(np.float64)
+    u2 = np.einsum("ij,ij->j", u, u)
     out[9] = trans_std**2 + rot_std**2 * u2
     return out
 

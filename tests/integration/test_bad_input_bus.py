@@ -38,7 +38,6 @@ DUPLICATE = 2  # scan index published twice
 NAN_SCAN = 4  # scan index published with NaN rows mixed in
 
 
-
 def at_least(sub: Subscription, n: int) -> Callable[[], bool]:
     return lambda: len(sub) >= n
 
