@@ -33,3 +33,25 @@ def test_service_stats_count_lost_per_key_and_log_once_per_period(caplog: pytest
     assert len(msgs) == 2, msgs  # the gap at 0.2 s falls in the first period: counted, not logged
     assert msgs[0].startswith("k/a: 3 messages lost") and "3 on this key in all" in msgs[0]
     assert msgs[1].startswith("k/a: 4 messages lost") and "7 on this key in all" in msgs[1]  # 1 + 3 since
+
+
+def test_a_late_message_is_taken_off_lost_and_the_sequence_goes_on() -> None:
+    g = SeqGaps()
+    received = (0, 1, 5, 3, 6, 6, 2, 9, 8, 10, 4)  # 3, 2, 8 and 4 late; 6 twice; 7 never comes
+    for s in received:
+        g.add("a", s)
+    a = g.keys["a"]
+    assert (a.last, a.lost, a.late, a.duplicates, a.restarts) == (10, 1, 4, 1, 0)
+    assert a.gaps == [(7, 8)]
+    assert len(received) - a.duplicates + a.lost == 11  # every message up to the last received, or counted lost
+
+
+def test_old_gaps_are_forgotten_and_a_restart_clears_them() -> None:
+    from common.seq_gaps import MAX_GAPS
+    g = SeqGaps()
+    for s in range(0, 2 * (MAX_GAPS + 2), 2):  # every other message lost
+        g.add("a", s)
+    a = g.keys["a"]
+    assert len(a.gaps) == MAX_GAPS and a.lost == MAX_GAPS + 1
+    g.add("a", 1)  # its gap is forgotten: a lower seq outside the kept gaps reads as a restart
+    assert (a.late, a.restarts, a.last, a.gaps) == (0, 1, 1, [])

@@ -24,6 +24,7 @@ class KeyRate:
     lost: int  # gaps in the header seq counter seen within the window
     duplicates: int = 0  # the same seq twice in a row
     restarts: int = 0  # the seq went back (a restarted publisher)
+    late: int = 0  # came out of order, after a gap counted lost (and taken off it)
 
 
 class RateTracker:
@@ -47,7 +48,8 @@ class RateTracker:
         for k, (n, b) in sorted(self._counts.items()):
             q = self._seq.keys.get(k)
             out.append(KeyRate(k, n, b, n / span, b / span, None if q is None else q.last, 0 if q is None else q.lost,
-                               0 if q is None else q.duplicates, 0 if q is None else q.restarts))
+                               0 if q is None else q.duplicates, 0 if q is None else q.restarts,
+                               0 if q is None else q.late))
         return out
 
 
@@ -91,7 +93,7 @@ def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s
     width = max((len(r.key) for r in rates), default=0)
     for r in rates:
         lost = (f", {r.lost} lost" if r.lost else "") + (f", {r.duplicates} duplicate" if r.duplicates else "") \
-            + (f", {r.restarts} restarts" if r.restarts else "")
+            + (f", {r.restarts} restarts" if r.restarts else "") + (f", {r.late} late" if r.late else "")
         lines.append(f"  {r.key.ljust(width)}  {r.hz:8.1f} Hz  {format_rate(r.bytes_per_s):>10}  "
                      f"({r.messages} msgs{lost})")
     return "\n".join(lines)

@@ -63,20 +63,27 @@ def test_a_transport_the_router_closes_shows_as_lost_messages(caplog: pytest.Log
                 pub.publish(scan(i))
                 if i % 100 == 99:
                     time.sleep(0.005)  # a paced stream, as a sensor's, so the reconnected transport gets some
-            time.sleep(1.0)  # reconnected by now: the last message reaches us, and shows any gap before it
-            pub.publish(scan(SENT))
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and sub_bus.stats.seq.keys[key].last != SENT:
-                time.sleep(0.05)
+            # then a message every 0.1 s until one reaches us after the reconnection (however long that takes
+            # on a loaded machine) and shows any gap before it
+            sent, deadline = SENT, time.monotonic() + 30
+            while time.monotonic() < deadline and sub_bus.stats.seq.keys[key].last < SENT:
+                pub.publish(scan(sent))
+                sent += 1
+                time.sleep(0.1)
+            time.sleep(0.5)  # the publisher has stopped: nothing is in flight when the counters are read
             t = sub_bus.stats.totals()
             [info] = [i for i in pub_bus.service_infos(timeout=2.0) if i["service"] == "lossy"]
     finally:
         r.stop()
     closed = [ln for ln in r.output().splitlines() if "Closing transport" in ln]
-    print(f"received {t['in']}, lost {t['lost']} of {SENT + 1}; router: {closed[:1]}")
+    q = sub_bus.stats.seq.keys[key]
+    print(f"received {t['in']}, lost {t['lost']} of {q.last + 1} ({q}; {sent} sent); router: {closed[:1]}")
     assert closed, "the router did not close the transport: the stall did not reproduce the loss\n" + r.output()[-2000:]
-    assert sub_bus.stats.seq.keys[key].last == SENT  # the last one came after the reconnection
-    assert t["lost"] > 0 and t["in"] + t["lost"] == SENT + 1, t  # every message received or counted lost
+    assert q.last >= SENT, q  # one came after the reconnection
+    # every message up to the last received was received or counted lost: one delivered twice counts once (a CI
+    # run saw in + lost one over the messages sent, not reproduced here since), one delivered late is taken off
+    # lost (common.seq_gaps)
+    assert t["lost"] > 0 and t["in"] - q.duplicates + t["lost"] == q.last + 1, (t, q)
     assert info["counters"]["lost"] == t["lost"] and info["lost"] == {key: t["lost"]}
     warned = [rec.getMessage() for rec in caplog.records if "lost on the way" in rec.getMessage()]
     assert warned and key in warned[0], warned
