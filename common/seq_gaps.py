@@ -3,8 +3,9 @@
 A forward gap counts as lost (a transport the router closed under load drops what it held, and no receiver
 is told: DESIGN §5); the same seq twice in a row as a duplicate; a seq inside a gap counted lost as late (it
 came after all, out of order: it is taken off `lost`); any other lower seq as a restart of the publisher (its
-counter started again: nothing counts as lost, the sequence goes on from there). So over any delivery, the
-messages received less the duplicates, plus `lost`, is what the publisher sent up to the last one received.
+counter started again: nothing counts as lost, the sequence goes on from there). So however Zenoh repeats or
+reorders them, the messages received less the duplicates, plus `lost`, is what the publisher sent up to the last
+one received (while it does not restart, and a late message's gap is among the key's last MAX_GAPS).
 One publisher per key is assumed, as the key layout has it (two publishers on one key would read as gaps and
 restarts). A message lost after the last one received shows no gap: it is not counted.
 """

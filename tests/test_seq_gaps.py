@@ -7,7 +7,7 @@ import logging
 import pytest
 
 from common.bus import LOST_LOG_PERIOD_S, ServiceStats
-from common.seq_gaps import SeqGaps
+from common.seq_gaps import MAX_GAPS, SeqGaps
 
 
 def test_forward_gaps_are_lost_repeats_are_duplicates_and_a_lower_seq_is_a_restart() -> None:
@@ -47,7 +47,6 @@ def test_a_late_message_is_taken_off_lost_and_the_sequence_goes_on() -> None:
 
 
 def test_old_gaps_are_forgotten_and_a_restart_clears_them() -> None:
-    from common.seq_gaps import MAX_GAPS
     g = SeqGaps()
     for s in range(0, 2 * (MAX_GAPS + 2), 2):  # every other message lost
         g.add("a", s)
