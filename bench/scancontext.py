@@ -49,6 +49,7 @@ from common.cli_support import add_common_arguments, maybe_dump, resolve_config,
 from common.config import ServiceConfig
 from common.errors import ConfigError, HylocError
 from common.geometry import rotation_angle
+from services.gp.polar import shift_distances  # the one definition, shared with System 1's verification
 
 F32Array = NDArray[np.float32]
 F64Array = NDArray[np.float64]
@@ -116,30 +117,6 @@ def ring_key(desc: NDArray[np.floating[Any]], mode: str = "mean") -> F32Array:
     if mode == "mean":
         return d.mean(axis=-1, dtype=np.float64).astype(np.float32)
     raise ScanContextError(f"ring_key: mode must be 'occupancy' or 'mean', found {mode!r}")
-
-
-def _unit_columns(desc: NDArray[np.floating[Any]]) -> tuple[F64Array, F64Array]:
-    """Columns (sectors) scaled to unit L2 norm over the rings (empty columns stay 0), and the non-empty mask."""
-    d = np.asarray(desc, dtype=np.float64)
-    norm = np.linalg.norm(d, axis=-2, keepdims=True)
-    valid = norm > 0
-    return np.divide(d, norm, out=np.zeros_like(d), where=valid), valid[..., 0, :].astype(np.float64)
-
-
-def shift_distances(query: NDArray[np.floating[Any]], cands: NDArray[np.floating[Any]]) -> F64Array:
-    """Scan Context distance of `query` (N_r, N_s) to each candidate of `cands` (K, N_r, N_s) at every column shift:
-    (K, N_s) float64, entry [k, n] comparing query column j with candidate column (j + n) mod N_s.
-
-    Both the column-cosine sum and the count of columns non-empty in both are circular cross-correlations along
-    the sectors, so one real FFT gives them for all K × N_s shifts. A pair with no common non-empty column is 1.
-    """
-    qn, qv = _unit_columns(query)
-    cn, cv = _unit_columns(cands)
-    n = qn.shape[-1]
-    spec = np.conj(np.fft.rfft(qn, axis=-1))[None] * np.fft.rfft(cn, axis=-1)  # (K, N_r, N_s//2+1)
-    cos_sum = np.fft.irfft(spec.sum(axis=1), n=n, axis=-1)
-    count = np.rint(np.fft.irfft(np.conj(np.fft.rfft(qv))[None] * np.fft.rfft(cv, axis=-1), n=n, axis=-1))
-    return np.where(count > 0, 1.0 - cos_sum / np.maximum(count, 1.0), 1.0)
 
 
 def yaw_transform(yaw: float) -> F64Array:

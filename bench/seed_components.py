@@ -61,7 +61,7 @@ def main() -> int:
     cache = Path(args.cache) if args.cache else Path(args.model).parent / "bev_cache"
     frames = build_frames(args.data, split.test, bev, world, args.stride, cache)
     cfg = MultimodalConfig()
-    comps = frame_components(net, frames.images, crop, bank, cfg)
+    comps = frame_components(net, frames.images, crop, bank, cfg, bev.resolution_m)
     with torch.no_grad():
         gp = net.predict(torch.from_numpy(np.ascontiguousarray(centre_crop(frames.images, crop)))[:, None]).position
     gp_pos = gp.double().numpy()

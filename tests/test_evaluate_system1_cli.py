@@ -112,8 +112,8 @@ def test_a_model_with_a_place_bank_reports_recall_at_1_and_k(root_and_split: tup
     model = created_model(tmp_path / "m.pt", world, BEV, images)
     net, meta = load_model(model)
     frames = build_frames(root, TEST, BEV, world, 1, tmp_path / "cache")
-    add_place_bank(model, build_place_bank(net, frames, int(meta["config"]["crop_px"]), stride_m=0.5),
-                   {"stride_m": 0.5})
+    add_place_bank(model, build_place_bank(net, frames, int(meta["config"]["crop_px"]), BEV.resolution_m,
+                                           stride_m=0.5), {"stride_m": 0.5})
     out = tmp_path / "eval"
     assert evaluate_main(["system1", "--data", str(root), "--split", str(split), "--model", str(model), "-o",
                           str(out), "--no-progress", "--cache", str(tmp_path / "cache")]) == 0

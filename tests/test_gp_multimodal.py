@@ -28,7 +28,7 @@ from services.gp.multimodal import (
 from services.gp.serve import SeedPredictor, model_input
 from services.gp.train import load_model
 from tests.test_gp_serve import bev_of, train_tiny
-from tests.test_gp_synth import pose
+from tests.test_gp_synth import BEV, pose
 
 torch.set_num_threads(1)
 ID_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
@@ -130,7 +130,8 @@ def banked(trained: tuple[Any, dict[str, Any], Any, Path], tmp_path_factory: pyt
     net, _, frames, path = trained
     out = tmp_path_factory.mktemp("bank") / "banked.pt"
     crop_px = int(load_model(path)[1]["config"]["crop_px"])
-    add_place_bank(path, build_place_bank(net, frames, crop_px), {"stride_m": 1.0, "yaw_stride_deg": 15.0}, out)
+    add_place_bank(path, build_place_bank(net, frames, crop_px, BEV.resolution_m),
+                   {"stride_m": 1.0, "yaw_stride_deg": 15.0}, out)
     return out
 
 

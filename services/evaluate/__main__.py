@@ -173,7 +173,7 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
     md = table1_markdown(doc, paper=PAPER_TABLE1_OVERALL)
     if bank is not None:  # the multimodal System 1 (issue 12): recall@1 and recall@K on the same frames
         t0 = time.perf_counter()
-        comps = frame_components(net, frames.images, crop_px, bank, cfg.components, cfg.batch)
+        comps = frame_components(net, frames.images, crop_px, bank, cfg.components, bev.resolution_m, cfg.batch)
         doc["multimodal"] = recall_figures(comps, frames.T_map_base, sessions.tolist(), cfg.components.components)
         doc["config"]["seconds"]["multimodal"] = round(time.perf_counter() - t0, 2)
         gp_within = {**{d: s["within_5m"] for d, s in doc["sessions"].items()}, "overall": doc["overall"]["within_5m"]}

@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bank", help="add a place bank to a trained model (for multimodal seeds)",
                        description="Compute the GP features of the training frames of the model's own split (one "
                                    "per --stride-m of travel or --yaw-stride-deg of turning) and store them with "
-                                   "their poses in the model file (state.place_bank, covered by its SHA-256), so "
+                                   "their poses and the polar descriptors of their BEVs (for verifying candidates) in "
+                                   "the model file (state.place_bank, covered by its SHA-256), so "
                                    "`hyloc gp serve --multimodal` can say 'one of these places'. `hyloc gp train` "
                                    "adds one itself at the end; this is for models trained before.")
     b.add_argument("--model", help="trained stage-2 model (rewritten in place unless -o)")
@@ -146,7 +147,7 @@ def _train(args: argparse.Namespace) -> int:
     net = train(frames, cfg, out, meta, resume=args.resume, progress=not args.no_progress, di=di,
                 init_from=args.init_from)
     if di.rank == 0 and net.stage == 2:
-        _add_bank(out, net, frames, cfg.crop_px, BANK_STRIDE_M, BANK_YAW_STRIDE_DEG)
+        _add_bank(out, net, frames, cfg.crop_px, bev.resolution_m, BANK_STRIDE_M, BANK_YAW_STRIDE_DEG)
     if di.rank == 0:
         print(f"gp: model {out} (stage {net.stage}), world {world}")
     if di.distributed:
@@ -158,11 +159,12 @@ def _train(args: argparse.Namespace) -> int:
 BANK_STRIDE_M, BANK_YAW_STRIDE_DEG = 1.0, 15.0
 
 
-def _add_bank(model: Path, net: Any, frames: Any, crop_px: int, stride_m: float, yaw_stride_deg: float,
-              out: Path | None = None) -> None:
-    from services.gp.multimodal import add_place_bank, build_place_bank
+def _add_bank(model: Path, net: Any, frames: Any, crop_px: int, resolution_m: float, stride_m: float,
+              yaw_stride_deg: float, out: Path | None = None, polar: Any = None) -> None:
+    from services.gp.multimodal import DEFAULT_POLAR, add_place_bank, build_place_bank
 
-    bank = build_place_bank(net, frames, crop_px, stride_m, yaw_stride_deg)
+    bank = build_place_bank(net, frames, crop_px, resolution_m, stride_m, yaw_stride_deg,
+                            polar=DEFAULT_POLAR if polar is None else polar)
     add_place_bank(model, bank, {"stride_m": stride_m, "yaw_stride_deg": yaw_stride_deg}, out)
     log.info("place bank: %d of %d training frames -> %s", len(bank), len(frames), out or model)
 
@@ -197,8 +199,8 @@ def _bank(args: argparse.Namespace) -> int:
     cache = Path(cfg.cache) if cfg.cache else Path(cfg.model).parent / "bev_cache"
     frames = build_frames(cfg.data, split.train, bev, world, int(meta["config"]["frame_stride"]), cache,
                           progress=cfg.progress)
-    _add_bank(Path(cfg.model), net, frames, int(meta["config"]["crop_px"]), cfg.stride_m, cfg.yaw_stride_deg,
-              Path(cfg.out) if cfg.out else None)
+    _add_bank(Path(cfg.model), net, frames, int(meta["config"]["crop_px"]), bev.resolution_m, cfg.stride_m,
+              cfg.yaw_stride_deg, Path(cfg.out) if cfg.out else None, cfg.polar)
     print(f"gp bank: {cfg.out or cfg.model}: place bank of world {world}")
     return 0
 

@@ -22,6 +22,14 @@ nearest a query's feature are candidate places. The seed's components are:
 - its orientation: its heaviest bank frame's true orientation (the quaternion branch's when it has none);
 - the `components` heaviest kept, weights normalised.
 
+`verify` (where the bank holds polar descriptors of its frames' BEVs, services/gp/polar.py): the candidates are
+the plain and the turned query's neighbours and the `ring_key_candidates` bank frames nearest the BEV's ring key,
+and each is weighted by how well the BEV's polar descriptor matches its own at the best heading,
+exp(−(d − d_min) / `verify_temperature`), instead of by feature distance; the best shift turns the bank frame's
+orientation to the query's, so a street driven the other way needs no half-turn rule. The features find the
+right place among their neighbours far more often than they put it first (on the campus the right place is
+among them for 79 % of the test frames, first for 72 %); the geometry of the BEV says which one it is.
+
 Measured on every world we have (bench/RESULTS.md, "The multimodal System 1"); an option of `gp serve` and of the
 evaluation, not yet the default.
 """
@@ -36,10 +44,12 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
 
 from common.config import ServiceConfig
 from common.errors import ModelError
 from common.geometry import quat_multiply
+from services.gp.polar import PolarGrid, best_matches, polar_grid
 from services.gp.turned import HALF_TURN_Z
 
 if TYPE_CHECKING:
@@ -63,6 +73,24 @@ class MultimodalConfig(BaseModel):
                               "found (retrieval is about that good where it is right), on top of its members' scatter")
     turned_query: bool = Field(default=True, description="also query with the BEV turned 180° (a street driven the "
                                "other way in training: its match means the bank frame's heading + 180°)")
+    verify: bool = Field(default=True, description="where the bank holds polar descriptors: weight the candidates by "
+                         "how well the BEV's polar descriptor matches theirs at the best heading (module docstring)")
+    verify_temperature: float = Field(default=0.03, gt=0, description="verified weights exp(-(d - d_min) / this), d "
+                                      "the polar descriptors' distance (0 identical, 1 unrelated)")
+    ring_key_candidates: int = Field(default=10, ge=0, description="verify: also the bank frames nearest the BEV's "
+                                     "ring key (the mean level per ring: the same from any heading)")
+
+
+class PolarConfig(BaseModel):
+    """The polar descriptor a place bank stores per frame (services/gp/polar.py); 0 rings: none."""
+
+    model_config = ConfigDict(extra="forbid")
+    rings: int = Field(default=20, ge=0, description="rings of equal width out to range_m (0: store no descriptors)")
+    sectors: int = Field(default=60, ge=2, description="sectors; the heading resolution is 360° / sectors")
+    range_m: float = Field(default=50.0, gt=0, description="outer radius (m); the BEV's half-width is 50 m")
+
+
+DEFAULT_POLAR = PolarConfig()
 
 
 class GpBankConfig(ServiceConfig):
@@ -74,18 +102,24 @@ class GpBankConfig(ServiceConfig):
     cache: str = Field(default="", description="BEV frame cache (empty: bev_cache/ beside the model)")
     stride_m: float = Field(default=1.0, gt=0, description="one bank frame per this much travel (m)")
     yaw_stride_deg: float = Field(default=15.0, gt=0, description="... or this much turning (degrees)")
+    polar: PolarConfig = Field(default_factory=PolarConfig, description="the bank frames' polar "
+                               "descriptors, for verification (services/gp/polar.py)")
     progress: bool = Field(default=True, description="show progress")
 
 
 @dataclass(frozen=True, eq=False)
 class PlaceBank:
     """Training frames for retrieval: features (M, D) f4 (the GP's input), positions (M, 3) m and
-    quaternions (M, 4) xyzw of T_map_base."""
+    quaternions (M, 4) xyzw of T_map_base; optionally polar (M, rings, sectors) u8, the polar descriptors of
+    their BEVs out to polar_range_m (services/gp/polar.py), for verification."""
 
     features: NDArray[np.float32]
     positions: F64
     quaternions: F64
+    polar: NDArray[np.uint8] | None = None
+    polar_range_m: float = 0.0
     _sq_norms: NDArray[np.float32] = field(init=False, repr=False)  # |f_m|² (M,), once: nearest() needs it per query
+    _ring_tree: cKDTree | None = field(init=False, repr=False)  # the polar descriptors' ring keys
 
     def __post_init__(self) -> None:
         m = len(self.features)
@@ -93,16 +127,25 @@ class PlaceBank:
                 or m == 0):
             raise ValueError(f"PlaceBank: expected features (M, D), positions (M, 3), quaternions (M, 4) with M > 0, "
                              f"found {self.features.shape}, {self.positions.shape}, {self.quaternions.shape}")
+        if self.polar is not None and (self.polar.ndim != 3 or len(self.polar) != m or self.polar.dtype != np.uint8
+                                       or self.polar.shape[2] < 2 or not self.polar_range_m > 0):
+            raise ValueError(f"PlaceBank: expected polar descriptors (M = {m}, rings, sectors >= 2) u8 and a "
+                             f"polar_range_m > 0, found {self.polar.shape} {self.polar.dtype}, {self.polar_range_m}")
         object.__setattr__(self, "_sq_norms", np.einsum("md,md->m", self.features, self.features))
+        object.__setattr__(self, "_ring_tree", None if self.polar is None else cKDTree(ring_keys(self.polar)))
 
     def __len__(self) -> int:
         return len(self.features)
 
     def state(self) -> dict[str, torch.Tensor]:
         """The tensors stored in a checkpoint's state.place_bank."""
-        return {"features": torch.from_numpy(np.ascontiguousarray(self.features, np.float32)),
-                "positions": torch.from_numpy(np.ascontiguousarray(self.positions, np.float64)),
-                "quaternions": torch.from_numpy(np.ascontiguousarray(self.quaternions, np.float64))}
+        out = {"features": torch.from_numpy(np.ascontiguousarray(self.features, np.float32)),
+               "positions": torch.from_numpy(np.ascontiguousarray(self.positions, np.float64)),
+               "quaternions": torch.from_numpy(np.ascontiguousarray(self.quaternions, np.float64))}
+        if self.polar is not None:
+            out["polar"] = torch.from_numpy(np.ascontiguousarray(self.polar, np.uint8))
+            out["polar_range_m"] = torch.tensor(float(self.polar_range_m), dtype=torch.float64)
+        return out
 
     @staticmethod
     def from_state(state: object, name: str, feature_dim: int) -> PlaceBank:
@@ -110,9 +153,16 @@ class PlaceBank:
         if not isinstance(state, dict) or not all(isinstance(state.get(k), torch.Tensor)
                                                   for k in ("features", "positions", "quaternions")):
             raise ModelError(f"{name}: state.place_bank: expected tensors features, positions, quaternions")
+        polar, polar_range = state.get("polar"), state.get("polar_range_m")
+        if polar is not None and not (isinstance(polar, torch.Tensor) and polar.dtype == torch.uint8
+                                      and isinstance(polar_range, torch.Tensor) and polar_range.numel() == 1):
+            raise ModelError(f"{name}: state.place_bank: expected polar as a uint8 tensor with a polar_range_m "
+                             f"scalar, found {getattr(polar, 'dtype', type(polar))}, {polar_range!r}")
         try:
             bank = PlaceBank(state["features"].float().numpy(), state["positions"].double().numpy(),
-                             state["quaternions"].double().numpy())
+                             state["quaternions"].double().numpy(),
+                             None if polar is None else polar.numpy(),
+                             0.0 if polar_range is None else float(polar_range))
         except ValueError as e:
             raise ModelError(f"{name}: state.place_bank: {e}") from e
         if bank.features.shape[1] != feature_dim:
@@ -123,6 +173,19 @@ class PlaceBank:
             raise ModelError(f"{name}: state.place_bank: expected finite values")
         return bank
 
+    def polar_grid(self, pixels: int, resolution_m: float) -> PolarGrid | None:
+        """The grid that makes a query's polar descriptor comparable with this bank's (None: the bank has none)."""
+        if self.polar is None:
+            return None
+        return polar_grid(pixels, float(resolution_m), self.polar.shape[1], self.polar.shape[2], self.polar_range_m)
+
+    def ring_nearest(self, polar: NDArray[np.uint8], k: int) -> NDArray[np.int64]:
+        """The k entries whose ring keys are nearest those of a polar descriptor (rings, sectors)."""
+        if self._ring_tree is None:
+            raise ValueError("PlaceBank.ring_nearest: the bank holds no polar descriptors")
+        k = min(k, len(self))
+        return np.atleast_1d(self._ring_tree.query(ring_keys(polar), k=k)[1]).astype(np.int64)
+
     def nearest(self, f: NDArray[np.floating], k: int) -> tuple[NDArray[np.int64], F64]:
         """The k entries nearest feature f (D,): indices and feature distances, nearest first."""
         d2 = self._sq_norms - 2.0 * (self.features @ np.asarray(f, np.float32))
@@ -131,6 +194,17 @@ class PlaceBank:
         idx = np.argpartition(d2, k - 1)[:k]
         idx = idx[np.argsort(d2[idx], kind="stable")]
         return idx.astype(np.int64), np.sqrt(np.clip(d2[idx], 0.0, None))
+
+
+def ring_keys(polar: NDArray[np.uint8]) -> F64:
+    """(..., rings, sectors) -> (..., rings): the mean level per ring, the same from any heading."""
+    return np.asarray(polar, np.float64).mean(axis=-1)
+
+
+def yaw_quaternions(yaw: NDArray[np.floating]) -> F64:
+    """(K,) rad -> (K, 4) xyzw rotations about z."""
+    h = 0.5 * np.asarray(yaw, np.float64)
+    return np.stack([np.zeros_like(h), np.zeros_like(h), np.sin(h), np.cos(h)], axis=-1)
 
 
 def bank_rows(T_map_base: F64, session: NDArray[np.int64], stride_m: float = 1.0,
@@ -165,23 +239,37 @@ class Component:
 
 def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feature: NDArray[np.floating],
                     bank: PlaceBank, lengthscale: float, cfg: MultimodalConfig,
-                    turned_feature: NDArray[np.floating] | None = None) -> list[Component]:
+                    turned_feature: NDArray[np.floating] | None = None,
+                    query_polar: NDArray[np.uint8] | None = None) -> list[Component]:
     """The components of one query (module docstring), heaviest first, weights summing to 1.
 
     gp_position (3,) m and gp_variance (3,) m² (per axis, predictive) and gp_quaternion (4,): the GP's
     prediction; feature (D,): the query's GP feature; lengthscale: the GP kernel's (feature units);
     turned_feature (D,): the feature of the same BEV turned 180° (cfg.turned_query), whose neighbours compete
-    with the plain ones on feature distance and stand for the bank frame's pose turned by half a turn."""
+    with the plain ones on feature distance and stand for the bank frame's pose turned by half a turn.
+    query_polar (rings, sectors) u8: the BEV's polar descriptor on the bank's grid (PlaceBank.polar_grid); with
+    cfg.verify and a bank that holds descriptors, the candidates are weighted by it (module docstring)."""
     idx, dist = bank.nearest(feature, cfg.neighbours)
-    nn_quat = bank.quaternions[idx]
-    if turned_feature is not None:
-        idx_t, dist_t = bank.nearest(turned_feature, cfg.neighbours)
-        order = np.argsort(np.concatenate([dist, dist_t]), kind="stable")[: cfg.neighbours]
-        dist = np.concatenate([dist, dist_t])[order]
-        nn_quat = np.concatenate([nn_quat, quat_multiply(bank.quaternions[idx_t], HALF_TURN_Z)])[order]
-        idx = np.concatenate([idx, idx_t])[order]
-    tau = cfg.temperature * lengthscale
-    w_nn = np.exp(-0.5 * (dist ** 2 - dist[0] ** 2) / tau ** 2)
+    if cfg.verify and bank.polar is not None and query_polar is not None:
+        parts = [idx]
+        if turned_feature is not None:
+            parts.append(bank.nearest(turned_feature, cfg.neighbours)[0])
+        if cfg.ring_key_candidates:
+            parts.append(bank.ring_nearest(query_polar, cfg.ring_key_candidates))
+        idx = np.unique(np.concatenate(parts))
+        match, yaw = best_matches(query_polar, bank.polar[idx])
+        w_nn = np.exp(-(match - match.min()) / cfg.verify_temperature)
+        nn_quat = quat_multiply(bank.quaternions[idx], yaw_quaternions(yaw))
+    else:
+        nn_quat = bank.quaternions[idx]
+        if turned_feature is not None:
+            idx_t, dist_t = bank.nearest(turned_feature, cfg.neighbours)
+            order = np.argsort(np.concatenate([dist, dist_t]), kind="stable")[: cfg.neighbours]
+            dist = np.concatenate([dist, dist_t])[order]
+            nn_quat = np.concatenate([nn_quat, quat_multiply(bank.quaternions[idx_t], HALF_TURN_Z)])[order]
+            idx = np.concatenate([idx, idx_t])[order]
+        tau = cfg.temperature * lengthscale
+        w_nn = np.exp(-0.5 * (dist ** 2 - dist[0] ** 2) / tau ** 2)
     pos = np.concatenate([np.asarray(gp_position, np.float64)[None], bank.positions[idx]])
     quat = np.concatenate([np.asarray(gp_quaternion, np.float64)[None], nn_quat])
     w = np.concatenate([[cfg.gp_weight], w_nn])
@@ -248,16 +336,22 @@ def load_model_and_bank(path: str | os.PathLike[str], device: str = "cpu"
     return net, meta, _bank_of(state, path, net.cfg.feature_dim)
 
 
-def build_place_bank(net: PoseNet, frames: FrameSet, crop_px: int, stride_m: float = 1.0,
-                     yaw_stride_deg: float = 15.0, batch: int = 128) -> PlaceBank:
-    """The bank of `frames` (the training frames): one per stride_m of travel / yaw_stride_deg of turning."""
+def build_place_bank(net: PoseNet, frames: FrameSet, crop_px: int, resolution_m: float, stride_m: float = 1.0,
+                     yaw_stride_deg: float = 15.0, batch: int = 128, polar: PolarConfig = DEFAULT_POLAR) -> PlaceBank:
+    """The bank of `frames` (the training frames): one per stride_m of travel / yaw_stride_deg of turning, with
+    the polar descriptors of their BEVs (of `resolution_m` m/px) unless `polar` has no rings."""
     from common.geometry import matrix_to_quat
     from services.gp.train import frame_features
 
     rows = bank_rows(frames.T_map_base, frames.session, stride_m, yaw_stride_deg)
     feats = frame_features(net, frames, rows, crop_px, torch.device("cpu"), batch).numpy().astype(np.float32)
     T = frames.T_map_base[rows]
-    return PlaceBank(feats, T[:, :3, 3].copy(), np.stack([matrix_to_quat(R) for R in T[:, :3, :3]]))
+    descs = None
+    if polar.rings > 0:
+        grid = PolarGrid(frames.images.shape[-1], resolution_m, polar.rings, polar.sectors, polar.range_m)
+        descs = grid.descriptors(frames.images[rows])
+    return PlaceBank(feats, T[:, :3, 3].copy(), np.stack([matrix_to_quat(R) for R in T[:, :3, :3]]), descs,
+                     polar.range_m if descs is not None else 0.0)
 
 
 def add_place_bank(path: str | os.PathLike[str], bank: PlaceBank, about: dict[str, Any],
@@ -268,19 +362,24 @@ def add_place_bank(path: str | os.PathLike[str], bank: PlaceBank, about: dict[st
 
     meta, state = load_checkpoint(path)
     state["place_bank"] = bank.state()
-    meta["place_bank"] = {**about, "frames": len(bank), "feature_dim": int(bank.features.shape[1])}
+    meta["place_bank"] = {**about, "frames": len(bank), "feature_dim": int(bank.features.shape[1]),
+                          "polar": None if bank.polar is None else {"rings": int(bank.polar.shape[1]),
+                                                                    "sectors": int(bank.polar.shape[2]),
+                                                                    "range_m": bank.polar_range_m}}
     return save_checkpoint(out if out is not None else path, meta, state)
 
 
 @torch.no_grad()
 def frame_components(net: PoseNet, images: NDArray[np.uint8], crop_px: int, bank: PlaceBank,
-                     cfg: MultimodalConfig, batch: int = 64) -> list[list[Component]]:
-    """The components of every BEV of images (N, S, S) u8, as serving makes them (centre crop, the GP's
-    prediction, the turned query when cfg says so), batched: for the evaluation of System 1."""
+                     cfg: MultimodalConfig, resolution_m: float, batch: int = 64) -> list[list[Component]]:
+    """The components of every BEV of images (N, S, S) u8 of `resolution_m` m/px, as serving makes them (centre
+    crop, the GP's prediction, the turned query and the verification when cfg says so), batched: for the
+    evaluation of System 1."""
     from services.gp.dataset import centre_crop
 
     out: list[list[Component]] = []
     ls = net.lengthscale
+    grid = bank.polar_grid(images.shape[-1], resolution_m) if cfg.verify else None
     for a in range(0, len(images), batch):
         img = images[a:a + batch]
         x = np.ascontiguousarray(centre_crop(img, crop_px))
@@ -292,7 +391,8 @@ def frame_components(net: PoseNet, images: NDArray[np.uint8], crop_px: int, bank
         assert pred.variance is not None and pred.features is not None
         pos, var = pred.position.double().numpy(), pred.variance.double().numpy()
         q, f = pred.quaternion.double().numpy(), pred.features.numpy()
+        descs = None if grid is None else grid.descriptors(img)
         for i in range(len(img)):
             out.append(seed_components(pos[i], var[i], q[i] / np.linalg.norm(q[i]), f[i], bank, ls, cfg,
-                                       None if turned is None else turned[i]))
+                                       None if turned is None else turned[i], None if descs is None else descs[i]))
     return out

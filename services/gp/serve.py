@@ -33,11 +33,14 @@ from pydantic import Field
 
 from common.config import ServiceConfig
 from common.errors import ModelError
+from common.log import get_logger
 from common.messages import BevImage, PoseSeed, SeedComponent
 from services.gp.dataset import centre_crop
 from services.gp.model import PoseNet
 from services.gp.multimodal import Component, MultimodalConfig, PlaceBank, seed_components
 from services.gp.turned import choose_turned, split_batch, turn_images
+
+log = get_logger("gp")
 
 #: DESIGN §7: the paper's orientation σ² for seeds, roll = pitch = 0.0225, yaw = 0.25 (rad²)
 ORIENTATION_VAR_RAD2 = (0.0225, 0.0225, 0.25)
@@ -157,6 +160,12 @@ class SeedPredictor:
             raise ModelError(f"{name}: multimodal seeds need the model's place bank, and this model has none "
                              f"(add one: hyloc gp bank --model {name} --data DIR)")
         self.multimodal, self.bank = multimodal, bank if multimodal is not None else None
+        self.polar_grid = None
+        if self.multimodal is not None and self.bank is not None and self.multimodal.verify:
+            self.polar_grid = self.bank.polar_grid(self.geometry.pixels, self.geometry.resolution_m)
+            if self.polar_grid is None:
+                log.warning("%s: its place bank holds no polar descriptors, so multimodal seeds are not verified "
+                            "(rebuild the bank: hyloc gp bank --model %s --data DIR)", name, name)
         self.turned_choice = turned_choice
         self.lengthscale = net.lengthscale
 
@@ -208,7 +217,8 @@ class SeedPredictor:
             turned_feature = turned_pred.features if turned_bank and turned_pred is not None else None
             comps = tuple(seed_components(position, variance, q / q_norm, plain.features[0].numpy(), self.bank,
                                           self.lengthscale, self.multimodal,
-                                          None if turned_feature is None else turned_feature[0].numpy()))
+                                          None if turned_feature is None else turned_feature[0].numpy(),
+                                          None if self.polar_grid is None else self.polar_grid.descriptors(img)))
         top = comps[0] if comps else None
         return SeedFields(source_stamp_ns=int(source_stamp_ns), position=position if top is None else top.position,
                           position_cov=np.diag(variance) if top is None else top.position_cov,
