@@ -75,10 +75,14 @@ class MultimodalConfig(BaseModel):
                                "other way in training: its match means the bank frame's heading + 180°)")
     verify: bool = Field(default=True, description="where the bank holds polar descriptors: weight the candidates by "
                          "how well the BEV's polar descriptor matches theirs at the best heading (module docstring)")
-    verify_temperature: float = Field(default=0.03, gt=0, description="verified weights exp(-(d - d_min) / this), d "
+    verify_temperature: float = Field(default=0.05, gt=0, description="verified weights exp(-(d - d_min) / this), d "
                                       "the polar descriptors' distance (0 identical, 1 unrelated)")
-    ring_key_candidates: int = Field(default=10, ge=0, description="verify: also the bank frames nearest the BEV's "
+    verified_neighbours: int = Field(default=16, ge=1, description="verify: bank entries nearest in feature space "
+                                     "per query (plain and turned each)")
+    ring_key_candidates: int = Field(default=50, ge=0, description="verify: also the bank frames nearest the BEV's "
                                      "ring key (the mean level per ring: the same from any heading)")
+    verified_merge_radius_m: float = Field(default=3.0, gt=0, description="verify: candidates closer than this to a "
+                                           "component join it (verified weights are sharp: a wider merge blurs)")
 
 
 class PolarConfig(BaseModel):
@@ -249,11 +253,14 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
     with the plain ones on feature distance and stand for the bank frame's pose turned by half a turn.
     query_polar (rings, sectors) u8: the BEV's polar descriptor on the bank's grid (PlaceBank.polar_grid); with
     cfg.verify and a bank that holds descriptors, the candidates are weighted by it (module docstring)."""
-    idx, dist = bank.nearest(feature, cfg.neighbours)
-    if cfg.verify and bank.polar is not None and query_polar is not None:
+    verified = cfg.verify and bank.polar is not None and query_polar is not None
+    idx, dist = bank.nearest(feature, cfg.verified_neighbours if verified else cfg.neighbours)
+    merge_radius = cfg.verified_merge_radius_m if verified else cfg.merge_radius_m
+    if verified:
+        assert query_polar is not None and bank.polar is not None
         parts = [idx]
         if turned_feature is not None:
-            parts.append(bank.nearest(turned_feature, cfg.neighbours)[0])
+            parts.append(bank.nearest(turned_feature, cfg.verified_neighbours)[0])
         if cfg.ring_key_candidates:
             parts.append(bank.ring_nearest(query_polar, cfg.ring_key_candidates))
         idx = np.unique(np.concatenate(parts))
@@ -281,7 +288,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
     means: list[F64] = []
     for j in order:  # heaviest first: a component's first member is its heaviest
         for c, m in enumerate(means):
-            if np.linalg.norm(pos[j] - m) < cfg.merge_radius_m:
+            if np.linalg.norm(pos[j] - m) < merge_radius:
                 members[c].append(int(j))
                 ws = w[members[c]]
                 means[c] = (ws[:, None] * pos[members[c]]).sum(0) / ws.sum()
