@@ -241,6 +241,13 @@ class Component:
     quaternion: F64
 
 
+#: candidates merged into components, heaviest first: the verified path proposes up to 83, and a lighter one
+#: can move the K kept components by no more than its own weight (the greedy merge is a Python loop)
+MAX_MERGED = 48
+#: verified candidates lighter than this (relative to the best match) are dropped before merging
+MIN_VERIFIED_WEIGHT = 1e-3
+
+
 def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feature: NDArray[np.floating],
                     bank: PlaceBank, lengthscale: float, cfg: MultimodalConfig,
                     turned_feature: NDArray[np.floating] | None = None,
@@ -266,7 +273,9 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
         idx = np.unique(np.concatenate(parts))
         match, yaw = best_matches(query_polar, bank.polar[idx])
         w_nn = np.exp(-(match - match.min()) / cfg.verify_temperature)
-        nn_quat = quat_multiply(bank.quaternions[idx], yaw_quaternions(yaw))
+        keep = w_nn >= MIN_VERIFIED_WEIGHT  # a thousandth of the best match's weight draws no seed
+        idx, w_nn = idx[keep], w_nn[keep]
+        nn_quat = quat_multiply(bank.quaternions[idx], yaw_quaternions(yaw[keep]))
     else:
         nn_quat = bank.quaternions[idx]
         if turned_feature is not None:
@@ -283,21 +292,26 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
     gp_cov = np.diag(np.maximum(np.asarray(gp_variance, np.float64), cfg.min_position_std_m ** 2))
     bank_cov = np.eye(3) * cfg.bank_std_m ** 2
     order = np.argsort(-w, kind="stable")
-    order = order[w[order] > 0]
+    order = order[w[order] > 0][:MAX_MERGED]
     members: list[list[int]] = []
-    means: list[F64] = []
+    means, weight = np.empty((len(order), 3)), np.empty(len(order))
+    r2 = merge_radius ** 2
     for j in order:  # heaviest first: a component's first member is its heaviest
-        for c, m in enumerate(means):
-            if np.linalg.norm(pos[j] - m) < merge_radius:
-                members[c].append(int(j))
-                ws = w[members[c]]
-                means[c] = (ws[:, None] * pos[members[c]]).sum(0) / ws.sum()
-                break
+        n = len(members)
+        d = means[:n] - pos[j]
+        near = np.flatnonzero(np.einsum("ij,ij->i", d, d) < r2)  # (0,) when n == 0
+        if near.size:
+            c = int(near[0])
+            members[c].append(int(j))
+            weight[c] += w[j]
+            means[c] += (w[j] / weight[c]) * (pos[j] - means[c])  # the members' weighted mean, kept running
         else:
             members.append([int(j)])
-            means.append(pos[j].copy())
+            means[n], weight[n] = pos[j], w[j]
+    weight = weight[: len(members)]
     comps = []
-    for mem, mean in zip(members, means, strict=True):
+    for c in np.argsort(-weight, kind="stable")[: cfg.components]:  # only the kept ones get a covariance
+        mem, mean = members[c], means[c]
         ws = w[mem]
         d = pos[mem] - mean
         scatter = (ws[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / ws.sum()
@@ -307,9 +321,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
         # the GP's predictive variance says how far its own mean may be off, not a retrieved place: a place
         # the bank alone found is as sure as retrieval (bank_std_m), one holding the GP's mean as the GP
         base = gp_cov if 0 in mem else bank_cov
-        comps.append(Component(float(ws.sum()), mean, scatter + base, q / np.linalg.norm(q)))
-    comps.sort(key=lambda c: -c.weight)
-    comps = comps[: cfg.components]
+        comps.append(Component(float(ws.sum()), mean.copy(), scatter + base, q / np.linalg.norm(q)))
     total = sum(c.weight for c in comps)
     return [Component(c.weight / total, c.position, c.position_cov, c.quaternion) for c in comps]
 
