@@ -4,6 +4,7 @@ the SHA-256, refused when malformed), and the seed it serves (PoseSeed version 2
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -260,3 +261,32 @@ def test_gp_serve_multimodal_loads_the_bank_or_refuses(trained: tuple[Any, dict[
     assert load_predictor(GpServeConfig(model=str(banked))).bank is None  # unimodal unless asked
     with pytest.raises(ModelError, match="hyloc gp bank"):
         load_predictor(GpServeConfig(model=str(trained[3]), multimodal=True))
+
+
+def test_a_bank_without_descriptors_serves_unverified_and_says_so(trained: tuple[Any, dict[str, Any], Any, Path],
+                                                                  banked: Path,
+                                                                  caplog: pytest.LogCaptureFixture) -> None:
+    """A bank built before the polar descriptors still serves (feature weights), with a warning naming the model;
+    the one `hyloc gp bank` builds today is verified, and a bank frame's own BEV verifies as that frame's place."""
+    net, meta, frames, path = trained
+    bank = load_place_bank(banked, net.cfg.feature_dim)
+    assert bank is not None and bank.polar is not None
+    old = PlaceBank(bank.features, bank.positions, bank.quaternions)
+    caplog.set_level(logging.WARNING, logger="hyloc.gp")
+    unverified = SeedPredictor(net, meta, str(path), multimodal=MultimodalConfig(), bank=old)
+    assert unverified.polar_grid is None
+    assert any("not verified" in r.getMessage() and str(path) in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    verified = SeedPredictor(net, meta, str(path), multimodal=MultimodalConfig(), bank=bank)
+    assert verified.polar_grid is not None and not caplog.records
+    rows = bank_rows(frames.T_map_base, frames.session)
+    for r in (1, len(rows) // 3, len(rows) - 2):
+        i = int(rows[r])
+        seed = verified.predict_bev(bev_of(frames.images[i], 1000 + i))
+        assert len(unverified.predict_bev(bev_of(frames.images[i], 1000 + i)).components) >= 1
+        # its own descriptor matches at distance 0 and heading 0: the heaviest place is this frame's, merged
+        # with its neighbours a metre or two along the route
+        assert np.linalg.norm(seed.components[0].position - frames.T_map_base[i, :3, 3]) < 2.0
+        R = quat_to_matrix(seed.components[0].quaternion)
+        R_true = frames.T_map_base[i, :3, :3]
+        assert np.degrees(np.arccos(np.clip((np.trace(R_true.T @ R) - 1) / 2, -1, 1))) < 1e-3

@@ -94,14 +94,22 @@ def test_verification_puts_the_right_place_first_and_turns_it_to_the_query() -> 
     assert np.linalg.norm(plain[0].position - positions[2]) < 1e-9  # C, the feature's nearest
 
     comps = seed_components(far_gp, np.ones(3), ID_QUAT, query_feature, bank, 3.0,
-                            MultimodalConfig(verified_neighbours=3, ring_key_candidates=0, gp_weight=0.1),
+                            MultimodalConfig(verified_neighbours=3, ring_key_candidates=0, verified_gp_weight=0.1),
                             query_polar=query_polar)
     assert np.linalg.norm(comps[0].position - positions[0]) < 1e-9 and comps[0].weight > 0.9
     yaw_err = (yaw_of(comps[0].quaternion) - (0.3 + math.radians(50.0)) + math.pi) % (2 * math.pi) - math.pi
     assert abs(math.degrees(yaw_err)) <= 6.0  # one sector
+    # a GP mean that agrees (within the merge radius) adds its weight to A, not its position or its variance
+    cfg = MultimodalConfig(verified_neighbours=3, ring_key_candidates=0)
+    agreed = seed_components(positions[0] + [1.0, 0.5, 0.0], np.full(3, 30.0), ID_QUAT, query_feature, bank, 3.0,
+                             cfg, query_polar=query_polar)
+    apart = seed_components(far_gp, np.full(3, 30.0), ID_QUAT, query_feature, bank, 3.0, cfg, query_polar=query_polar)
+    np.testing.assert_array_equal(agreed[0].position, positions[0])
+    np.testing.assert_allclose(agreed[0].position_cov, np.eye(3) * cfg.bank_std_m ** 2)
+    assert agreed[0].weight > apart[0].weight and len(agreed) == len(apart) - 1  # the GP's own component is gone
     # the ring keys find A too when the features propose only C
     ring_only = seed_components(far_gp, np.ones(3), ID_QUAT, query_feature, bank, 3.0,
-                                MultimodalConfig(verified_neighbours=1, ring_key_candidates=1, gp_weight=0.1),
+                                MultimodalConfig(verified_neighbours=1, ring_key_candidates=1, verified_gp_weight=0.1),
                                 query_polar=query_polar)
     assert np.linalg.norm(ring_only[0].position - positions[0]) < 1e-9
     # without a descriptor for the query the seed is the unverified one, whatever the config says

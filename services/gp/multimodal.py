@@ -26,7 +26,10 @@ nearest a query's feature are candidate places. The seed's components are:
 the plain and the turned query's neighbours and the `ring_key_candidates` bank frames nearest the BEV's ring key,
 and each is weighted by how well the BEV's polar descriptor matches its own at the best heading,
 exp(−(d − d_min) / `verify_temperature`), instead of by feature distance; the best shift turns the bank frame's
-orientation to the query's, so a street driven the other way needs no half-turn rule. The features find the
+orientation to the query's, so a street driven the other way needs no half-turn rule. The GP's prediction
+weighs `verified_gp_weight` of the best match; where it falls within a verified place it adds its weight there,
+and the place keeps its bank frames' position and spread (the GP's mean is metres off where they are
+centimetres: on the small world the heaviest component's median error fell from 0.53 to 0.36 m). The features find the
 right place among their neighbours far more often than they put it first (on the campus the right place is
 among them for 79 % of the test frames, first for 72 %); the geometry of the BEV says which one it is.
 
@@ -81,6 +84,8 @@ class MultimodalConfig(BaseModel):
                                      "per query (plain and turned each)")
     ring_key_candidates: int = Field(default=50, ge=0, description="verify: also the bank frames nearest the BEV's "
                                      "ring key (the mean level per ring: the same from any heading)")
+    verified_gp_weight: float = Field(default=0.3, ge=0, description="verify: the GP prediction's weight, relative "
+                                      "to the best match's")
     verified_merge_radius_m: float = Field(default=3.0, gt=0, description="verify: candidates closer than this to a "
                                            "component join it (verified weights are sharp: a wider merge blurs)")
 
@@ -288,7 +293,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
         w_nn = np.exp(-0.5 * (dist ** 2 - dist[0] ** 2) / tau ** 2)
     pos = np.concatenate([np.asarray(gp_position, np.float64)[None], bank.positions[idx]])
     quat = np.concatenate([np.asarray(gp_quaternion, np.float64)[None], nn_quat])
-    w = np.concatenate([[cfg.gp_weight], w_nn])
+    w = np.concatenate([[cfg.verified_gp_weight if verified else cfg.gp_weight], w_nn])
     gp_cov = np.diag(np.maximum(np.asarray(gp_variance, np.float64), cfg.min_position_std_m ** 2))
     bank_cov = np.eye(3) * cfg.bank_std_m ** 2
     order = np.argsort(-w, kind="stable")
@@ -312,6 +317,12 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
     comps = []
     for c in np.argsort(-weight, kind="stable")[: cfg.components]:  # only the kept ones get a covariance
         mem, mean = members[c], means[c]
+        weight_c = float(w[mem].sum())
+        if verified and len(mem) > 1 and 0 in mem:
+            # a verified place is where its bank frames are: the GP's mean agreeing with it adds weight, not
+            # position (it is metres off where the bank is centimetres) nor its wide variance
+            mem = [j for j in mem if j > 0]
+            mean = (w[mem][:, None] * pos[mem]).sum(0) / w[mem].sum()
         ws = w[mem]
         d = pos[mem] - mean
         scatter = (ws[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / ws.sum()
@@ -321,7 +332,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
         # the GP's predictive variance says how far its own mean may be off, not a retrieved place: a place
         # the bank alone found is as sure as retrieval (bank_std_m), one holding the GP's mean as the GP
         base = gp_cov if 0 in mem else bank_cov
-        comps.append(Component(float(ws.sum()), mean.copy(), scatter + base, q / np.linalg.norm(q)))
+        comps.append(Component(weight_c, mean.copy(), scatter + base, q / np.linalg.norm(q)))
     total = sum(c.weight for c in comps)
     return [Component(c.weight / total, c.position, c.position_cov, c.quaternion) for c in comps]
 
