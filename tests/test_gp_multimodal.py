@@ -146,6 +146,11 @@ def test_the_bank_round_trips_in_the_model_file(trained: tuple[Any, dict[str, An
     np.testing.assert_array_equal(bank.positions, frames.T_map_base[rows, :3, 3])
     meta, state = load_checkpoint(banked)
     assert meta["place_bank"]["frames"] == len(rows) == len(bank)
+    # the polar descriptors of the bank frames' own BEVs, on the grid a query of this geometry uses
+    grid = bank.polar_grid(BEV.pixels, BEV.resolution_m)
+    assert grid is not None and bank.polar is not None
+    np.testing.assert_array_equal(bank.polar, grid.descriptors(frames.images[rows]))
+    assert meta["place_bank"]["polar"] == {"rings": 20, "sectors": 60, "range_m": 50.0}
     # the network is untouched: the banked model predicts as the original
     net2, _ = load_model(banked)
     for a, b in zip(net.state_dict().values(), net2.state_dict().values(), strict=True):

@@ -9,7 +9,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
@@ -19,6 +19,9 @@ from common.config import dump_config, read_config_file, validation_fields
 from common.errors import ConfigError
 from common.log import get_logger
 from services.gp.config import GpTrainConfig, preset
+
+if TYPE_CHECKING:
+    from services.gp.multimodal import PolarConfig
 
 log = get_logger("gp")
 
@@ -160,7 +163,7 @@ BANK_STRIDE_M, BANK_YAW_STRIDE_DEG = 1.0, 15.0
 
 
 def _add_bank(model: Path, net: Any, frames: Any, crop_px: int, resolution_m: float, stride_m: float,
-              yaw_stride_deg: float, out: Path | None = None, polar: Any = None) -> None:
+              yaw_stride_deg: float, out: Path | None = None, polar: PolarConfig | None = None) -> None:
     from services.gp.multimodal import DEFAULT_POLAR, add_place_bank, build_place_bank
 
     bank = build_place_bank(net, frames, crop_px, resolution_m, stride_m, yaw_stride_deg,
