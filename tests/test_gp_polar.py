@@ -12,7 +12,7 @@ from common.errors import ModelError
 from common.geometry import quat_to_matrix
 from services.bev.config import BevConfig
 from services.gp.multimodal import MultimodalConfig, PlaceBank, seed_components
-from services.gp.polar import PolarGrid, best_matches, shift_distances, shift_yaw
+from services.gp.polar import ColumnSpectra, PolarGrid, best_matches, shift_distances, shift_yaw
 from tests.test_gp_synth import pose, render_at, world_points
 
 ID_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
@@ -69,6 +69,29 @@ def test_a_bev_turned_a_quarter_is_the_column_shifted_descriptor() -> None:
 def yaw_of(q: np.ndarray) -> float:
     R = quat_to_matrix(q)
     return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def test_the_banks_kept_spectra_match_as_the_descriptors_do() -> None:
+    """A bank keeps its frames' column spectra in complex64 so that a query transforms only itself: the
+    distances stay within 1e-6 of the float64 ones, the best shifts are the same, and a query of another grid
+    is refused."""
+    rng = np.random.default_rng(7)
+    m = 40
+    polar = (rng.integers(1, 256, (m, 12, 36)) * (rng.random((m, 12, 36)) < 0.4)).astype(np.uint8)
+    polar[3] = 0  # an empty frame: distance 1 at every shift
+    bank = PlaceBank(rng.normal(size=(m, 4)).astype(np.float32), rng.normal(size=(m, 3)), np.tile(ID_QUAT, (m, 1)),
+                     polar, 30.0)
+    query = np.roll(polar[11], 5, axis=1)  # frame 11 seen turned by 5 sectors
+    idx = np.array([0, 3, 11, 25, 39])
+    want_d, want_yaw = best_matches(query, polar[idx])
+    got_d, got_yaw = bank.verify(query, idx)
+    np.testing.assert_allclose(got_d, want_d, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(got_yaw, want_yaw)
+    assert got_d[2] == pytest.approx(0.0, abs=1e-6) and got_d[1] == 1.0
+    np.testing.assert_allclose(shift_distances(query, ColumnSpectra.of(polar[idx])), shift_distances(query, polar[idx]),
+                               rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="12 rings × 36 sectors"):
+        shift_distances(query[:, :30], ColumnSpectra.of(polar[idx]))
 
 
 def test_verification_puts_the_right_place_first_and_turns_it_to_the_query() -> None:

@@ -52,7 +52,7 @@ from scipy.spatial import cKDTree
 from common.config import ServiceConfig
 from common.errors import ModelError
 from common.geometry import quat_multiply
-from services.gp.polar import PolarGrid, best_matches, polar_grid
+from services.gp.polar import ColumnSpectra, PolarGrid, best_matches, polar_grid
 from services.gp.turned import HALF_TURN_Z
 
 if TYPE_CHECKING:
@@ -129,6 +129,7 @@ class PlaceBank:
     polar_range_m: float = 0.0
     _sq_norms: NDArray[np.float32] = field(init=False, repr=False)  # |f_m|² (M,), once: nearest() needs it per query
     _ring_tree: cKDTree | None = field(init=False, repr=False)  # the polar descriptors' ring keys
+    _spectra: ColumnSpectra | None = field(init=False, repr=False)  # theirs, once: a query transforms only itself
 
     def __post_init__(self) -> None:
         m = len(self.features)
@@ -142,6 +143,7 @@ class PlaceBank:
                              f"polar_range_m > 0, found {self.polar.shape} {self.polar.dtype}, {self.polar_range_m}")
         object.__setattr__(self, "_sq_norms", np.einsum("md,md->m", self.features, self.features))
         object.__setattr__(self, "_ring_tree", None if self.polar is None else cKDTree(ring_keys(self.polar)))
+        object.__setattr__(self, "_spectra", None if self.polar is None else ColumnSpectra.of(self.polar, np.complex64))
 
     def __len__(self) -> int:
         return len(self.features)
@@ -194,6 +196,13 @@ class PlaceBank:
             raise ValueError("PlaceBank.ring_nearest: the bank holds no polar descriptors")
         k = min(k, len(self))
         return np.atleast_1d(self._ring_tree.query(ring_keys(polar), k=k)[1]).astype(np.int64)
+
+    def verify(self, polar: NDArray[np.uint8], idx: NDArray[np.int64]) -> tuple[F64, F64]:
+        """A query's polar descriptor (rings, sectors) against entries idx (K,): their best distances (K,) and the
+        query's yaw relative to each (K,) rad (services.gp.polar.best_matches)."""
+        if self._spectra is None:
+            raise ValueError("PlaceBank.verify: the bank holds no polar descriptors")
+        return best_matches(polar, self._spectra.take(idx))
 
     def nearest(self, f: NDArray[np.floating], k: int) -> tuple[NDArray[np.int64], F64]:
         """The k entries nearest feature f (D,): indices and feature distances, nearest first."""
@@ -276,7 +285,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
         if cfg.ring_key_candidates:
             parts.append(bank.ring_nearest(query_polar, cfg.ring_key_candidates))
         idx = np.unique(np.concatenate(parts))
-        match, yaw = best_matches(query_polar, bank.polar[idx])
+        match, yaw = bank.verify(query_polar, idx)
         w_nn = np.exp(-(match - match.min()) / cfg.verify_temperature)
         keep = w_nn >= MIN_VERIFIED_WEIGHT  # a thousandth of the best match's weight draws no seed
         idx, w_nn = idx[keep], w_nn[keep]
