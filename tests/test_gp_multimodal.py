@@ -19,6 +19,7 @@ from common.messages import PoseSeed
 from services.gp.multimodal import (
     MultimodalConfig,
     PlaceBank,
+    _greedy_merge,
     add_place_bank,
     bank_rows,
     build_place_bank,
@@ -119,6 +120,21 @@ def test_a_gp_mean_at_a_place_merges_with_it() -> None:
     a = min(comps, key=lambda c: np.linalg.norm(c.position))
     assert np.linalg.norm(a.position[:2]) < 1.0 and a.weight > 0.5  # the GP's weight joined place a's
     np.testing.assert_allclose(np.abs(a.quaternion), np.abs(quats(np.array([0.0]))[0]), atol=1e-9)
+
+
+def test_the_greedy_merge_compares_with_the_running_mean() -> None:
+    """Heaviest first; a candidate joins the first component whose weighted mean (not its first member) is
+    within the radius: b joins a and moves the mean to x = 1, so c at x = 3.5 joins too (3.5 m from a itself),
+    d at x = 5 is 4 m from the mean and starts its own."""
+    pos = np.array([[0.0, 0, 0], [2.0, 0, 0], [3.5, 0, 0], [5.0, 0, 0]])
+    w = np.array([1.0, 1.0, 0.5, 0.8])
+    order = np.argsort(-w, kind="stable")  # a, b, d, c
+    members, means, weight = _greedy_merge(pos, w, order, 3.0)
+    assert members == [[0, 1, 2], [3]]
+    np.testing.assert_allclose(means, [[(2.0 + 1.75) / 2.5, 0, 0], [5.0, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(weight, [2.5, 0.8])
+    empty = _greedy_merge(pos, w, np.zeros(0, np.int64), 3.0)
+    assert empty[0] == [] and empty[1].shape == (0, 3) and empty[2].shape == (0,)
 
 
 @pytest.fixture(scope="module")

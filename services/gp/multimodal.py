@@ -262,6 +262,38 @@ MAX_MERGED = 48
 MIN_VERIFIED_WEIGHT = 1e-3
 
 
+def _greedy_merge(pos: F64, w: F64, order: NDArray[np.int64], radius: float) -> tuple[list[list[int]], F64, F64]:
+    """Candidates pos (N, 3) of weights w (N,), visited in `order` (heaviest first): each joins the first
+    component whose members' weighted mean is within `radius`, else starts one. Returns the components' members
+    (a component's first member is its heaviest), means (C, 3) and weights (C,).
+
+    Sequential by nature (a join moves the mean the next candidate is compared with); on Python floats, since
+    a numpy call per candidate and component costs more than the arithmetic of at most MAX_MERGED of them."""
+    r2 = radius * radius
+    P, W = pos.tolist(), w.tolist()
+    members: list[list[int]] = []
+    means: list[list[float]] = []
+    weight: list[float] = []
+    for j in order.tolist():
+        x, y, z = P[j]
+        wj = W[j]
+        for c, m in enumerate(means):
+            dx, dy, dz = m[0] - x, m[1] - y, m[2] - z
+            if dx * dx + dy * dy + dz * dz < r2:
+                members[c].append(j)
+                weight[c] += wj
+                f = wj / weight[c]  # the members' weighted mean, kept running
+                m[0] += f * (x - m[0])
+                m[1] += f * (y - m[1])
+                m[2] += f * (z - m[2])
+                break
+        else:
+            members.append([j])
+            means.append([x, y, z])
+            weight.append(wj)
+    return members, np.asarray(means, np.float64).reshape(-1, 3), np.asarray(weight, np.float64)
+
+
 def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feature: NDArray[np.floating],
                     bank: PlaceBank, lengthscale: float, cfg: MultimodalConfig,
                     turned_feature: NDArray[np.floating] | None = None,
@@ -307,22 +339,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
     bank_cov = np.eye(3) * cfg.bank_std_m ** 2
     order = np.argsort(-w, kind="stable")
     order = order[w[order] > 0][:MAX_MERGED]
-    members: list[list[int]] = []
-    means, weight = np.empty((len(order), 3)), np.empty(len(order))
-    r2 = merge_radius ** 2
-    for j in order:  # heaviest first: a component's first member is its heaviest
-        n = len(members)
-        d = means[:n] - pos[j]
-        near = np.flatnonzero(np.einsum("ij,ij->i", d, d) < r2)  # (0,) when n == 0
-        if near.size:
-            c = int(near[0])
-            members[c].append(int(j))
-            weight[c] += w[j]
-            means[c] += (w[j] / weight[c]) * (pos[j] - means[c])  # the members' weighted mean, kept running
-        else:
-            members.append([int(j)])
-            means[n], weight[n] = pos[j], w[j]
-    weight = weight[: len(members)]
+    members, means, weight = _greedy_merge(pos, w, order, merge_radius)
     comps = []
     for c in np.argsort(-weight, kind="stable")[: cfg.components]:  # only the kept ones get a covariance
         mem, mean = members[c], means[c]
