@@ -335,8 +335,8 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
     polar = np.where(rng.random((n_bank, 20, 60)) < 0.5, rng.integers(1, 256, (n_bank, 20, 60)), 0).astype(np.uint8)
     bank_polar = PlaceBank(bank.features, bank.positions, bank.quaternions, polar, 50.0)
     sp_verified = SeedPredictor(net, meta, "fresh small preset", multimodal=MultimodalConfig(), bank=bank_polar)
-    sp_verified_plain = SeedPredictor(net, meta, "fresh small preset",
-                                      multimodal=MultimodalConfig(turned_query=False), bank=bank_polar)
+    sp_verified_turned = SeedPredictor(net, meta, "fresh small preset",
+                                       multimodal=MultimodalConfig(verified_turned_query=True), bank=bank_polar)
     sp_multi_plain = SeedPredictor(net, meta, "fresh small preset",
                                    multimodal=MultimodalConfig(turned_query=False), bank=bank)
     image = np.where(rng.random((bev_cfg.pixels, bev_cfg.pixels)) < 0.2,
@@ -358,8 +358,8 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
              "multimodal_without_turned_query": lambda: sp_multi_plain.predict(image, source_stamp_ns=1, **geo),
              "multimodal_verified_and_encode":
                  lambda: sp_verified.predict(image, source_stamp_ns=1, **geo).message(1.0).encode(),
-             "multimodal_verified_without_turned_query_and_encode":
-                 lambda: sp_verified_plain.predict(image, source_stamp_ns=1, **geo).message(1.0).encode()}
+             "multimodal_verified_with_turned_query_and_encode":
+                 lambda: sp_verified_turned.predict(image, source_stamp_ns=1, **geo).message(1.0).encode()}
     cpu: dict[str, list[float]] = {k: [] for k in calls}
     for i in range(frames + 5):  # interleaved, so load changes on the shared machine hit them all alike
         for k, fn in calls.items():
@@ -380,8 +380,7 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
             "multimodal_target_met": st["multimodal_and_encode"]["cpu_median_ms"] <= 10.0,
             "multimodal_verified_and_encode": st["multimodal_verified_and_encode"],
             "verified_target_met": st["multimodal_verified_and_encode"]["cpu_median_ms"] <= 10.0,
-            "multimodal_verified_without_turned_query_and_encode":
-                st["multimodal_verified_without_turned_query_and_encode"]}
+            "multimodal_verified_with_turned_query_and_encode": st["multimodal_verified_with_turned_query_and_encode"]}
 
 
 def main() -> int:
@@ -432,8 +431,8 @@ def main() -> int:
     print(f"gp serve multimodal, verified (polar descriptors of the bank's frames, services/gp/polar.py) + encode: "
           f"{sv['multimodal_verified_and_encode']['cpu_median_ms']:.2f} ms CPU median "
           f"(p90 {sv['multimodal_verified_and_encode']['cpu_p90_ms']:.2f}); target 10 ms "
-          f"{'met' if sv['verified_target_met'] else 'NOT met'}; without the turned query "
-          f"{sv['multimodal_verified_without_turned_query_and_encode']['cpu_median_ms']:.2f} ms")
+          f"{'met' if sv['verified_target_met'] else 'NOT met'}; with the turned query too (verified_turned_query) "
+          f"{sv['multimodal_verified_with_turned_query_and_encode']['cpu_median_ms']:.2f} ms")
     if args.png:
         bev_examples_png(scans, poses, stamps, Path(args.png))
         print(f"wrote {args.png}")

@@ -311,3 +311,24 @@ def test_a_bank_without_descriptors_serves_unverified_and_says_so(trained: tuple
         R = quat_to_matrix(seed.components[0].quaternion)
         R_true = frames.T_map_base[i, :3, :3]
         assert np.degrees(np.arccos(np.clip((np.trace(R_true.T @ R) - 1) / 2, -1, 1))) < 1e-3
+
+
+def test_verified_seeds_run_the_network_once_unless_told(trained: tuple[Any, dict[str, Any], Any, Path],
+                                                         banked: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ring keys and the heading-free match find a street driven the other way, so a verified seed needs no
+    turned BEV (one image per forward pass); `verified_turned_query` brings it back, and an unverified seed
+    keeps its turned query. With the turned query the seed is the same here: the bank frame's own BEV."""
+    net, meta, frames, path = trained
+    bank = load_place_bank(banked, net.cfg.feature_dim)
+    assert bank is not None
+    batches: list[int] = []
+    predict = net.predict
+    monkeypatch.setattr(net, "predict", lambda x, **kw: (batches.append(len(x)), predict(x, **kw))[1])
+    bev = bev_of(frames.images[int(bank_rows(frames.T_map_base, frames.session)[2])], 7)
+    plain = SeedPredictor(net, meta, str(path), multimodal=MultimodalConfig(), bank=bank).predict_bev(bev)
+    turned = SeedPredictor(net, meta, str(path), multimodal=MultimodalConfig(verified_turned_query=True),
+                           bank=bank).predict_bev(bev)
+    SeedPredictor(net, meta, str(path), multimodal=MultimodalConfig(),
+                  bank=PlaceBank(bank.features, bank.positions, bank.quaternions)).predict_bev(bev)
+    assert batches == [1, 2, 2]
+    np.testing.assert_allclose(plain.components[0].position, turned.components[0].position, atol=1e-9)

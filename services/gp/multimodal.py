@@ -23,12 +23,14 @@ nearest a query's feature are candidate places. The seed's components are:
 - the `components` heaviest kept, weights normalised.
 
 `verify` (where the bank holds polar descriptors of its frames' BEVs, services/gp/polar.py): the candidates are
-the plain and the turned query's neighbours and the `ring_key_candidates` bank frames nearest the BEV's ring key,
-and each is weighted by how well the BEV's polar descriptor matches its own at the best heading,
-exp(−(d − d_min) / `verify_temperature`), instead of by feature distance; the best shift turns the bank frame's
-orientation to the query's, so a street driven the other way needs no half-turn rule. The GP's prediction
-weighs `verified_gp_weight` of the best match; where it falls within a verified place it adds its weight there,
-and the place keeps its bank frames' position and spread (the GP's mean is metres off where they are
+the query's feature neighbours and the `ring_key_candidates` bank frames nearest the BEV's ring key (the turned
+query's neighbours too with `verified_turned_query`: off, since the ring keys and the heading-free match find the
+streets driven the other way without a second forward pass — the same recall@1 on the small world, the campus
+and the yard, 1.5 ms less a seed), and each is weighted by how well the BEV's polar descriptor matches its own
+at the best heading, exp(−(d − d_min) / `verify_temperature`), instead of by feature distance; the best shift
+turns the bank frame's orientation to the query's, so a street driven the other way needs no half-turn rule.
+The GP's prediction weighs `verified_gp_weight` of the best match; where it falls within a verified place it adds
+its weight there, and the place keeps its bank frames' position and spread (the GP's mean is metres off where they are
 centimetres: on the small world the heaviest component's median error fell from 0.53 to 0.36 m). The features find the
 right place among their neighbours far more often than they put it first (on the campus the right place is
 among them for 79 % of the test frames, first for 72 %); the geometry of the BEV says which one it is.
@@ -88,6 +90,12 @@ class MultimodalConfig(BaseModel):
                                       "to the best match's")
     verified_merge_radius_m: float = Field(default=3.0, gt=0, description="verify: candidates closer than this to a "
                                            "component join it (verified weights are sharp: a wider merge blurs)")
+    verified_turned_query: bool = Field(default=False, description="verify: the turned query too (its network pass "
+                                        "costs 1.5 ms; the ring keys find those streets already)")
+
+    def queries_turned(self, verified: bool) -> bool:
+        """Whether a seed made this way (verified or not) needs the feature of the BEV turned 180°."""
+        return self.verified_turned_query if verified else self.turned_query
 
 
 class PolarConfig(BaseModel):
@@ -302,7 +310,7 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
 
     gp_position (3,) m and gp_variance (3,) m² (per axis, predictive) and gp_quaternion (4,): the GP's
     prediction; feature (D,): the query's GP feature; lengthscale: the GP kernel's (feature units);
-    turned_feature (D,): the feature of the same BEV turned 180° (cfg.turned_query), whose neighbours compete
+    turned_feature (D,): the feature of the same BEV turned 180° (cfg.queries_turned), whose neighbours compete
     with the plain ones on feature distance and stand for the bank frame's pose turned by half a turn.
     query_polar (rings, sectors) u8: the BEV's polar descriptor on the bank's grid (PlaceBank.polar_grid); with
     cfg.verify and a bank that holds descriptors, the candidates are weighted by it (module docstring)."""
@@ -441,7 +449,7 @@ def frame_components(net: PoseNet, images: NDArray[np.uint8], crop_px: int, bank
         x = np.ascontiguousarray(centre_crop(img, crop_px))
         pred = net.predict(torch.from_numpy(x)[:, None], with_features=True)
         turned = None
-        if cfg.turned_query:
+        if cfg.queries_turned(grid is not None):
             xt = np.ascontiguousarray(centre_crop(np.ascontiguousarray(np.rot90(img, 2, axes=(1, 2))), crop_px))
             turned = net.features(torch.from_numpy(xt)[:, None])[0].numpy()
         assert pred.variance is not None and pred.features is not None

@@ -194,7 +194,8 @@ class SeedPredictor:
         """One BEV (H, W) u8 -> its seed (ModelError when its geometry is not the model's)."""
         self.check_geometry(image.shape, resolution_m, size_m, z_min_m, z_max_m, f"BEV of scan {source_stamp_ns}")
         img = np.asarray(image, np.uint8)
-        turned_bank = self.multimodal is not None and self.bank is not None and self.multimodal.turned_query
+        turned_bank = (self.multimodal is not None and self.bank is not None
+                       and self.multimodal.queries_turned(self.polar_grid is not None))
         turned = turned_bank or self.turned_choice
         # the turned BEV rides in the same forward pass (a batch of 2 costs less than two of 1)
         batch = np.stack([img, turn_images(img)]) if turned else img[None]
