@@ -279,9 +279,35 @@ def test_gp_serve_multimodal_loads_the_bank_or_refuses(trained: tuple[Any, dict[
 
     pred = load_predictor(GpServeConfig(model=str(banked), multimodal=True))
     assert pred.bank is not None and pred.multimodal is not None and len(pred.bank) > 10
-    assert load_predictor(GpServeConfig(model=str(banked))).bank is None  # unimodal unless asked
+    assert load_predictor(GpServeConfig(model=str(banked), multimodal=False)).bank is None
     with pytest.raises(ModelError, match="hyloc gp bank"):
         load_predictor(GpServeConfig(model=str(trained[3]), multimodal=True))
+
+
+def test_gp_serve_is_multimodal_by_default_where_the_bank_verifies(trained: tuple[Any, dict[str, Any], Any, Path],
+                                                                   banked: Path, tmp_path: Path) -> None:
+    """Null `multimodal` (the default): verified multimodal seeds where the bank holds polar descriptors, the
+    GP's prediction alone for a model without a bank or with one from before the descriptors; the flags decide
+    either way and the start line says which."""
+    from services.gp.__main__ import build_parser
+    from services.gp.node import load_predictor, seed_kind
+    from services.gp.serve import GpServeConfig
+
+    verified = load_predictor(GpServeConfig(model=str(banked)))
+    assert verified.bank is not None and verified.polar_grid is not None
+    assert seed_kind(verified).startswith("seeds: multimodal, verified")
+    plain = load_predictor(GpServeConfig(model=str(trained[3])))  # no bank: no error, the GP alone
+    assert plain.bank is None and seed_kind(plain) == "seeds: the GP's prediction"
+    meta, state = load_checkpoint(banked)
+    old_bank = {k: v for k, v in state["place_bank"].items() if not k.startswith("polar")}
+    old = tmp_path / "old_bank.pt"
+    save_checkpoint(old, meta, {**state, "place_bank": old_bank})
+    assert load_predictor(GpServeConfig(model=str(old))).bank is None
+    assert load_predictor(GpServeConfig(model=str(old), multimodal=True)).polar_grid is None  # asked: unverified
+    parse = build_parser().parse_args
+    assert parse(["serve", "--model", "m"]).multimodal is None
+    assert parse(["serve", "--model", "m", "--multimodal"]).multimodal is True
+    assert parse(["serve", "--model", "m", "--unimodal"]).multimodal is False
 
 
 def test_a_bank_without_descriptors_serves_unverified_and_says_so(trained: tuple[Any, dict[str, Any], Any, Path],

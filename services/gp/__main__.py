@@ -64,7 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--queue", type=int, metavar="N", help="BEV images queued while predicting (default 64)")
     s.add_argument("--multimodal", action="store_true", default=None,
                    help="multimodal seeds (PoseSeed version 2): the GP's prediction and up to K-1 more places "
-                        "retrieved from the model's place bank, weighted (needs a bank: hyloc gp bank)")
+                        "retrieved from the model's place bank, weighted (needs a bank: hyloc gp bank). The default "
+                        "where the bank holds polar descriptors (verified places; `hyloc gp bank` stores them)")
+    s.add_argument("--unimodal", action="store_false", dest="multimodal", default=None,
+                   help="seeds of the GP's prediction alone (PoseSeed version 1), whatever the model holds")
     s.add_argument("--turned-choice", action="store_true", default=None,
                    help="also predict on the BEV turned 180° and serve the prediction the GP is more certain of, "
                         "its heading turned back: streets driven the other way round (twice the network's work)")

@@ -22,7 +22,7 @@ from common.errors import ModelError
 from common.log import get_logger
 from common.messages import BevImage
 from common.ndt_map import NdtMap
-from services.gp.multimodal import load_model_and_bank
+from services.gp.multimodal import PlaceBank, load_model_and_bank
 from services.gp.serve import GpServeConfig, SeedPredictor
 
 log = get_logger("gp")
@@ -31,12 +31,21 @@ REFUSED_LOG_EVERY = 100
 TIMING_WINDOW = 10_000  # latencies kept for the summary median (issue 11: bounded)
 
 
+def serves_multimodal(cfg: GpServeConfig, bank: PlaceBank | None) -> bool:
+    """cfg.multimodal, or where it is null (the default) whether the model's place bank can verify its places:
+    verified multimodal seeds beat the GP's prediction alone on every world measured (bench/RESULTS.md), an
+    unverified bank's only where places repeat."""
+    if cfg.multimodal is not None:
+        return cfg.multimodal
+    return bank is not None and bank.polar is not None
+
+
 def load_predictor(cfg: GpServeConfig) -> SeedPredictor:
     """The model of cfg.model as a SeedPredictor, checked against cfg.map's world (ModelError/MapError)."""
     net, meta, bank = load_model_and_bank(cfg.model)
-    bank = bank if cfg.multimodal else None
-    pred = SeedPredictor(net, meta, cfg.model, cfg.orientation_var_rad2,
-                         cfg.components if cfg.multimodal else None, bank, turned_choice=cfg.turned_choice)
+    multimodal = serves_multimodal(cfg, bank)
+    pred = SeedPredictor(net, meta, cfg.model, cfg.orientation_var_rad2, cfg.components if multimodal else None,
+                         bank if multimodal else None, turned_choice=cfg.turned_choice)
     if cfg.map:
         pred.require_world(NdtMap.load(cfg.map).world_id, f"map {cfg.map}")
     return pred
@@ -89,6 +98,14 @@ def warm_up(predictor: SeedPredictor) -> None:
                       z_min_m=g.z_min_m, z_max_m=g.z_max_m, source_stamp_ns=0)
 
 
+def seed_kind(predictor: SeedPredictor) -> str:
+    """What seeds this predictor serves, for the start line: a user should see it without reading the config."""
+    if predictor.bank is None:
+        return "seeds: the GP's prediction"
+    how = "verified" if predictor.polar_grid is not None else "unverified"
+    return f"seeds: multimodal, {how}, from a place bank of {len(predictor.bank)} frames"
+
+
 def run_gp_serve(cfg: GpServeConfig, bus_cfg: BusConfig) -> int:
     torch.set_num_threads(cfg.threads)
     predictor = load_predictor(cfg)  # refuse a bad model before joining the bus
@@ -98,7 +115,7 @@ def run_gp_serve(cfg: GpServeConfig, bus_cfg: BusConfig) -> int:
     with Bus("gp", bus_cfg) as bus:
         node = GpNode(bus, cfg, predictor)
         print(f"gp serve: model {cfg.model} (world {predictor.world_id}, crop {predictor.crop_px} px of "
-              f"{predictor.geometry.describe()}), {cfg.threads} thread(s)"
+              f"{predictor.geometry.describe()}), {seed_kind(predictor)}, {cfg.threads} thread(s)"
               f"{f', map {cfg.map} checked' if cfg.map else ''}; in {bus.key(topics.BEV)}; "
               f"out {bus.key(topics.GP_SEED)} ({bus.endpoints()})", flush=True)
         try:

@@ -56,8 +56,10 @@ class GpServeConfig(ServiceConfig):
     orientation_var_rad2: list[float] = Field(
         default_factory=lambda: list(ORIENTATION_VAR_RAD2), min_length=3, max_length=3,
         description="roll, pitch, yaw variance of every seed (rad²): the model predicts no rotation variance")
-    multimodal: bool = Field(default=False, description="seeds with up to K components: the GP's prediction and "
-                             "the places the model's place bank retrieves (PoseSeed version 2, issue 12)")
+    multimodal: bool | None = Field(default=None, description="seeds with up to K components: the GP's prediction "
+                                    "and the places the model's place bank retrieves (PoseSeed version 2, issue 12); "
+                                    "null: when the bank holds polar descriptors (verified places, the better seeds "
+                                    "on every world measured), else the GP's prediction alone")
     components: MultimodalConfig = Field(default_factory=MultimodalConfig,
                                          description="how the multimodal seed's components are made")
     turned_choice: bool = Field(default=False, description="also predict on the BEV turned 180° and serve whichever "
