@@ -35,8 +35,8 @@ centimetres: on the small world the heaviest component's median error fell from 
 right place among their neighbours far more often than they put it first (on the campus the right place is
 among them for 79 % of the test frames, first for 72 %); the geometry of the BEV says which one it is.
 
-Measured on every world we have (bench/RESULTS.md, "The multimodal System 1"); an option of `gp serve` and of the
-evaluation, not yet the default.
+Measured on every world we have (bench/RESULTS.md, "The multimodal System 1" and "Verified places as `gp serve`'s
+default"): verified, the default of `gp serve` where the bank holds descriptors; unverified, an option.
 """
 
 from __future__ import annotations

@@ -97,7 +97,7 @@ class ColumnSpectra:
     columns, columns (K, N_r, N_s//2+1), and of their non-empty-column masks, valid (K, N_s//2+1).
 
     A place bank keeps its frames' spectra (`of(..., np.complex64)`: half the memory of complex128, distances
-    within 1e-6 of it), so a query transforms only itself: 0.3 instead of 0.9 ms for 80 candidates."""
+    within 1e-6 of it), so a query transforms only itself: 0.3 instead of 0.9 ms for 67 candidates."""
 
     columns: NDArray[np.complexfloating]
     valid: NDArray[np.complexfloating]
