@@ -76,6 +76,25 @@ def test_the_agreement_test_accepts_a_place_any_component_keeps_saying() -> None
     assert mcl.prior_offset_sigma(make_transform(np.eye(3), np.zeros(3)), T_odom) < 0.1  # at the heaviest
 
 
+def test_a_component_too_light_to_count_does_not_agree() -> None:
+    """The third place weighs 0.1 of the seed: at the default floor (prior_min_weight 0.1) it agrees with a mode
+    there; above it, it is not heard (σ large) — the heavier two still agree with their own places."""
+    at_third = make_transform(np.eye(3), np.array([0.2, 80.3, 0.0]))
+    at_second = make_transform(np.eye(3), np.array([50.5, 0.3, 0.0]))
+    for floor, third_agrees in ((0.1, True), (0.2, False)):
+        cfg = MclConfig(init="gp", prior_min_weight=floor)
+        mcl = NdtMcl(NdtMap.load(TINY_MAP), cfg, np.random.default_rng(0))
+        for _ in range(cfg.prior_window):
+            mcl._remember_prior(three_places(), np.eye(4))
+        assert (mcl.prior_offset_sigma(at_third, np.eye(4)) < cfg.localised_prior_sigma) == third_agrees
+        assert mcl.prior_offset_sigma(at_second, np.eye(4)) < cfg.localised_prior_sigma
+    # a floor above every weight still hears the heaviest component
+    mcl = NdtMcl(NdtMap.load(TINY_MAP), MclConfig(init="gp", prior_min_weight=1.0), np.random.default_rng(0))
+    for _ in range(10):
+        mcl._remember_prior(three_places(), np.eye(4))
+    assert mcl.prior_offset_sigma(make_transform(np.eye(3), np.zeros(3)), np.eye(4)) < 0.1
+
+
 def test_the_mcl_node_takes_every_component_of_a_v2_seed() -> None:
     from common.messages import PoseSeed, SeedComponent
     from services.mcl.node import seed_from_message

@@ -156,6 +156,12 @@ class MclConfig(ServiceConfig):
                     "yard a look-alike row that never gets quite tight held the set for all 140 updates")
     prior_window: int = Field(default=10, ge=5,
                               description="priors (scans) the System 1 agreement averages over (>= core.PRIOR_MIN)")
+    prior_min_weight: float = Field(
+        default=0.1, ge=0, le=1,
+        description="a multimodal prior agrees with a pose through its nearest component among those carrying at "
+                    "least this share of its weight (the heaviest always counts; a unimodal prior is its one "
+                    "component). Why: on the yard a verified seed's right place weighed 0.7-0.9 while a 0.02-0.05 "
+                    "component sat on the look-alike row the set had locked onto, and counted as agreement")
     confirm_sharp: bool = Field(
         default=True,
         description="publish `localised` only once a sharp (exact) score of the tight mode reaches "
