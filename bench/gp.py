@@ -323,13 +323,13 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
     sp = SeedPredictor(net, meta, "fresh small preset")
     rng = np.random.default_rng(0)
     # the multimodal path (issue 12) on a place bank of the campus model's size: 3 196 frames x its feature dim
-    from services.gp.multimodal import MultimodalConfig, PlaceBank
+    from services.gp.multimodal import MultimodalConfig, PlaceBank, yaw_quaternions
 
     n_bank = 3196
     yaw = rng.uniform(-np.pi, np.pi, n_bank)
     bank = PlaceBank(rng.normal(size=(n_bank, net.cfg.feature_dim)).astype(np.float32),
                      rng.uniform(-400, 400, (n_bank, 3)) * [1, 1, 0],
-                     np.stack([np.zeros(n_bank), np.zeros(n_bank), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1))
+                     yaw_quaternions(yaw))
     sp_multi = SeedPredictor(net, meta, "fresh small preset", multimodal=MultimodalConfig(), bank=bank)
     # verified (the bank with the polar descriptors `hyloc gp bank` stores: 20 rings x 60 sectors per frame)
     polar = np.where(rng.random((n_bank, 20, 60)) < 0.5, rng.integers(1, 256, (n_bank, 20, 60)), 0).astype(np.uint8)

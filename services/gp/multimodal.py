@@ -412,7 +412,7 @@ def build_place_bank(net: PoseNet, frames: FrameSet, crop_px: int, resolution_m:
     T = frames.T_map_base[rows]
     descs = None
     if polar.rings > 0:
-        grid = PolarGrid(frames.images.shape[-1], resolution_m, polar.rings, polar.sectors, polar.range_m)
+        grid = polar_grid(frames.images.shape[-1], float(resolution_m), polar.rings, polar.sectors, polar.range_m)
         descs = grid.descriptors(frames.images[rows])
     return PlaceBank(feats, T[:, :3, 3].copy(), np.stack([matrix_to_quat(R) for R in T[:, :3, :3]]), descs,
                      polar.range_m if descs is not None else 0.0)

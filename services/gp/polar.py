@@ -110,9 +110,6 @@ class ColumnSpectra:
         return ColumnSpectra(np.fft.rfft(cn.astype(real), axis=-1), np.fft.rfft(cv.astype(real), axis=-1),
                              int(cn.shape[-1]))
 
-    def __len__(self) -> int:
-        return len(self.columns)
-
     def take(self, idx: NDArray[np.integer]) -> ColumnSpectra:
         """The spectra of descriptors idx (K',)."""
         return ColumnSpectra(self.columns[idx], self.valid[idx], self.sectors)

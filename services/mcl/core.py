@@ -552,9 +552,9 @@ class NdtMcl:
         covs = (np.broadcast_to(self.fixed_position_cov, prior.position_covs.shape) if self.cfg.init == "fixed"
                 else prior.position_covs)  # (K, 3, 3): one per component (K = 1 unimodal)
         assert prior.weights is not None
-        counts = prior.weights >= min(self.cfg.prior_min_weight, float(prior.weights.max()))
-        c2 = 0.5 * (covs[counts, :2, :2] + covs[counts, :2, :2].mT) + 1e-6 * np.eye(2)  # degenerate: invertible
-        self._priors.append((T_odom, prior.positions[counts, :2].copy(), np.linalg.inv(np.linalg.cholesky(c2))))
+        heard = prior.weights >= min(self.cfg.prior_min_weight, float(prior.weights.max()))
+        c2 = 0.5 * (covs[heard, :2, :2] + covs[heard, :2, :2].mT) + 1e-6 * np.eye(2)  # degenerate: invertible
+        self._priors.append((T_odom, prior.positions[heard, :2].copy(), np.linalg.inv(np.linalg.cholesky(c2))))
 
     def prior_offset_sigma(self, T_map_base: F64, T_odom_base: F64) -> float:
         """System 1's disagreement with a pose T_map_base (4, 4) at odometry pose T_odom_base (4, 4): the norm
