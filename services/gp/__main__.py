@@ -55,7 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Subscribes bev; for every BevImage publishes one PoseSeed on gp/seed "
                                    "(source_stamp_ns = the BEV's, position_cov = diag of the GP's per-axis "
                                    "variances, orientation_cov = the configured roll/pitch/yaw variances, "
-                                   "latency_ms = compute time). A BEV of another geometry than the model's is "
+                                   "latency_ms = compute time; a multimodal seed, the default with a verified "
+                                   "place bank, also carries its up to K weighted places, the top-level fields "
+                                   "being the heaviest's). A BEV of another geometry than the model's is "
                                    "refused and counted. Refuses at start a corrupt model, a stage-1 model, or "
                                    "one of another world than --map's.")
     s.add_argument("--model", help="GP model checkpoint (hyloc gp train -o MODEL)")
