@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from common.geometry import make_transform, matrix_to_quat, quat_to_matrix
 from common.ndt_map import NdtMap
@@ -113,3 +114,27 @@ def test_the_mcl_node_takes_every_component_of_a_v2_seed() -> None:
                                      position_cov=prior.position_cov, quaternion=prior.quaternion,
                                      orientation_cov=prior.orientation_cov, world_id="w"))
     assert one.n_components == 1 and np.array_equal(one.position, prior.position)
+
+
+def test_a_clipped_offset_hears_one_far_prior_as_one_vote() -> None:
+    """Nine priors at the mode and one 40 m off (a seed wholly on a look-alike): unclipped, that one prior moves
+    the mean past localised_prior_sigma (the right mode would be dropped); clipped at 5σ it is one vote of ten.
+    A mode every prior disagrees with still disagrees when clipped."""
+    cov = np.diag([1.0, 1.0, 0.01])
+    near = PosePrior(np.zeros(3), cov, ID_Q, OCOV, 1)
+    far = PosePrior(np.array([40.0, 0.0, 0.0]), cov, ID_Q, OCOV, 1)
+    at_mode = make_transform(np.eye(3), np.array([0.2, 0.1, 0.0]))
+    far_away = make_transform(np.eye(3), np.array([-30.0, 5.0, 0.0]))
+    sigma = {}
+    for clip in (None, 5.0):
+        cfg = MclConfig(init="gp", prior_offset_clip=clip)
+        mcl = NdtMcl(NdtMap.load(TINY_MAP), cfg, np.random.default_rng(0))
+        for prior in [near] * 6 + [far] + [near] * 3:
+            mcl._remember_prior(prior, np.eye(4))
+        sigma[clip] = (mcl.prior_offset_sigma(at_mode, np.eye(4)), mcl.prior_offset_sigma(far_away, np.eye(4)))
+    limit = MclConfig().localised_prior_sigma
+    assert sigma[None][0] > limit > sigma[5.0][0]  # 3.8σ unclipped, 0.7σ clipped
+    v = np.array([39.8, -0.1])  # the far prior's offset from the mode, clipped to 5σ along it
+    expected = np.linalg.norm(0.9 * np.array([-0.2, -0.1]) + 0.1 * 5.0 * v / np.linalg.norm(v))
+    assert sigma[5.0][0] == pytest.approx(expected, abs=1e-5)
+    assert sigma[5.0][1] > limit and sigma[None][1] > limit  # every prior far from it: it still disagrees

@@ -156,6 +156,12 @@ class MclConfig(ServiceConfig):
                     "yard a look-alike row that never gets quite tight held the set for all 140 updates")
     prior_window: int = Field(default=10, ge=5,
                               description="priors (scans) the System 1 agreement averages over (>= core.PRIOR_MIN)")
+    prior_offset_clip: float | None = Field(
+        default=None, gt=0,
+        description="each prior's whitened offset counts in the agreement mean with a norm of at most this many σ "
+                    "(None: unclipped). Why: a prior with no component near the pose is one vote against it, not "
+                    "forty: on the yard one System 1 seed wholly on a look-alike row (38σ from the truth) moved "
+                    "the mean of ten priors from 0.06σ to 5.5σ, and the right mode was dropped")
     prior_min_weight: float = Field(
         default=0.1, ge=0, le=1,
         description="a multimodal prior agrees with a pose through its nearest component among those carrying at "

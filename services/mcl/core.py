@@ -571,6 +571,10 @@ class NdtMcl:
         # with a place when one of its components keeps saying it (unimodal: the one component)
         z = np.stack([_nearest_whitened(L_inv, xy, implied[j, :2])
                       for j, (_, xy, L_inv) in enumerate(self._priors)])
+        clip = self.cfg.prior_offset_clip
+        if clip is not None:  # a far prior is one vote against, not a weight that outvotes the rest
+            norm = np.linalg.norm(z, axis=1, keepdims=True)
+            z = z * np.minimum(1.0, clip / np.maximum(norm, 1e-12))
         return float(np.linalg.norm(z.mean(axis=0)))
 
     def _scan_cells(self, points_base: NDArray[np.floating], localised: bool) -> ScanCells:
