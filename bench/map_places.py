@@ -1,0 +1,196 @@
+"""Map places, a probe: can System 1 propose streets no training session drove from the NDT map itself?
+
+    .venv/bin/python bench/map_places.py --data DIR --map MAP --model MODEL --attempts OUT/attempts.jsonl \
+        [--spacing-m 3] [--json]
+
+Why: 11.7 % of the campus attempts never pass a place the training drove, and no method succeeds on them, yet
+System 2 succeeds on every one of the tenth session's 13 failed campus attempts when seeded 3 m from the truth:
+the map saw those streets from the streets beside them. A place bank holds only training frames, so every
+candidate System 1 verifies there is a look-alike hundreds of metres off. This probe renders BEVs from the map
+(its cells' means and tops, mean z + √3 σ_z, through the live renderer services/bev/render.py) at positions on
+the map's open ground and compares their polar descriptors (services/gp/polar.py) with the live BEV's, on the
+frames of the run's failed attempts (every 20th scan of the first 41 of each; kidnaps left out), and on as many
+successful ones for contrast:
+1. at the truth: the map render's match distance against the best of 30 map renders at bank positions > 20 m
+   away and against the best bank frame (all of them, exhaustively);
+2. retrieval: map places `--spacing-m` apart on the open ground, at least 4 m from every bank frame, queried by
+   ring key (the 50 nearest, as the bank is): is one within 3 m of the truth among them, is the best-matching
+   one within 3 m, and does it match better than the bank's best ring-key candidate?
+Prints one line per frame and the shares; the JSON object last.
+
+Ground: a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M) is ground at that
+cell's mean z; a place needs no cell between CLEAR_LOW_M and CLEAR_HIGH_M above it within CLEAR_RADIUS_M. The
+base frame sits at the median height of the training poses over the ground under them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common.ndt_map import NdtMap
+from services.bev.config import BevConfig
+from services.bev.render import render_bev
+from services.gp.polar import ColumnSpectra, PolarGrid, best_matches
+
+F64 = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+
+#: a column's lowest cell is ground when its vertical std is under this (m)
+FLAT_STD_M = 0.15
+#: a place needs no cell mean between these heights above its ground (m) ...
+CLEAR_LOW_M, CLEAR_HIGH_M = 0.5, 2.5
+#: ... within this horizontal radius (m)
+CLEAR_RADIUS_M = 1.5
+
+
+def ground_positions(ndt_map: NdtMap, spacing_m: float) -> F64:
+    """Open ground of the map (module docstring), one position per spacing_m × spacing_m block (the ground
+    column nearest the block's centre): (P, 3) x, y and the ground's z, in `map`."""
+    lev = ndt_map.fine
+    ij = lev.ijk[:, :2].astype(np.int64)
+    z, zz = lev.means[:, 2], lev.covs[:, 5]
+    order = np.lexsort((z, ij[:, 1], ij[:, 0]))  # by column, lowest first
+    first = np.r_[True, np.any(ij[order][1:] != ij[order][:-1], axis=1)]
+    low = order[first]  # the lowest cell of each column
+    flat = low[np.sqrt(np.maximum(zz[low], 0.0)) < FLAT_STD_M]
+    ground = lev.means[flat]
+    # room for the robot: no cell between CLEAR_LOW_M and CLEAR_HIGH_M over the ground nearby
+    tree = cKDTree(lev.means[:, :2])
+    near = tree.query_ball_point(ground[:, :2], CLEAR_RADIUS_M)
+    clear = np.array([not np.any((z[n] > g + CLEAR_LOW_M) & (z[n] < g + CLEAR_HIGH_M))
+                      for n, g in zip(near, ground[:, 2], strict=True)], bool)
+    ground = ground[clear]
+    if len(ground) == 0:
+        return np.zeros((0, 3))
+    block = np.floor(ground[:, :2] / spacing_m).astype(np.int64)
+    centre = (block + 0.5) * spacing_m
+    d2 = np.sum((ground[:, :2] - centre) ** 2, axis=1)
+    order = np.lexsort((d2, block[:, 1], block[:, 0]))
+    first = np.r_[True, np.any(block[order][1:] != block[order][:-1], axis=1)]
+    return ground[order[first]]
+
+
+def base_height(ndt_map: NdtMap, ground: F64) -> float:
+    """The median height (m) of the map's explored (training) positions over the nearest ground position."""
+    explored = ndt_map.explored_positions
+    if len(explored) == 0 or len(ground) == 0:
+        raise ValueError("base_height: the map has no explored positions or no ground to measure against")
+    _, j = cKDTree(ground[:, :2]).query(explored[:, :2])
+    return float(np.median(explored[:, 2] - ground[j, 2]))
+
+
+def render_polar(ndt_map: NdtMap, positions: F64, bev: BevConfig, grid: PolarGrid) -> U8:
+    """The polar descriptor (V, rings, sectors) u8 of a BEV rendered from the map's cells (means and tops) at
+    each base_link position (V, 3) in `map`, axes along the map's."""
+    lev = ndt_map.fine
+    top = lev.means.copy()
+    top[:, 2] += np.sqrt(3.0) * np.sqrt(np.maximum(lev.covs[:, 5], 0.0))
+    pts = np.concatenate([lev.means, top])
+    tree = cKDTree(pts[:, :2])
+    reach = 0.5 * bev.size_m * np.sqrt(2.0)  # the BEV's corners
+    out = np.zeros((len(positions), grid.rings, grid.sectors), np.uint8)
+    for v, p in enumerate(positions):
+        near = pts[tree.query_ball_point(p[:2], reach)]
+        out[v] = grid.descriptors(render_bev((near - p).astype(np.float32), bev))
+    return out
+
+
+
+def frames_of(attempts: list[dict[str, Any]], per: int = 41, every: int = 20) -> list[tuple[dict[str, Any], int]]:
+    return [(a, a["start"] + k) for a in attempts for k in range(0, per, every)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True, help="NCLT root of the run")
+    ap.add_argument("--map", required=True, help="the run's NDT map")
+    ap.add_argument("--model", required=True, help="the run's model, with a place bank holding polar descriptors")
+    ap.add_argument("--attempts", required=True, help="the run's attempts.jsonl")
+    ap.add_argument("--spacing-m", type=float, default=3.0, help="map places this far apart (default 3)")
+    ap.add_argument("--json", action="store_true", help="(the JSON object is always printed last)")
+    args = ap.parse_args(argv)
+    from services.bev.core import BevAccumulator
+    from services.evaluate.localisation import SessionFrames
+    from services.gp.multimodal import load_model_and_bank
+
+    _, meta, bank = load_model_and_bank(args.model)
+    if bank is None or bank.polar is None:
+        raise SystemExit(f"{args.model}: no place bank with polar descriptors (hyloc gp bank adds one)")
+    bev = BevConfig.model_validate(meta["bev_config"])
+    grid = bank.polar_grid(round(bev.size_m / bev.resolution_m), bev.resolution_m)
+    assert grid is not None
+    ndt_map = NdtMap.load(args.map)
+    t0 = time.perf_counter()
+    ground = ground_positions(ndt_map, args.spacing_m)
+    h = base_height(ndt_map, ground)
+    d_bank, _ = cKDTree(bank.positions[:, :2]).query(ground[:, :2])
+    places = ground[d_bank >= 4.0] + np.array([0.0, 0.0, h])
+    polar = render_polar(ndt_map, places, bev, grid)
+    ring_tree, spectra = cKDTree(polar.astype(np.float64).mean(axis=-1)), ColumnSpectra.of(polar, np.complex64)
+    build_s = time.perf_counter() - t0
+    print(f"{len(places)} map places ({args.spacing_m:g} m apart, >= 4 m from the bank's {len(bank)} frames, base "
+          f"{h:.2f} m over the ground) rendered in {build_s:.0f} s", flush=True)
+    rows = [json.loads(line) for line in Path(args.attempts).read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if not r.get("kidnapped")]
+    failed = [r for r in rows if not r["success"]]
+    groups = {"failed": failed, "succeeded": [r for r in rows if r["success"]][: max(len(failed), 1)]}
+    rng = np.random.default_rng(0)
+    doc: dict[str, Any] = {"map_places": len(places), "spacing_m": args.spacing_m, "build_s": round(build_s, 1),
+                           "groups": {}}
+    sessions: dict[str, Any] = {}
+    for name, group in groups.items():
+        res: dict[str, list[Any]] = {k: [] for k in ("truth", "others", "bank", "in50", "best_near", "beats")}
+        for a, frame in frames_of(group):
+            fr = sessions.setdefault(a["session"], SessionFrames(args.data, a["session"]))
+            acc = BevAccumulator(bev)
+            for k in range(frame - bev.k + 1, frame + 1):
+                img = acc.update(int(fr.stamps_ns[k]), fr.points(k), fr.T_odom_base[k]).image
+            q = grid.descriptors(img)
+            G = fr.T_map_base[frame]
+            at = G[:3, 3]
+            truth = best_matches(q, render_polar(ndt_map, at[None], bev, grid))[0][0]
+            far = np.flatnonzero(np.linalg.norm(bank.positions[:, :2] - at[:2], axis=1) > 20.0)
+            others = best_matches(q, render_polar(ndt_map, bank.positions[rng.choice(far, 30, replace=False)], bev,
+                                                  grid))[0].min()
+            best_bank = best_matches(q, bank.polar)[0].min()
+            idx = np.atleast_1d(ring_tree.query(q.astype(np.float64).mean(axis=-1), k=50)[1])
+            match, _ = best_matches(q, spectra.take(idx))
+            off = np.linalg.norm(places[idx, :2] - at[:2], axis=1)
+            ring_bank = bank.verify(q, bank.ring_nearest(q, 50))[0].min()
+            for key, v in (("truth", truth), ("others", others), ("bank", best_bank), ("in50", bool((off < 3).any())),
+                           ("best_near", bool(off[np.argmin(match)] < 3)), ("beats", bool(match.min() < ring_bank))):
+                res[key].append(float(v) if not isinstance(v, bool) else v)
+            print(f"{name} attempt {a['index']} frame {frame}: map at the truth {truth:.3f}, best map render "
+                  f"elsewhere {others:.3f}, best bank frame {best_bank:.3f} | ring-key map places: one within 3 m "
+                  f"{bool((off < 3).any())}, best {off[np.argmin(match)]:.0f} m off ({match.min():.3f}; the bank's "
+                  f"ring-key best {ring_bank:.3f})", flush=True)
+        n = len(res["truth"])
+        share = {"truth_beats_elsewhere": float(np.mean(np.less(res["truth"], res["others"]))),
+                 "truth_beats_bank": float(np.mean(np.less(res["truth"], res["bank"]))),
+                 "ring_key_has_place_within_3m": float(np.mean(res["in50"])),
+                 "ring_key_best_within_3m": float(np.mean(res["best_near"])),
+                 "ring_key_best_beats_bank": float(np.mean(res["beats"]))}
+        doc["groups"][name] = {"frames": n, **share,
+                               "median_match": {k: float(np.median(res[k])) for k in ("truth", "others", "bank")}}
+        print(f"{name}: {n} frames; the map render at the truth beats every render elsewhere in "
+              f"{100 * share['truth_beats_elsewhere']:.0f} %, the best bank frame in "
+              f"{100 * share['truth_beats_bank']:.0f} %; by ring key a place within 3 m is among the 50 in "
+              f"{100 * share['ring_key_has_place_within_3m']:.0f} %, the best in "
+              f"{100 * share['ring_key_best_within_3m']:.0f} %")
+    print(json.dumps(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
