@@ -133,7 +133,7 @@ def test_a_clipped_offset_hears_one_far_prior_as_one_vote() -> None:
             mcl._remember_prior(prior, np.eye(4))
         sigma[clip] = (mcl.prior_offset_sigma(at_mode, np.eye(4)), mcl.prior_offset_sigma(far_away, np.eye(4)))
     limit = MclConfig().localised_prior_sigma
-    assert sigma[None][0] > limit > sigma[5.0][0]  # 3.8σ unclipped, 0.7σ clipped
+    assert sigma[None][0] > limit > sigma[5.0][0]  # 3.8σ unclipped, 0.33σ clipped
     v = np.array([39.8, -0.1])  # the far prior's offset from the mode, clipped to 5σ along it
     expected = np.linalg.norm(0.9 * np.array([-0.2, -0.1]) + 0.1 * 5.0 * v / np.linalg.norm(v))
     assert sigma[5.0][0] == pytest.approx(expected, abs=1e-5)

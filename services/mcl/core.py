@@ -64,6 +64,7 @@ bench/RESULTS.md; each an MclConfig option):
   keeps disagreeing with is dropped and re-seeded (prior_drop_after). Among repeated structure (container
   rows 21 m apart) a wrong cluster explains the scan as well as the truth: no score or spread test can tell,
   System 1's global view can, averaged over scans (its per-scan error is large, its mean is not);
+  prior_offset_clip (off by default) caps each offset first, so one seed wholly elsewhere is one vote;
 - confirm_sharp: a tight mode is tracked as localised at once (sharper score) but published only when an exact
   score reaches localised_min_score (the declaring test saw the annealed score, which a mode metres off
   passes too); a candidate that stays below it is dropped quietly (`converging`, re-seeded);
