@@ -1,4 +1,4 @@
-"""Map places, a probe: can System 1 propose streets no training session drove from the NDT map itself?
+r"""Map places, a probe: can System 1 propose streets no training session drove from the NDT map itself?
 
     .venv/bin/python bench/map_places.py --data DIR --map MAP --model MODEL --attempts OUT/attempts.jsonl \
         [--spacing-m 3] [--json]
@@ -29,6 +29,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,8 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.attempt_coverage import read_outcomes
+from common.cli_support import run_main
 from common.ndt_map import NdtMap
 from services.bev.config import BevConfig
 from services.bev.render import render_bev
@@ -90,28 +93,34 @@ def base_height(ndt_map: NdtMap, ground: F64) -> float:
     return float(np.median(explored[:, 2] - ground[j, 2]))
 
 
-def render_polar(ndt_map: NdtMap, positions: F64, bev: BevConfig, grid: PolarGrid) -> U8:
-    """The polar descriptor (V, rings, sectors) u8 of a BEV rendered from the map's cells (means and tops) at
-    each base_link position (V, 3) in `map`, axes along the map's."""
-    lev = ndt_map.fine
-    top = lev.means.copy()
-    top[:, 2] += np.sqrt(3.0) * np.sqrt(np.maximum(lev.covs[:, 5], 0.0))
-    pts = np.concatenate([lev.means, top])
-    tree = cKDTree(pts[:, :2])
-    reach = 0.5 * bev.size_m * np.sqrt(2.0)  # the BEV's corners
-    out = np.zeros((len(positions), grid.rings, grid.sectors), np.uint8)
-    for v, p in enumerate(positions):
-        near = pts[tree.query_ball_point(p[:2], reach)]
-        out[v] = grid.descriptors(render_bev((near - p).astype(np.float32), bev))
-    return out
+class MapRenderer:
+    """BEVs rendered from the map's cells (their means and tops) at base_link positions, axes along the map's:
+    the points and their tree are built once, for every render of a run."""
 
+    def __init__(self, ndt_map: NdtMap, bev: BevConfig, grid: PolarGrid) -> None:
+        lev = ndt_map.fine
+        top = lev.means.copy()
+        top[:, 2] += np.sqrt(3.0) * np.sqrt(np.maximum(lev.covs[:, 5], 0.0))
+        self.points = np.concatenate([lev.means, top])
+        self.tree = cKDTree(self.points[:, :2])
+        self.bev, self.grid = bev, grid
+        self.reach = 0.5 * bev.size_m * np.sqrt(2.0)  # the BEV's corners
+
+    def polar(self, positions: F64) -> U8:
+        """The polar descriptors (V, rings, sectors) u8 of the renders at positions (V, 3) in `map`."""
+        out = np.zeros((len(positions), self.grid.rings, self.grid.sectors), np.uint8)
+        for v, p in enumerate(positions):
+            near = self.points[self.tree.query_ball_point(p[:2], self.reach)]
+            out[v] = self.grid.descriptors(render_bev((near - p).astype(np.float32), self.bev))
+        return out
 
 
 def frames_of(attempts: list[dict[str, Any]], per: int = 41, every: int = 20) -> list[tuple[dict[str, Any], int]]:
+    """(attempt, session frame) of every `every`-th scan of each attempt's first `per`."""
     return [(a, a["start"] + k) for a in attempts for k in range(0, per, every)]
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="NCLT root of the run")
     ap.add_argument("--map", required=True, help="the run's NDT map")
@@ -122,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from services.bev.core import BevAccumulator
     from services.evaluate.localisation import SessionFrames
-    from services.gp.multimodal import load_model_and_bank
+    from services.gp.multimodal import load_model_and_bank, ring_keys
 
     _, meta, bank = load_model_and_bank(args.model)
     if bank is None or bank.polar is None:
@@ -136,13 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     h = base_height(ndt_map, ground)
     d_bank, _ = cKDTree(bank.positions[:, :2]).query(ground[:, :2])
     places = ground[d_bank >= 4.0] + np.array([0.0, 0.0, h])
-    polar = render_polar(ndt_map, places, bev, grid)
-    ring_tree, spectra = cKDTree(polar.astype(np.float64).mean(axis=-1)), ColumnSpectra.of(polar, np.complex64)
+    render = MapRenderer(ndt_map, bev, grid)
+    polar = render.polar(places)
+    ring_tree, spectra = cKDTree(ring_keys(polar)), ColumnSpectra.of(polar, np.complex64)
     build_s = time.perf_counter() - t0
     print(f"{len(places)} map places ({args.spacing_m:g} m apart, >= 4 m from the bank's {len(bank)} frames, base "
           f"{h:.2f} m over the ground) rendered in {build_s:.0f} s", flush=True)
-    rows = [json.loads(line) for line in Path(args.attempts).read_text().splitlines() if line.strip()]
-    rows = [r for r in rows if not r.get("kidnapped")]
+    rows = [r for r in read_outcomes(Path(args.attempts)) if not r.get("kidnapped")]
     failed = [r for r in rows if not r["success"]]
     groups = {"failed": failed, "succeeded": [r for r in rows if r["success"]][: max(len(failed), 1)]}
     rng = np.random.default_rng(0)
@@ -159,22 +168,22 @@ def main(argv: list[str] | None = None) -> int:
             q = grid.descriptors(img)
             G = fr.T_map_base[frame]
             at = G[:3, 3]
-            truth = best_matches(q, render_polar(ndt_map, at[None], bev, grid))[0][0]
+            truth = best_matches(q, render.polar(at[None]))[0][0]
             far = np.flatnonzero(np.linalg.norm(bank.positions[:, :2] - at[:2], axis=1) > 20.0)
-            others = best_matches(q, render_polar(ndt_map, bank.positions[rng.choice(far, 30, replace=False)], bev,
-                                                  grid))[0].min()
+            others = best_matches(q, render.polar(bank.positions[rng.choice(far, 30, replace=False)]))[0].min()
             best_bank = best_matches(q, bank.polar)[0].min()
-            idx = np.atleast_1d(ring_tree.query(q.astype(np.float64).mean(axis=-1), k=50)[1])
+            idx = np.atleast_1d(ring_tree.query(ring_keys(q), k=50)[1])
             match, _ = best_matches(q, spectra.take(idx))
             off = np.linalg.norm(places[idx, :2] - at[:2], axis=1)
+            in50, best_off = bool((off < 3).any()), float(off[np.argmin(match)])
             ring_bank = bank.verify(q, bank.ring_nearest(q, 50))[0].min()
-            for key, v in (("truth", truth), ("others", others), ("bank", best_bank), ("in50", bool((off < 3).any())),
-                           ("best_near", bool(off[np.argmin(match)] < 3)), ("beats", bool(match.min() < ring_bank))):
+            for key, v in (("truth", truth), ("others", others), ("bank", best_bank), ("in50", in50),
+                           ("best_near", best_off < 3), ("beats", bool(match.min() < ring_bank))):
                 res[key].append(float(v) if not isinstance(v, bool) else v)
             print(f"{name} attempt {a['index']} frame {frame}: map at the truth {truth:.3f}, best map render "
                   f"elsewhere {others:.3f}, best bank frame {best_bank:.3f} | ring-key map places: one within 3 m "
-                  f"{bool((off < 3).any())}, best {off[np.argmin(match)]:.0f} m off ({match.min():.3f}; the bank's "
-                  f"ring-key best {ring_bank:.3f})", flush=True)
+                  f"{in50}, best {best_off:.0f} m off ({match.min():.3f}; the bank's ring-key best {ring_bank:.3f})",
+                  flush=True)
         n = len(res["truth"])
         share = {"truth_beats_elsewhere": float(np.mean(np.less(res["truth"], res["others"]))),
                  "truth_beats_bank": float(np.mean(np.less(res["truth"], res["bank"]))),
@@ -193,4 +202,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))
