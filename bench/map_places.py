@@ -13,14 +13,12 @@ frames of the run's failed attempts (every 20th scan of the first 41 of each; ki
 successful ones for contrast:
 1. at the truth: the map render's match distance against the best of 30 map renders at bank positions > 20 m
    away and against the best bank frame (all of them, exhaustively);
-2. retrieval: map places `--spacing-m` apart on the open ground, at least 4 m from every bank frame, queried by
-   ring key (the 50 nearest, as the bank is): is one within 3 m of the truth among them, is the best-matching
-   one within 3 m, and does it match better than the bank's best ring-key candidate?
+2. retrieval: map places `--spacing-m` apart on the open ground, at least 4 m from every bank frame
+   (services/gp/map_places.py, which says how the ground is found): by ring key (the 50 nearest, as the bank is
+   queried), is one within 3 m of the truth among them; by MapPlaces.search (every place at half resolution,
+   the 20 best again at full: what System 1 does), is the best one within 3 m, and does it match better than
+   the bank's best ring-key candidate?
 Prints one line per frame and the shares; the JSON object last.
-
-Ground: a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M) is ground at that
-cell's mean z; a place needs no cell between CLEAR_LOW_M and CLEAR_HIGH_M above it within CLEAR_RADIUS_M. The
-base frame sits at the median height of the training poses over the ground under them.
 """
 
 from __future__ import annotations
@@ -34,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -43,76 +40,8 @@ from bench.attempt_coverage import read_outcomes
 from common.cli_support import run_main
 from common.ndt_map import NdtMap
 from services.bev.config import BevConfig
-from services.bev.render import render_bev
-from services.gp.polar import ColumnSpectra, PolarGrid, best_matches
-
-F64 = NDArray[np.float64]
-U8 = NDArray[np.uint8]
-
-#: a column's lowest cell is ground when its vertical std is under this (m)
-FLAT_STD_M = 0.15
-#: a place needs no cell mean between these heights above its ground (m) ...
-CLEAR_LOW_M, CLEAR_HIGH_M = 0.5, 2.5
-#: ... within this horizontal radius (m)
-CLEAR_RADIUS_M = 1.5
-
-
-def ground_positions(ndt_map: NdtMap, spacing_m: float) -> F64:
-    """Open ground of the map (module docstring), one position per spacing_m × spacing_m block (the ground
-    column nearest the block's centre): (P, 3) x, y and the ground's z, in `map`."""
-    lev = ndt_map.fine
-    ij = lev.ijk[:, :2].astype(np.int64)
-    z, zz = lev.means[:, 2], lev.covs[:, 5]
-    order = np.lexsort((z, ij[:, 1], ij[:, 0]))  # by column, lowest first
-    first = np.r_[True, np.any(ij[order][1:] != ij[order][:-1], axis=1)]
-    low = order[first]  # the lowest cell of each column
-    flat = low[np.sqrt(np.maximum(zz[low], 0.0)) < FLAT_STD_M]
-    ground = lev.means[flat]
-    # room for the robot: no cell between CLEAR_LOW_M and CLEAR_HIGH_M over the ground nearby
-    tree = cKDTree(lev.means[:, :2])
-    near = tree.query_ball_point(ground[:, :2], CLEAR_RADIUS_M)
-    clear = np.array([not np.any((z[n] > g + CLEAR_LOW_M) & (z[n] < g + CLEAR_HIGH_M))
-                      for n, g in zip(near, ground[:, 2], strict=True)], bool)
-    ground = ground[clear]
-    if len(ground) == 0:
-        return np.zeros((0, 3))
-    block = np.floor(ground[:, :2] / spacing_m).astype(np.int64)
-    centre = (block + 0.5) * spacing_m
-    d2 = np.sum((ground[:, :2] - centre) ** 2, axis=1)
-    order = np.lexsort((d2, block[:, 1], block[:, 0]))
-    first = np.r_[True, np.any(block[order][1:] != block[order][:-1], axis=1)]
-    return ground[order[first]]
-
-
-def base_height(ndt_map: NdtMap, ground: F64) -> float:
-    """The median height (m) of the map's explored (training) positions over the nearest ground position."""
-    explored = ndt_map.explored_positions
-    if len(explored) == 0 or len(ground) == 0:
-        raise ValueError("base_height: the map has no explored positions or no ground to measure against")
-    _, j = cKDTree(ground[:, :2]).query(explored[:, :2])
-    return float(np.median(explored[:, 2] - ground[j, 2]))
-
-
-class MapRenderer:
-    """BEVs rendered from the map's cells (their means and tops) at base_link positions, axes along the map's:
-    the points and their tree are built once, for every render of a run."""
-
-    def __init__(self, ndt_map: NdtMap, bev: BevConfig, grid: PolarGrid) -> None:
-        lev = ndt_map.fine
-        top = lev.means.copy()
-        top[:, 2] += np.sqrt(3.0) * np.sqrt(np.maximum(lev.covs[:, 5], 0.0))
-        self.points = np.concatenate([lev.means, top])
-        self.tree = cKDTree(self.points[:, :2])
-        self.bev, self.grid = bev, grid
-        self.reach = 0.5 * bev.size_m * np.sqrt(2.0)  # the BEV's corners
-
-    def polar(self, positions: F64) -> U8:
-        """The polar descriptors (V, rings, sectors) u8 of the renders at positions (V, 3) in `map`."""
-        out = np.zeros((len(positions), self.grid.rings, self.grid.sectors), np.uint8)
-        for v, p in enumerate(positions):
-            near = self.points[self.tree.query_ball_point(p[:2], self.reach)]
-            out[v] = self.grid.descriptors(render_bev((near - p).astype(np.float32), self.bev))
-        return out
+from services.gp.map_places import MapPlaces, MapRenderer, place_positions
+from services.gp.polar import best_matches
 
 
 def frames_of(attempts: list[dict[str, Any]], per: int = 41, every: int = 20) -> list[tuple[dict[str, Any], int]]:
@@ -141,13 +70,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     assert grid is not None
     ndt_map = NdtMap.load(args.map)
     t0 = time.perf_counter()
-    ground = ground_positions(ndt_map, args.spacing_m)
-    h = base_height(ndt_map, ground)
-    d_bank, _ = cKDTree(bank.positions[:, :2]).query(ground[:, :2])
-    places = ground[d_bank >= 4.0] + np.array([0.0, 0.0, h])
+    places, h = place_positions(ndt_map, bank.positions, args.spacing_m, 4.0)
     render = MapRenderer(ndt_map, bev, grid)
     polar = render.polar(places)
-    ring_tree, spectra = cKDTree(ring_keys(polar)), ColumnSpectra.of(polar, np.complex64)
+    ring_tree, searched = cKDTree(ring_keys(polar)), MapPlaces(places, polar)
     build_s = time.perf_counter() - t0
     print(f"{len(places)} map places ({args.spacing_m:g} m apart, >= 4 m from the bank's {len(bank)} frames, base "
           f"{h:.2f} m over the ground) rendered in {build_s:.0f} s", flush=True)
@@ -173,30 +99,31 @@ def main(argv: Sequence[str] | None = None) -> int:
             others = best_matches(q, render.polar(bank.positions[rng.choice(far, 30, replace=False)]))[0].min()
             best_bank = best_matches(q, bank.polar)[0].min()
             idx = np.atleast_1d(ring_tree.query(ring_keys(q), k=50)[1])
-            match, _ = best_matches(q, spectra.take(idx))
-            off = np.linalg.norm(places[idx, :2] - at[:2], axis=1)
-            in50, best_off = bool((off < 3).any()), float(off[np.argmin(match)])
+            in50 = bool((np.linalg.norm(places[idx, :2] - at[:2], axis=1) < 3).any())
+            s_idx, s_match, _ = searched.search(q, 20)  # what System 1 does: every place, coarse then fine
+            best_off = float(np.linalg.norm(places[s_idx[0], :2] - at[:2]))
             ring_bank = bank.verify(q, bank.ring_nearest(q, 50))[0].min()
             for key, v in (("truth", truth), ("others", others), ("bank", best_bank), ("in50", in50),
-                           ("best_near", best_off < 3), ("beats", bool(match.min() < ring_bank))):
+                           ("best_near", best_off < 3), ("beats", bool(s_match[0] < ring_bank))):
                 res[key].append(float(v) if not isinstance(v, bool) else v)
             print(f"{name} attempt {a['index']} frame {frame}: map at the truth {truth:.3f}, best map render "
                   f"elsewhere {others:.3f}, best bank frame {best_bank:.3f} | ring-key map places: one within 3 m "
-                  f"{in50}, best {best_off:.0f} m off ({match.min():.3f}; the bank's ring-key best {ring_bank:.3f})",
+                  f"{in50} | searched: best {best_off:.0f} m off ({s_match[0]:.3f}; the bank's ring-key best "
+                  f"{ring_bank:.3f})",
                   flush=True)
         n = len(res["truth"])
         share = {"truth_beats_elsewhere": float(np.mean(np.less(res["truth"], res["others"]))),
                  "truth_beats_bank": float(np.mean(np.less(res["truth"], res["bank"]))),
                  "ring_key_has_place_within_3m": float(np.mean(res["in50"])),
-                 "ring_key_best_within_3m": float(np.mean(res["best_near"])),
-                 "ring_key_best_beats_bank": float(np.mean(res["beats"]))}
+                 "searched_best_within_3m": float(np.mean(res["best_near"])),
+                 "searched_best_beats_bank": float(np.mean(res["beats"]))}
         doc["groups"][name] = {"frames": n, **share,
                                "median_match": {k: float(np.median(res[k])) for k in ("truth", "others", "bank")}}
         print(f"{name}: {n} frames; the map render at the truth beats every render elsewhere in "
               f"{100 * share['truth_beats_elsewhere']:.0f} %, the best bank frame in "
               f"{100 * share['truth_beats_bank']:.0f} %; by ring key a place within 3 m is among the 50 in "
-              f"{100 * share['ring_key_has_place_within_3m']:.0f} %, the best in "
-              f"{100 * share['ring_key_best_within_3m']:.0f} %")
+              f"{100 * share['ring_key_has_place_within_3m']:.0f} %; searched (MapPlaces.search), the best is "
+              f"within 3 m in {100 * share['searched_best_within_3m']:.0f} %")
     print(json.dumps(doc))
     return 0
 

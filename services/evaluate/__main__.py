@@ -118,6 +118,7 @@ def _method_attempts(text: str) -> dict[str, int]:
 def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
     """Table I / Fig. 4 of a model on the split's test sessions; writes cfg.out and returns table1.json."""
     import torch
+    from threadpoolctl import threadpool_limits
 
     from common.splits import load_split, world_id
     from services.bev.config import BevConfig
@@ -136,6 +137,7 @@ def evaluate_system1(cfg: System1EvalConfig) -> dict[str, Any]:
 
     assert cfg.data and cfg.model and cfg.out
     torch.set_num_threads(cfg.threads)
+    threadpool_limits(cfg.threads, user_api="blas")  # numpy's too (the map places' matmuls)
     split = load_split(cfg.split)
     world = world_id(cfg.data, split)
     net, meta, bank = load_model_and_bank(cfg.model)

@@ -168,6 +168,7 @@ def init_worker(setup: WorkerSetup) -> None:
     """Load the systems once per process, all on one thread (the CPU-time figure is one core's)."""
     global _RUNNER, _DATA
     import torch
+    from threadpoolctl import threadpool_limits
 
     from common.ndt_map import NdtMap
     from services.bev.config import BevConfig
@@ -176,6 +177,8 @@ def init_worker(setup: WorkerSetup) -> None:
     from services.mcl.config import MclConfig
 
     torch.set_num_threads(1)
+    # numpy's BLAS too: two workers' default pools spinning on two cores made the map places' matmuls 8× slower
+    threadpool_limits(1, user_api="blas")
     try:
         import numba
 

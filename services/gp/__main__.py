@@ -1,6 +1,7 @@
 """`hyloc gp train ...`: train System 1 (also under `torchrun --nproc-per-node N -m services.gp train ...`);
 `hyloc gp serve --model MODEL [--map MAP] [--multimodal]`: System 1 on the bus (bev in, gp/seed out);
-`hyloc gp bank --model MODEL --data DIR`: add the place bank multimodal seeds retrieve from."""
+`hyloc gp bank --model MODEL --data DIR`: add the place bank multimodal seeds retrieve from;
+`hyloc gp places --model MODEL --map MAP`: add the places rendered from the NDT map that no training drove."""
 
 from __future__ import annotations
 
@@ -90,6 +91,21 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--yaw-stride-deg", type=float, help="... or this much turning (default 15°)")
     b.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
     add_common_arguments(b)
+    pl = sub.add_parser("places", help="add places rendered from the NDT map to a model (streets no training drove)",
+                        description="Find the map's open ground (flat lowest cells with room for the robot), one "
+                                    "place per --spacing-m, at least --min-bank-m from every bank frame, render the "
+                                    "BEV of the map's cells at each (means and tops, the live renderer) and store "
+                                    "their positions and polar descriptors in the model file (state.map_places, "
+                                    "covered by its SHA-256). Verified multimodal seeds then match every place too, "
+                                    "so System 1 can propose a street that only the map saw. Run it again after "
+                                    "`hyloc gp bank` (the places keep away from the bank they were built beside).")
+    pl.add_argument("--model", help="trained model with a verified place bank (rewritten in place unless -o)")
+    pl.add_argument("--map", help="the NDT map of the model's world (hyloc map build -o MAP)")
+    pl.add_argument("-o", "--out", help="write the model with its places here instead")
+    pl.add_argument("--spacing-m", type=float, help="one place per this many metres each way (default 3)")
+    pl.add_argument("--min-bank-m", type=float, help="no place nearer than this to a bank frame (default 4 m)")
+    pl.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
+    add_common_arguments(pl)
     return p
 
 
@@ -213,6 +229,45 @@ def _bank(args: argparse.Namespace) -> int:
     return 0
 
 
+def _places(args: argparse.Namespace) -> int:
+    import time
+
+    from common.errors import ModelError
+    from common.ndt_map import NdtMap
+    from services.bev.config import BevConfig
+    from services.gp.map_places import GpPlacesConfig, add_map_places, build_map_places
+    from services.gp.multimodal import load_model_and_bank
+
+    cfg = resolve_config(GpPlacesConfig, args, {k: getattr(args, k) for k in ("model", "map", "out", "spacing_m",
+                                                                             "min_bank_m", "progress")})
+    if maybe_dump(cfg, args):
+        return 0
+    if not cfg.model or not cfg.map:
+        raise ConfigError("hyloc gp places: --model MODEL and --map MAP are required")
+    _, meta, bank = load_model_and_bank(cfg.model)
+    if bank is None or bank.polar is None:
+        raise ModelError(f"{cfg.model}: map places are matched against polar descriptors, and the model has no place "
+                         f"bank holding them (add one: hyloc gp bank --model {cfg.model} --data DIR)")
+    ndt_map = NdtMap.load(cfg.map, expected_world_id=meta.get("world_id"))
+    bev = BevConfig.model_validate(meta["bev_config"])
+    grid = bank.polar_grid(bev.pixels, bev.resolution_m)
+    assert grid is not None  # the bank holds descriptors
+    t0 = time.perf_counter()
+    places, h = build_map_places(ndt_map, bank.positions, bev, grid, cfg.spacing_m, cfg.min_bank_m, cfg.progress)
+    about = {"map": str(cfg.map), "map_world_id": ndt_map.world_id, "spacing_m": cfg.spacing_m,
+             "min_bank_m": cfg.min_bank_m, "base_height_m": round(h, 3)}
+    add_map_places(cfg.model, places, about, cfg.out or None)
+    n = 0 if places is None else len(places)
+    log.info("map places: %d (%g m apart, >= %g m from the bank's %d frames, base %.2f m over the ground) in "
+             "%.0f s -> %s", n, cfg.spacing_m, cfg.min_bank_m, len(bank), h, time.perf_counter() - t0,
+             cfg.out or cfg.model)
+    if places is None:
+        log.warning("%s: no open ground at least %g m from the bank's frames: the model holds no map places",
+                    cfg.map, cfg.min_bank_m)
+    print(f"gp places: {cfg.out or cfg.model}: {n} map places of world {ndt_map.world_id}")
+    return 0
+
+
 def _serve(args: argparse.Namespace) -> int:
     from services.gp.serve import GpServeConfig  # torch only for the command that needs it
 
@@ -237,6 +292,8 @@ def _main(argv: Sequence[str] | None) -> int:
         return _serve(args)
     if args.cmd == "bank":
         return _bank(args)
+    if args.cmd == "places":
+        return _places(args)
     raise ConfigError(f"hyloc gp: unknown subcommand {args.cmd!r}")
 
 

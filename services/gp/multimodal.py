@@ -35,6 +35,13 @@ centimetres: on the small world the heaviest component's median error fell from 
 right place among their neighbours far more often than they put it first (on the campus the right place is
 among them for 79 % of the test frames, first for 72 %); the geometry of the BEV says which one it is.
 
+Map places (services/gp/map_places.py; `hyloc gp places` stores them beside the bank, `map_places` on by default
+where the model holds them): places on the NDT map's open ground that no bank frame is near, each with the polar
+descriptor of a BEV rendered from the map. A verified seed matches every one of them (at half resolution, the best
+`map_place_candidates` again at full) and they compete with the bank's candidates on the same match distance: a
+street no training session drove, which the map saw from the streets beside it, becomes a component at the place
+and the match's heading. Where the bank has the place its own frames match closer than any render.
+
 Measured on every world we have (bench/RESULTS.md, "The multimodal System 1" and "Verified places as `gp serve`'s
 default"): verified, the default of `gp serve` where the bank holds descriptors; unverified, an option.
 """
@@ -54,6 +61,7 @@ from scipy.spatial import cKDTree
 from common.config import ServiceConfig
 from common.errors import ModelError
 from common.geometry import quat_multiply
+from services.gp.map_places import MapPlaces
 from services.gp.polar import ColumnSpectra, PolarGrid, best_matches, polar_grid
 from services.gp.turned import HALF_TURN_Z
 
@@ -93,6 +101,15 @@ class MultimodalConfig(BaseModel):
     verified_turned_query: bool = Field(default=False, description="verify: the turned query too (its network pass "
                                         "costs 1.5 ms; the ring keys find those streets already)")
 
+    map_places: bool = Field(default=True, description="verify: also the places rendered from the NDT map that the "
+                             "model file holds (hyloc gp places), every one matched at half resolution; streets "
+                             "no training session drove (services/gp/map_places.py)")
+    map_place_candidates: int = Field(default=20, ge=1, description="verify: map places matched again at full "
+                                      "resolution, the best at half resolution")
+    map_places_above: float = Field(default=0.0, ge=0, le=1, description="verify: search the map places only when "
+                                    "the bank's best match is at least this far (0: always; where the bank knows "
+                                    "the place its frames match closer than any render)")
+
     def queries_turned(self, verified: bool) -> bool:
         """Whether a seed made this way (verified or not) needs the feature of the BEV turned 180°."""
         return self.verified_turned_query if verified else self.turned_query
@@ -128,13 +145,15 @@ class GpBankConfig(ServiceConfig):
 class PlaceBank:
     """Training frames for retrieval: features (M, D) f4 (the GP's input), positions (M, 3) m and
     quaternions (M, 4) xyzw of T_map_base; optionally polar (M, rings, sectors) u8, the polar descriptors of
-    their BEVs out to polar_range_m (services/gp/polar.py), for verification."""
+    their BEVs out to polar_range_m (services/gp/polar.py), for verification, and map_places, places no training
+    frame is near, rendered from the NDT map on the same polar grid (stored beside the bank: state.map_places)."""
 
     features: NDArray[np.float32]
     positions: F64
     quaternions: F64
     polar: NDArray[np.uint8] | None = None
     polar_range_m: float = 0.0
+    map_places: MapPlaces | None = None  # places rendered from the NDT map (services/gp/map_places.py)
     _sq_norms: NDArray[np.float32] = field(init=False, repr=False)  # |f_m|² (M,), once: nearest() needs it per query
     _ring_tree: cKDTree | None = field(init=False, repr=False)  # the polar descriptors' ring keys
     _spectra: ColumnSpectra | None = field(init=False, repr=False)  # theirs, once: a query transforms only itself
@@ -149,6 +168,11 @@ class PlaceBank:
                                        or self.polar.shape[2] < 2 or not self.polar_range_m > 0):
             raise ValueError(f"PlaceBank: expected polar descriptors (M = {m}, rings, sectors >= 2) u8 and a "
                              f"polar_range_m > 0, found {self.polar.shape} {self.polar.dtype}, {self.polar_range_m}")
+        if self.map_places is not None and (self.polar is None
+                                            or self.map_places.polar.shape[1:] != self.polar.shape[1:]):
+            raise ValueError(f"PlaceBank: map places need the bank's polar descriptors of (rings, sectors) "
+                             f"{None if self.polar is None else self.polar.shape[1:]}, found "
+                             f"{self.map_places.polar.shape[1:]}")
         object.__setattr__(self, "_sq_norms", np.einsum("md,md->m", self.features, self.features))
         object.__setattr__(self, "_ring_tree", None if self.polar is None else cKDTree(ring_keys(self.polar)))
         object.__setattr__(self, "_spectra", None if self.polar is None else ColumnSpectra.of(self.polar, np.complex64))
@@ -167,8 +191,9 @@ class PlaceBank:
         return out
 
     @staticmethod
-    def from_state(state: object, name: str, feature_dim: int) -> PlaceBank:
-        """The bank of a checkpoint's state.place_bank; ModelError naming the file when malformed."""
+    def from_state(state: object, name: str, feature_dim: int, map_places: object = None) -> PlaceBank:
+        """The bank of a checkpoint's state.place_bank, with the places of its state.map_places when given;
+        ModelError naming the file when malformed."""
         if not isinstance(state, dict) or not all(isinstance(state.get(k), torch.Tensor)
                                                   for k in ("features", "positions", "quaternions")):
             raise ModelError(f"{name}: state.place_bank: expected tensors features, positions, quaternions")
@@ -177,11 +202,15 @@ class PlaceBank:
                                       and isinstance(polar_range, torch.Tensor) and polar_range.numel() == 1):
             raise ModelError(f"{name}: state.place_bank: expected polar as a uint8 tensor with a polar_range_m "
                              f"scalar, found {getattr(polar, 'dtype', type(polar))}, {polar_range!r}")
+        places = None
+        if map_places is not None:
+            shape = None if polar is None else (int(polar.shape[1]), int(polar.shape[2]))
+            places = MapPlaces.from_state(map_places, name, shape)
         try:
             bank = PlaceBank(state["features"].float().numpy(), state["positions"].double().numpy(),
                              state["quaternions"].double().numpy(),
                              None if polar is None else polar.numpy(),
-                             0.0 if polar_range is None else float(polar_range))
+                             0.0 if polar_range is None else float(polar_range), places)
         except ValueError as e:
             raise ModelError(f"{name}: state.place_bank: {e}") from e
         if bank.features.shape[1] != feature_dim:
@@ -326,10 +355,18 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
             parts.append(bank.ring_nearest(query_polar, cfg.ring_key_candidates))
         idx = np.unique(np.concatenate(parts))
         match, yaw = bank.verify(query_polar, idx)
+        nn_pos = bank.positions[idx]
+        nn_quat = quat_multiply(bank.quaternions[idx], yaw_quaternions(yaw))
+        places = bank.map_places if cfg.map_places else None
+        if places is not None and match.min() >= cfg.map_places_above:
+            # a map place stands where it was rendered; its heading is the match's (renders face the map's +x)
+            p_idx, p_match, p_yaw = places.search(query_polar, cfg.map_place_candidates)
+            match = np.concatenate([match, p_match])
+            nn_pos = np.concatenate([nn_pos, places.positions[p_idx]])
+            nn_quat = np.concatenate([nn_quat, yaw_quaternions(p_yaw)])
         w_nn = np.exp(-(match - match.min()) / cfg.verify_temperature)
         keep = w_nn >= MIN_VERIFIED_WEIGHT  # a thousandth of the best match's weight draws no seed
-        idx, w_nn = idx[keep], w_nn[keep]
-        nn_quat = quat_multiply(bank.quaternions[idx], yaw_quaternions(yaw[keep]))
+        w_nn, nn_pos, nn_quat = w_nn[keep], nn_pos[keep], nn_quat[keep]
     else:
         nn_quat = bank.quaternions[idx]
         if turned_feature is not None:
@@ -340,7 +377,8 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
             idx = np.concatenate([idx, idx_t])[order]
         tau = cfg.temperature * lengthscale
         w_nn = np.exp(-0.5 * (dist ** 2 - dist[0] ** 2) / tau ** 2)
-    pos = np.concatenate([np.asarray(gp_position, np.float64)[None], bank.positions[idx]])
+        nn_pos = bank.positions[idx]
+    pos = np.concatenate([np.asarray(gp_position, np.float64)[None], nn_pos])
     quat = np.concatenate([np.asarray(gp_quaternion, np.float64)[None], nn_quat])
     w = np.concatenate([[cfg.verified_gp_weight if verified else cfg.gp_weight], w_nn])
     gp_cov = np.diag(np.maximum(np.asarray(gp_variance, np.float64), cfg.min_position_std_m ** 2))
@@ -385,7 +423,7 @@ def load_place_bank(path: str | os.PathLike[str], feature_dim: int) -> PlaceBank
 def _bank_of(state: dict[str, Any], path: str | os.PathLike[str], feature_dim: int) -> PlaceBank | None:
     if "place_bank" not in state:
         return None
-    return PlaceBank.from_state(state["place_bank"], str(path), feature_dim)
+    return PlaceBank.from_state(state["place_bank"], str(path), feature_dim, state.get("map_places"))
 
 
 def load_model_and_bank(path: str | os.PathLike[str], device: str = "cpu"

@@ -15,6 +15,7 @@ from collections import deque
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from common import topics
 from common.bus import Bus, BusConfig
@@ -103,11 +104,16 @@ def seed_kind(predictor: SeedPredictor) -> str:
     if predictor.bank is None:
         return "seeds: the GP's prediction"
     how = "verified" if predictor.polar_grid is not None else "unverified"
-    return f"seeds: multimodal, {how}, from a place bank of {len(predictor.bank)} frames"
+    places = predictor.bank.map_places
+    also = ("" if places is None or predictor.polar_grid is None or predictor.multimodal is None
+            or not predictor.multimodal.map_places else f" and {len(places)} map places")
+    return f"seeds: multimodal, {how}, from a place bank of {len(predictor.bank)} frames{also}"
 
 
 def run_gp_serve(cfg: GpServeConfig, bus_cfg: BusConfig) -> int:
     torch.set_num_threads(cfg.threads)
+    # numpy's BLAS too (the map places' matmuls): its default pool spins beside the bus's threads
+    threadpool_limits(cfg.threads, user_api="blas")
     predictor = load_predictor(cfg)  # refuse a bad model before joining the bus
     if not predictor.complete:
         log.warning("%s: the checkpoint's training did not complete (serving it anyway)", cfg.model)

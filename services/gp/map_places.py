@@ -1,0 +1,258 @@
+"""Map places: places System 1 can propose that no training session drove, rendered from the NDT map.
+
+A place bank holds training frames. A robot on a street the training never drove (11.7 % of the campus attempts,
+bench/RESULTS.md) has no bank frame within tens of metres of it, and every candidate System 1 verifies there is a
+look-alike hundreds of metres off. The NDT map, though, saw those streets from the streets beside them: System 2
+succeeds on all 13 failed campus attempts of the tenth session when seeded 3 m from the truth. So the map itself
+proposes places: positions on its open ground, `spacing_m` apart and at least `min_bank_m` from every bank frame
+(where the bank has the place its own frames match four times closer), each with the polar descriptor
+(services/gp/polar.py) of a BEV rendered from the map's cells around it — their means and their tops (mean z +
+√3 σ_z, the top of a cell the points fill evenly) — through the live renderer (services/bev/render.py), axes along
+the map's.
+
+A render sees what one drive does not (the far side of a building), so it matches a live descriptor less closely
+than a bank frame of the same place; it still matches the right place better than any other: on the failed campus
+frames, the render at the truth beats every render elsewhere in 85 % of them and the best bank frame in 77 %.
+Rotation-invariant keys do not find it (the mean level per ring finds a place within 3 m among the 50 nearest in
+5 % of those frames; its column-normalised or occupancy variants, ring spectra and column histograms 5–31 % among
+500), because what a render adds changes every ring. The full match does, so `search` matches every place, cheaply:
+at half resolution in rings and sectors (each bin the max of 2 × 2), which keeps the right place first for 72 %
+of those frames, then the `k` best again at full resolution for the heading and the distance that competes with
+the bank's candidates (74 % within 3 m, 6 ms a query on one core for the campus's 13 418 places).
+
+Ground (`ground_positions`): a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M) is
+ground at that cell's mean z; a place needs no cell between CLEAR_LOW_M and CLEAR_HIGH_M above the ground within
+CLEAR_RADIUS_M (room for the robot). The base frame sits `base_height` above the ground: the median height of the
+map's explored (training) positions over the ground under them.
+
+Stored in the model file (state.map_places, covered by its SHA-256; `hyloc gp places`), next to the place bank.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from pydantic import Field
+from scipy.spatial import cKDTree
+
+from common.config import ServiceConfig
+from common.errors import ModelError
+from common.ndt_map import NdtMap
+from services.bev.config import BevConfig
+from services.bev.render import render_bev
+from services.gp.polar import ColumnSpectra, PolarGrid, best_matches
+
+F64 = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+
+#: a column's lowest cell is ground when its vertical std is under this (m)
+FLAT_STD_M = 0.15
+#: a place needs no cell mean between these heights above its ground (m) ...
+CLEAR_LOW_M, CLEAR_HIGH_M = 0.5, 2.5
+#: ... within this horizontal radius (m)
+CLEAR_RADIUS_M = 1.5
+
+
+class GpPlacesConfig(ServiceConfig):
+    """`hyloc gp places`: which model gets map places, from which NDT map, how dense."""
+
+    model: str = Field(default="", description="trained model with a place bank holding polar descriptors "
+                       "(rewritten in place unless out)")
+    map: str = Field(default="", description="the NDT map of the model's world (hyloc map build)")
+    out: str = Field(default="", description="write the model with its places here instead (empty: in place)")
+    spacing_m: float = Field(default=3.0, gt=0, description="one place per this many metres of open ground, "
+                             "each way (System 2 converges from seeds 3 m off)")
+    min_bank_m: float = Field(default=4.0, ge=0, description="no place nearer than this to a bank frame (the "
+                              "bank's own frames match four times closer where it has the place)")
+    progress: bool = Field(default=True, description="show progress")
+
+
+def pool_descriptors(polar: U8) -> U8:
+    """(..., rings, sectors) -> (..., rings // 2, sectors // 2): each bin the highest of its 2 × 2 (an odd last
+    ring or sector is dropped): the coarse pass of `MapPlaces.search`."""
+    r, s = polar.shape[-2] // 2 * 2, polar.shape[-1] // 2 * 2
+    d = np.asarray(polar, np.uint8)[..., :r, :s]
+    return d.reshape(*d.shape[:-2], r // 2, 2, s // 2, 2).max(axis=(-3, -1))
+
+
+@dataclass(frozen=True, eq=False)
+class MapPlaces:
+    """Places rendered from the map: positions (V, 3) of base_link in `map` (heading free: a match finds it) and
+    polar descriptors (V, rings, sectors) u8 of their renders (heading 0 along the map's +x)."""
+
+    positions: F64
+    polar: U8
+    _coarse: NDArray[np.complex64] = field(init=False, repr=False)  # (freqs, V, rings/2): one batched matmul
+    _coarse_valid: NDArray[np.complex64] = field(init=False, repr=False)  # (V, freqs)
+    _coarse_sectors: int = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        v = len(self.positions)
+        if (self.positions.shape != (v, 3) or v == 0 or self.polar.ndim != 3 or len(self.polar) != v
+                or self.polar.dtype != np.uint8 or self.polar.shape[1] < 2 or self.polar.shape[2] < 4):
+            raise ValueError(f"MapPlaces: expected positions (V, 3) with V > 0 and polar descriptors (V, rings >= 2, "
+                             f"sectors >= 4) u8, found {self.positions.shape} and {self.polar.shape} "
+                             f"{self.polar.dtype}")
+        spectra = ColumnSpectra.of(pool_descriptors(self.polar), np.complex64)
+        object.__setattr__(self, "_coarse", np.ascontiguousarray(spectra.columns.transpose(2, 0, 1)))
+        object.__setattr__(self, "_coarse_valid", spectra.valid)
+        object.__setattr__(self, "_coarse_sectors", spectra.sectors)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def coarse_distances(self, polar: U8) -> F64:
+        """A query descriptor (rings, sectors) against every place at half resolution: the best distance over
+        all shifts (V,), as services.gp.polar.best_matches of the pooled descriptors gives it (laid out so that
+        the column sums are one batched matmul per frequency, 2× faster than the general einsum)."""
+        q = ColumnSpectra.of(pool_descriptors(polar), np.complex64)
+        n = self._coarse_sectors
+        if q.columns.shape[1:] != (self._coarse.shape[2], self._coarse.shape[0]):
+            raise ValueError(f"MapPlaces.coarse_distances: expected a descriptor of the places' "
+                             f"{self.polar.shape[1]} rings × {self.polar.shape[2]} sectors, found {np.shape(polar)}")
+        cos_sum = np.fft.irfft((self._coarse @ np.conj(q.columns[0]).T[:, :, None])[..., 0].T, n=n, axis=-1)
+        count = np.rint(np.fft.irfft(np.conj(q.valid) * self._coarse_valid, n=n, axis=-1))
+        d = np.where(count > 0, 1.0 - cos_sum / np.maximum(count, 1.0), 1.0)
+        return np.asarray(d.min(axis=1), np.float64)
+
+    def search(self, polar: U8, k: int) -> tuple[NDArray[np.int64], F64, F64]:
+        """The k places matching a query descriptor (rings, sectors) best at half resolution, matched again at
+        full resolution: their indices (k,), distances (k,) and the query's yaw in `map` (k,) rad, best first."""
+        d = self.coarse_distances(polar)
+        k = min(k, len(d))
+        idx = np.argpartition(d, k - 1)[:k]
+        match, yaw = best_matches(polar, ColumnSpectra.of(self.polar[idx], np.complex64))
+        order = np.argsort(match, kind="stable")
+        return idx[order].astype(np.int64), match[order], yaw[order]
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """The tensors stored in a checkpoint's state.map_places."""
+        return {"positions": torch.from_numpy(np.ascontiguousarray(self.positions, np.float64)),
+                "polar": torch.from_numpy(np.ascontiguousarray(self.polar, np.uint8))}
+
+    @staticmethod
+    def from_state(state: object, name: str, polar_shape: tuple[int, int] | None) -> MapPlaces:
+        """The places of a checkpoint's state.map_places, whose descriptors must be of the bank's (rings,
+        sectors) `polar_shape`; ModelError naming the file when malformed."""
+        if not (isinstance(state, dict) and isinstance(state.get("positions"), torch.Tensor)
+                and isinstance(state.get("polar"), torch.Tensor) and state["polar"].dtype == torch.uint8):
+            raise ModelError(f"{name}: state.map_places: expected tensors positions and polar (uint8)")
+        try:
+            places = MapPlaces(state["positions"].double().numpy(), state["polar"].numpy())
+        except ValueError as e:
+            raise ModelError(f"{name}: state.map_places: {e}") from e
+        if polar_shape is None or places.polar.shape[1:] != polar_shape:
+            raise ModelError(f"{name}: state.map_places: descriptors of {places.polar.shape[1:]} (rings, sectors), "
+                             f"but the place bank's are {polar_shape} (rebuild them: hyloc gp places)")
+        if not np.all(np.isfinite(places.positions)):
+            raise ModelError(f"{name}: state.map_places: expected finite positions")
+        return places
+
+
+def ground_positions(ndt_map: NdtMap, spacing_m: float) -> F64:
+    """Open ground of the map (module docstring), one position per spacing_m × spacing_m block (the ground
+    column nearest the block's centre): (P, 3) x, y and the ground's z, in `map`."""
+    lev = ndt_map.fine
+    ij = lev.ijk[:, :2].astype(np.int64)
+    z, zz = lev.means[:, 2], lev.covs[:, 5]
+    order = np.lexsort((z, ij[:, 1], ij[:, 0]))  # by column, lowest first
+    first = np.r_[True, np.any(ij[order][1:] != ij[order][:-1], axis=1)]
+    low = order[first]  # the lowest cell of each column
+    ground = lev.means[low[np.sqrt(np.maximum(zz[low], 0.0)) < FLAT_STD_M]]
+    if len(ground) == 0:
+        return np.zeros((0, 3))
+    # room for the robot: no cell between CLEAR_LOW_M and CLEAR_HIGH_M over the ground nearby
+    near = cKDTree(lev.means[:, :2]).query_ball_point(ground[:, :2], CLEAR_RADIUS_M)
+    clear = np.array([not np.any((z[n] > g + CLEAR_LOW_M) & (z[n] < g + CLEAR_HIGH_M))
+                      for n, g in zip(near, ground[:, 2], strict=True)], bool)
+    ground = ground[clear]
+    if len(ground) == 0:
+        return np.zeros((0, 3))
+    block = np.floor(ground[:, :2] / spacing_m).astype(np.int64)
+    d2 = np.sum((ground[:, :2] - (block + 0.5) * spacing_m) ** 2, axis=1)
+    order = np.lexsort((d2, block[:, 1], block[:, 0]))
+    first = np.r_[True, np.any(block[order][1:] != block[order][:-1], axis=1)]
+    return ground[order[first]]
+
+
+def base_height(ndt_map: NdtMap, ground: F64) -> float:
+    """The median height (m) of the map's explored (training) positions over the nearest ground position."""
+    explored = ndt_map.explored_positions
+    if len(explored) == 0 or len(ground) == 0:
+        raise ValueError("base_height: the map has no explored positions or no ground to measure against")
+    _, j = cKDTree(ground[:, :2]).query(explored[:, :2])
+    return float(np.median(explored[:, 2] - ground[j, 2]))
+
+
+class MapRenderer:
+    """BEVs rendered from the map's cells (their means and tops) at base_link positions, axes along the map's,
+    as polar descriptors: the points and their tree are built once for every render of a run."""
+
+    def __init__(self, ndt_map: NdtMap, bev: BevConfig, grid: PolarGrid) -> None:
+        lev = ndt_map.fine
+        top = lev.means.copy()
+        top[:, 2] += np.sqrt(3.0) * np.sqrt(np.maximum(lev.covs[:, 5], 0.0))
+        self.points = np.concatenate([lev.means, top])
+        self.tree = cKDTree(self.points[:, :2])
+        self.bev, self.grid = bev, grid
+        # a descriptor bins pixels whose centres lie within range_m: points beyond that and half a pixel's
+        # diagonal cannot reach one, so they are not gathered (half the points of a render at the BEV's corners)
+        self.reach = min(0.5 * bev.size_m * np.sqrt(2.0), grid.range_m + bev.resolution_m)
+
+    def polar(self, positions: F64, progress: Any = None) -> U8:
+        """The polar descriptors (V, rings, sectors) u8 of the renders at positions (V, 3) in `map` (`progress`:
+        a bar to advance by one per render)."""
+        out = np.zeros((len(positions), self.grid.rings, self.grid.sectors), np.uint8)
+        for v, p in enumerate(positions):
+            near = self.points[self.tree.query_ball_point(p[:2], self.reach)]
+            out[v] = self.grid.descriptors(render_bev((near - p).astype(np.float32), self.bev))
+            if progress is not None:
+                progress.update(1)
+        return out
+
+
+def place_positions(ndt_map: NdtMap, bank_positions: F64, spacing_m: float, min_bank_m: float
+                    ) -> tuple[F64, float]:
+    """Map places' base_link positions (V, 3) in `map` (module docstring) at least min_bank_m from every bank
+    position (M, 3), and the base height over the ground (m) they sit at; V may be 0."""
+    ground = ground_positions(ndt_map, spacing_m)
+    if len(ground) == 0:
+        return np.zeros((0, 3)), 0.0
+    h = base_height(ndt_map, ground)
+    d, _ = cKDTree(np.asarray(bank_positions, np.float64)[:, :2]).query(ground[:, :2])
+    return ground[d >= min_bank_m] + np.array([0.0, 0.0, h]), h
+
+
+def build_map_places(ndt_map: NdtMap, bank_positions: F64, bev: BevConfig, grid: PolarGrid, spacing_m: float,
+                     min_bank_m: float, progress: bool = False) -> tuple[MapPlaces | None, float]:
+    """The map places (module docstring) at least min_bank_m from every bank position (M, 3), rendered on
+    `grid`, and their base height (m); None where the map has no open ground away from the bank."""
+    from common.progress import progress_bar
+
+    positions, h = place_positions(ndt_map, bank_positions, spacing_m, min_bank_m)
+    if len(positions) == 0:
+        return None, h
+    bar = progress_bar(total=len(positions), desc="map places", unit="place", disable=not progress)
+    try:
+        polar = MapRenderer(ndt_map, bev, grid).polar(positions, bar)
+    finally:
+        bar.close()
+    return MapPlaces(positions, polar), h
+
+
+def add_map_places(path: str, places: MapPlaces | None, about: dict[str, Any], out: str | None = None) -> str:
+    """Rewrite the model file `path` (or write `out`) with `places` in state.map_places (None: removes them) and
+    `about` (how they were built) in meta.map_places; the SHA-256 covers both. Returns the new SHA-256."""
+    from common.gp_checkpoint import load_checkpoint, save_checkpoint
+
+    meta, state = load_checkpoint(path)
+    state.pop("map_places", None)
+    meta.pop("map_places", None)
+    if places is not None:
+        state["map_places"] = places.state()
+        meta["map_places"] = {**about, "places": len(places)}
+    return save_checkpoint(out if out is not None else path, meta, state)
