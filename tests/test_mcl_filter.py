@@ -7,6 +7,8 @@ made from ground truth (System 1 does not exist here): that is what the `gp` and
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -15,7 +17,7 @@ from common.geometry import euler_to_matrix, invert_transform, make_transform, r
 from common.nclt import NcltSession
 from common.ndt_map import NdtMap
 from services.mcl.config import LookalikeConfig, MclConfig
-from services.mcl.core import NdtMcl
+from services.mcl.core import PRIOR_MIN, NdtMcl
 from services.mcl.seeding import PosePrior, uniform_particles
 from tests.mcl_fixtures import TinySim, make_tiny_sim, sim_available
 
@@ -343,7 +345,9 @@ def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: Ndt
     """A tight set 20 m behind the truth on the road (where the tiny world's scan matches well enough to be
     trusted once the score floor is off): fixed-mode seeds around the truth (10 m off, random directions)
     disagree with it; without the agreement gate it is declared `localised` there, with it nothing wrong is
-    declared and the filter re-seeds and localises at the truth."""
+    declared, the set is dropped once System 1's disagreement is evidence (PRIOR_MIN priors: before that the
+    agreement is nan, which drops nothing, so that a set tight on the truth is not thrown away either), and the
+    filter re-seeds and localises at the truth, for good (measured: dropped at update 9, localised from 32)."""
     start = 160
     T0 = winter.T_map_base[start]
     T_behind = make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0])
@@ -354,7 +358,35 @@ def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: Ndt
     assert sum(st == "localised" and e > 15.0 for st, e, _ in without) >= 20  # the look-alike is trusted
     gated = run_behind(ndt_map, winter, start, T_behind, prior_sigma=1.75, lookalike_m=0.0)
     assert not [(i, round(e, 1)) for i, (st, e, _) in enumerate(gated) if st == "localised" and e > 0.75]
-    assert sum(st == "localised" for st, _, _ in gated[20:]) >= 15  # and it localised at the truth
+    dropped = next(i for i, (_, e, _) in enumerate(gated) if e < 15.0)
+    assert PRIOR_MIN <= dropped < PRIOR_MIN + 2 * MclConfig().lost_patience, dropped  # on evidence, then at once
+    first = next(i for i, (st, _, _) in enumerate(gated) if st == "localised")
+    assert first <= len(gated) - 5 and all(st == "localised" for st, _, _ in gated[first:])  # at the truth
+
+
+def test_a_tight_right_set_is_not_dropped_before_system_1_can_agree(ndt_map: NdtMap, winter: Drive) -> None:
+    """A set tight on the truth from the first update, seeds 3 m around the truth: for the first PRIOR_MIN - 1
+    updates System 1's agreement is nan (too few priors), which must keep the set from being declared but not
+    drop it (a mode is dropped on evidence of disagreement only). The set is never re-seeded from scratch and
+    stays on the truth; before, it was dropped after lost_patience such updates and re-seeded wholly at the
+    4th (on the campus, the first jitter of 15 attempts that succeeded at their first update but did not hold)."""
+    start = 160
+    rng = np.random.default_rng(start)
+    cfg = MclConfig(init="fixed", localised_min_score=0.0, confirm_sharp=False, mode_keep=False,
+                    lookalike=LookalikeConfig(radius_m=0.0))
+    mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
+    mcl.reset(PosePrior.from_pose(winter.T_map_base[start], np.diag([0.01, 0.01, 0.0025]), np.diag([1e-5, 1e-5, 1e-4]),
+                                  0))
+    seeded, errors, offsets = [], [], []
+    for k in range(start, start + 12):
+        s = noisy_seed(winter, k, rng, 3.0, np.diag([9.0, 9.0, 1.0]), FIXED_ORI)
+        est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+        seeded.append(est.n_seeds)
+        errors.append(winter.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+        offsets.append(est.prior_offset_sigma)
+    assert all(math.isnan(o) for o in offsets[:PRIOR_MIN - 1]) and not math.isnan(offsets[PRIOR_MIN])
+    assert max(seeded) < cfg.n_sys1 + cfg.n_sys2, seeded  # no update started the set over
+    assert max(errors) < 0.75, errors
 
 
 def run_behind(ndt_map: NdtMap, winter: Drive, start: int, T_start: NDArray[np.float64], prior_sigma: float,

@@ -754,9 +754,12 @@ class NdtMcl:
         disagrees = gated and not prior_offset <= cfg.localised_prior_sigma
         tight = shape and not disagrees  # tight but System 1 disagrees (a look-alike): not declared
         # a mode System 1 persistently disagrees with is dropped (re-seeded): tight, after lost_patience
-        # updates; any mode holding half the weight, after prior_drop_after (0: off)
+        # updates; any mode holding half the weight, after prior_drop_after (0: off). Only on evidence: nan
+        # (fewer than PRIOR_MIN priors) declares nothing but drops nothing either (it used to drop a set tight
+        # on the truth after its first lost_patience updates, before System 1 could have agreed)
+        against = gated and prior_offset > cfg.localised_prior_sigma
         heavy = cfg.prior_drop_after > 0 and mode_weight >= 0.5
-        self._disagree = self._disagree + 1 if disagrees and (shape or heavy) else 0
+        self._disagree = self._disagree + 1 if against and (shape or heavy) else 0
         patience = cfg.lost_patience if shape else cfg.prior_drop_after
         if self._disagree >= patience > 0:
             self._reseed = cfg.init in ("gp", "fixed")
