@@ -303,6 +303,7 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
     occupied. Thread CPU median / p90 over `frames` calls each (the three interleaved), after 5 warm-up rounds.
     """
     import torch
+    from threadpoolctl import threadpool_limits
 
     from common.messages import PoseSeed
     from services.gp.config import preset
@@ -310,6 +311,7 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
     from services.gp.serve import SeedPredictor, model_input
 
     torch.set_num_threads(1)
+    threadpool_limits(1, user_api="blas")  # as gp serve does: thread CPU time would miss a BLAS pool's threads
     torch.manual_seed(0)
     cfg = preset("small")
     bev_cfg = BevConfig.from_preset("small")
@@ -335,6 +337,15 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
     polar = np.where(rng.random((n_bank, 20, 60)) < 0.5, rng.integers(1, 256, (n_bank, 20, 60)), 0).astype(np.uint8)
     bank_polar = PlaceBank(bank.features, bank.positions, bank.quaternions, polar, 50.0)
     sp_verified = SeedPredictor(net, meta, "fresh small preset", multimodal=MultimodalConfig(), bank=bank_polar)
+    # with map places (services/gp/map_places.py) of the campus's count: 13 418, each matched every seed
+    from services.gp.map_places import MapPlaces
+
+    n_places = 13418
+    place_polar = np.where(rng.random((n_places, 20, 60)) < 0.5, rng.integers(1, 256, (n_places, 20, 60)),
+                           0).astype(np.uint8)
+    bank_places = PlaceBank(bank.features, bank.positions, bank.quaternions, polar, 50.0,
+                            MapPlaces(rng.uniform(-400, 400, (n_places, 3)) * [1, 1, 0], place_polar))
+    sp_places = SeedPredictor(net, meta, "fresh small preset", multimodal=MultimodalConfig(), bank=bank_places)
     sp_verified_turned = SeedPredictor(net, meta, "fresh small preset",
                                        multimodal=MultimodalConfig(verified_turned_query=True), bank=bank_polar)
     sp_multi_plain = SeedPredictor(net, meta, "fresh small preset",
@@ -359,7 +370,9 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
              "multimodal_verified_and_encode":
                  lambda: sp_verified.predict(image, source_stamp_ns=1, **geo).message(1.0).encode(),
              "multimodal_verified_with_turned_query_and_encode":
-                 lambda: sp_verified_turned.predict(image, source_stamp_ns=1, **geo).message(1.0).encode()}
+                 lambda: sp_verified_turned.predict(image, source_stamp_ns=1, **geo).message(1.0).encode(),
+             "multimodal_verified_map_places_and_encode":
+                 lambda: sp_places.predict(image, source_stamp_ns=1, **geo).message(1.0).encode()}
     cpu: dict[str, list[float]] = {k: [] for k in calls}
     for i in range(frames + 5):  # interleaved, so load changes on the shared machine hit them all alike
         for k, fn in calls.items():
@@ -380,7 +393,10 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
             "multimodal_target_met": st["multimodal_and_encode"]["cpu_median_ms"] <= 10.0,
             "multimodal_verified_and_encode": st["multimodal_verified_and_encode"],
             "verified_target_met": st["multimodal_verified_and_encode"]["cpu_median_ms"] <= 10.0,
-            "multimodal_verified_with_turned_query_and_encode": st["multimodal_verified_with_turned_query_and_encode"]}
+            "multimodal_verified_with_turned_query_and_encode": st["multimodal_verified_with_turned_query_and_encode"],
+            "multimodal_verified_map_places_and_encode": st["multimodal_verified_map_places_and_encode"],
+            "map_places": n_places,
+            "map_places_target_met": st["multimodal_verified_map_places_and_encode"]["cpu_median_ms"] <= 10.0}
 
 
 def main() -> int:
@@ -433,6 +449,10 @@ def main() -> int:
           f"(p90 {sv['multimodal_verified_and_encode']['cpu_p90_ms']:.2f}); target 10 ms "
           f"{'met' if sv['verified_target_met'] else 'NOT met'}; with the turned query too (verified_turned_query) "
           f"{sv['multimodal_verified_with_turned_query_and_encode']['cpu_median_ms']:.2f} ms")
+    mp = sv["multimodal_verified_map_places_and_encode"]
+    print(f"gp serve multimodal, verified, with {sv['map_places']} map places (services/gp/map_places.py, every one "
+          f"matched) + encode: {mp['cpu_median_ms']:.2f} ms CPU median (p90 {mp['cpu_p90_ms']:.2f}); target 10 ms "
+          f"{'met' if sv['map_places_target_met'] else 'NOT met'}")
     if args.png:
         bev_examples_png(scans, poses, stamps, Path(args.png))
         print(f"wrote {args.png}")

@@ -251,6 +251,13 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
         svc.run("gp train", *train, *(["--config", cfg.train_config] if cfg.train_config else []))
     else:
         print(f"[3] System 1 model {model} (world {world})", flush=True)
+    if model is not None and not cfg.model and "map_places" not in _model_meta(model):
+        # the demo's own model (shipped or trained) gets the places of the map: streets no training drove
+        target = out / f"{world.split(':')[0]}_gp.pt"
+        print(f"    adding the map's places to it -> {target} (hyloc gp places; later runs reuse it)", flush=True)
+        svc.run("gp places", "gp", "places", "--model", str(model), "--map", str(map_path),
+                *([] if target == model else ["-o", str(target)]))
+        model = target
 
     recording = out / "demo.mcap"
     print(f"[4] services on a private bus tcp/127.0.0.1:{svc.port} "
