@@ -251,7 +251,9 @@ def run_demo(cfg: DemoConfig, available: set[str]) -> int:
         svc.run("gp train", *train, *(["--config", cfg.train_config] if cfg.train_config else []))
     else:
         print(f"[3] System 1 model {model} (world {world})", flush=True)
-    if model is not None and not cfg.model and "map_places" not in _model_meta(model):
+    meta = _model_meta(model) if model is not None else {}
+    verified = bool((meta.get("place_bank") or {}).get("polar"))  # map places are matched as its descriptors are
+    if model is not None and not cfg.model and verified and "map_places" not in meta:
         # the demo's own model (shipped or trained) gets the places of the map: streets no training drove
         target = out / f"{world.split(':')[0]}_gp.pt"
         print(f"    adding the map's places to it -> {target} (hyloc gp places; later runs reuse it)", flush=True)

@@ -12,9 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.gp_checkpoint import load_checkpoint
 from common.messages import ReplayStatus
 from common.ndt_map import NdtMap
 from common.recording import read_recording
+from services.gp.multimodal import PlaceBank, add_place_bank
 from tests.support.procs import REPO
 from tests.test_gp_serve import created_model
 from tests.test_gp_synth import BEV
@@ -75,16 +77,25 @@ def test_demo_localises_notices_the_kidnap_and_relocalises(demo_dir: tuple[Path,
 
 def test_demo_runs_system1_as_processes(demo_dir: tuple[Path, Path], tmp_path: Path) -> None:
     """The real pipeline: bev and gp serve between the replayer and mcl --init gp, one BEV, one seed and one
-    pose per scan, the kidnap announced in replay/status. (The model here is an untrained one of this world:
+    pose per scan, the kidnap announced in replay/status. The demo's own model (here OUT/<world>_gp.pt, with a
+    verified place bank) gets the map's places on its first run. (The model is an untrained one of this world:
     the mechanics, not System 1's accuracy, which bench/RESULTS.md measures.)"""
     out, sim_cfg = demo_dir
     if not (out / "ndt_map.npz").is_file():
         run_demo(out, sim_cfg, "--system1", "ground_truth")  # builds the world and map (cached for this run)
-    world = NdtMap.load(out / "ndt_map.npz").world_id
-    images = np.random.default_rng(0).integers(0, 255, (32, BEV.pixels, BEV.pixels), dtype=np.uint8)
-    model = created_model(tmp_path / "gp.pt", world, BEV, images)
-    text = run_demo(out, sim_cfg, "--model", str(model))
-    assert "[3] System 1 model" in text and "bev -> gp -> mcl" in text
+    ndt_map = NdtMap.load(out / "ndt_map.npz")
+    world = ndt_map.world_id
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (32, BEV.pixels, BEV.pixels), dtype=np.uint8)
+    model = created_model(out / f"{world.split(':')[0]}_gp.pt", world, BEV, images)
+    where = ndt_map.explored_positions[::20]
+    n = len(where)
+    add_place_bank(model, PlaceBank(rng.normal(size=(n, 8)).astype(np.float32), where, np.tile([0.0, 0, 0, 1], (n, 1)),
+                                    rng.integers(0, 255, (n, 20, 60)).astype(np.uint8), 20.0), {"stride_m": 1.0})
+    text = run_demo(out, sim_cfg)
+    assert f"[3] System 1 model {model}" in text and "bev -> gp -> mcl" in text
+    assert "adding the map's places to it" in text and "map_places" in load_checkpoint(model)[0]
+    assert re.search(r"gp serve: model .*and \d+ map places", (out / "logs" / "gp.log").read_text())
     counts = recorded_counts(out / "demo.mcap")
     assert counts["lidar/points"] > 60
     assert counts["bev"] == counts["gp/seed"] == counts["mcl/pose"] == counts["lidar/points"], counts
