@@ -6,6 +6,7 @@ proposing a place only the map has, the places in the model file (round trip, re
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -182,7 +183,8 @@ def test_a_verified_seed_proposes_a_place_only_the_map_has() -> None:
         assert all(np.linalg.norm(c.position[:2] - map_positions[0, :2]) > 50.0 for c in without)
 
 
-def test_the_places_round_trip_in_the_model_file_and_malformed_ones_are_refused(tmp_path: Path) -> None:
+def test_the_places_round_trip_in_the_model_file_and_malformed_ones_are_refused(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     rng = np.random.default_rng(4)
     images = rng.integers(0, 255, (16, BEV80.pixels, BEV80.pixels), dtype=np.uint8)
     model = created_model(tmp_path / "m.pt", "world:1", BEV80, images)
@@ -204,6 +206,14 @@ def test_the_places_round_trip_in_the_model_file_and_malformed_ones_are_refused(
         save_checkpoint(tmp_path / "bad.pt", meta, {**state, "map_places": {**state["map_places"], **bad}})
         with pytest.raises(ModelError, match=rf"bad\.pt: state\.map_places: .*{why}"):
             load_model_and_bank(tmp_path / "bad.pt")
+    no_polar = {k: v for k, v in state["place_bank"].items() if not k.startswith("polar")}
+    save_checkpoint(tmp_path / "bad.pt", meta, {**state, "place_bank": no_polar})
+    with pytest.raises(ModelError, match=r"bad\.pt: state\.map_places: .*holds no polar descriptors"):
+        load_model_and_bank(tmp_path / "bad.pt")
+    # a new bank keeps the places but says they were built beside the old one
+    with caplog.at_level(logging.WARNING, logger="hyloc.gp"):
+        add_place_bank(model, bank, {"stride_m": 1.0})
+    assert f"{model}: its map places were built beside its previous place bank" in caplog.text
     add_map_places(str(model), None, {})  # removed again
     _, meta, back = load_model_and_bank(model)
     assert back is not None and back.map_places is None and "map_places" not in meta

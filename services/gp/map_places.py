@@ -145,7 +145,10 @@ class MapPlaces:
             places = MapPlaces(state["positions"].double().numpy(), state["polar"].numpy())
         except ValueError as e:
             raise ModelError(f"{name}: state.map_places: {e}") from e
-        if polar_shape is None or places.polar.shape[1:] != polar_shape:
+        if polar_shape is None:
+            raise ModelError(f"{name}: state.map_places: map places, but the place bank holds no polar descriptors "
+                             f"to match them with (rebuild both: hyloc gp bank, then hyloc gp places)")
+        if places.polar.shape[1:] != polar_shape:
             raise ModelError(f"{name}: state.map_places: descriptors of {places.polar.shape[1:]} (rings, sectors), "
                              f"but the place bank's are {polar_shape} (rebuild them: hyloc gp places)")
         if not np.all(np.isfinite(places.positions)):

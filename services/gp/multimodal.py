@@ -61,6 +61,7 @@ from scipy.spatial import cKDTree
 from common.config import ServiceConfig
 from common.errors import ModelError
 from common.geometry import quat_multiply
+from common.log import get_logger
 from services.gp.map_places import MapPlaces
 from services.gp.polar import ColumnSpectra, PolarGrid, best_matches, polar_grid
 from services.gp.turned import HALF_TURN_Z
@@ -70,6 +71,7 @@ if TYPE_CHECKING:
     from services.gp.model import PoseNet
 
 F64 = NDArray[np.float64]
+log = get_logger("gp")
 
 
 class MultimodalConfig(BaseModel):
@@ -100,7 +102,6 @@ class MultimodalConfig(BaseModel):
                                            "component join it (verified weights are sharp: a wider merge blurs)")
     verified_turned_query: bool = Field(default=False, description="verify: the turned query too (its network pass "
                                         "costs 1.5 ms; the ring keys find those streets already)")
-
     map_places: bool = Field(default=True, description="verify: also the places rendered from the NDT map that the "
                              "model file holds (hyloc gp places), every one matched at half resolution; streets "
                              "no training session drove (services/gp/map_places.py)")
@@ -342,7 +343,8 @@ def seed_components(gp_position: F64, gp_variance: F64, gp_quaternion: F64, feat
     turned_feature (D,): the feature of the same BEV turned 180° (cfg.queries_turned), whose neighbours compete
     with the plain ones on feature distance and stand for the bank frame's pose turned by half a turn.
     query_polar (rings, sectors) u8: the BEV's polar descriptor on the bank's grid (PlaceBank.polar_grid); with
-    cfg.verify and a bank that holds descriptors, the candidates are weighted by it (module docstring)."""
+    cfg.verify and a bank that holds descriptors, the candidates are weighted by it (module docstring), and the
+    bank's map places (cfg.map_places) are candidates too."""
     verified = cfg.verify and bank.polar is not None and query_polar is not None
     idx, dist = bank.nearest(feature, cfg.verified_neighbours if verified else cfg.neighbours)
     merge_radius = cfg.verified_merge_radius_m if verified else cfg.merge_radius_m
@@ -463,6 +465,9 @@ def add_place_bank(path: str | os.PathLike[str], bank: PlaceBank, about: dict[st
     from common.gp_checkpoint import load_checkpoint, save_checkpoint
 
     meta, state = load_checkpoint(path)
+    if "map_places" in state:  # kept, but they were placed away from the bank they were built beside
+        log.warning("%s: its map places were built beside its previous place bank: run `hyloc gp places` again "
+                    "(they keep at least min_bank_m from the bank's frames)", path)
     state["place_bank"] = bank.state()
     meta["place_bank"] = {**about, "frames": len(bank), "feature_dim": int(bank.features.shape[1]),
                           "polar": None if bank.polar is None else {"rings": int(bank.polar.shape[1]),
