@@ -18,9 +18,11 @@ from scipy.spatial import cKDTree
 from common.errors import ModelError
 from common.geometry import quat_to_matrix
 from common.gp_checkpoint import load_checkpoint, save_checkpoint
+from common.nclt import NcltSession
 from common.ndt_map import NdtMap
 from common.splits import load_split, world_id
 from services.bev.config import BevConfig
+from services.bev.core import BevAccumulator
 from services.gp.__main__ import main as gp_main
 from services.gp.map_places import (
     MapPlaces,
@@ -103,15 +105,13 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> TinySim:
     return make_tiny_sim(tmp_path_factory.getbasetemp() / "mcl_tiny_sim")
 
 
-def live_bev(session: object, i: int, cfg: BevConfig) -> np.ndarray:
-    """The accumulator's BEV of scans i-k+1..i of an NcltSession, as `hyloc bev` renders it."""
-    from services.bev.core import BevAccumulator
-
+def live_bev(session: NcltSession, i: int, cfg: BevConfig) -> np.ndarray:
+    """The accumulator's BEV of scans i-k+1..i of a session, as `hyloc bev` renders it."""
     acc = BevAccumulator(cfg)
     img = None
     for k in range(i - cfg.k + 1, i + 1):
-        img = acc.update(int(session.stamps_ns[k]), np.asarray(session.scan(k).points_base, np.float32),  # type: ignore[attr-defined]
-                         session.T_odom_base[k]).image  # type: ignore[attr-defined]
+        img = acc.update(int(session.stamps_ns[k]), np.asarray(session.scan(k).points_base, np.float32),
+                         session.T_odom_base[k]).image
     assert img is not None
     return img
 
@@ -122,8 +122,6 @@ def test_the_map_places_a_robot_where_no_bank_frame_is(tiny: TinySim) -> None:
     place is within 3 m of the truth and its heading within a sector (6°) of the truth's. Measured: 26 of 26
     frames within 3 m, heading errors at most 3.5°. The places lie on open ground, none nearer than min_bank_m
     to the bank, one per spacing block."""
-    from common.nclt import NcltSession
-
     ndt_map = NdtMap.load(tiny.map_path)
     train = NcltSession.open(str(tiny.root), SIM_TRAIN[0])
     route = train.T_map_base[:, :3, 3]
@@ -224,8 +222,6 @@ def test_gp_places_adds_them_to_a_model_of_the_maps_world(tiny: TinySim, tmp_pat
     """`hyloc gp places` on the tiny world: the model file gains the places (away from its bank, their
     descriptors on the bank's grid) and says how they were built; another world's map, a model without a
     verified bank and missing flags are one-line errors (exit 1) naming what is wrong."""
-    from common.nclt import NcltSession
-
     world = world_id(tiny.root, load_split(tiny.split))
     rng = np.random.default_rng(6)
     images = rng.integers(0, 255, (8, BEV80.pixels, BEV80.pixels), dtype=np.uint8)
