@@ -117,11 +117,11 @@ def live_bev(session: NcltSession, i: int, cfg: BevConfig) -> np.ndarray:
 
 
 def test_the_map_places_a_robot_where_no_bank_frame_is(tiny: TinySim) -> None:
-    """On the tiny simulated world, a bank of the west half of one training session, map places from the map of
-    all four: for every 10th test-session frame at least 8 m from every bank frame, the live BEV's best map
-    place is within 3 m of the truth and its heading within a sector (6°) of the truth's. Measured: 26 of 26
-    frames within 3 m, heading errors at most 3.5°. The places lie on open ground, none nearer than min_bank_m
-    to the bank, one per spacing block."""
+    """On the tiny simulated world, a bank of the southern half (x below its median) of one training session,
+    map places from the map of all four: for every 10th test-session frame at least 8 m from every bank frame,
+    the live BEV's best map place is within 3 m of the truth and its heading within a sector (6°) of the
+    truth's. Measured: 26 of 26 frames within 3 m, heading errors at most 3.5°. The places lie on open ground,
+    none nearer than min_bank_m to the bank, one per spacing block."""
     ndt_map = NdtMap.load(tiny.map_path)
     train = NcltSession.open(str(tiny.root), SIM_TRAIN[0])
     route = train.T_map_base[:, :3, 3]
