@@ -160,11 +160,8 @@ def ground_positions(ndt_map: NdtMap, spacing_m: float) -> F64:
     """Open ground of the map (module docstring), one position per spacing_m × spacing_m block (the ground
     column nearest the block's centre): (P, 3) x, y and the ground's z, in `map`."""
     lev = ndt_map.fine
-    ij = lev.ijk[:, :2].astype(np.int64)
     z, zz = lev.means[:, 2], lev.covs[:, 5]
-    order = np.lexsort((z, ij[:, 1], ij[:, 0]))  # by column, lowest first
-    first = np.r_[True, np.any(ij[order][1:] != ij[order][:-1], axis=1)]
-    low = order[first]  # the lowest cell of each column
+    low = _least_per_group(lev.ijk[:, :2].astype(np.int64), z)  # the lowest cell of each column
     ground = lev.means[low[np.sqrt(np.maximum(zz[low], 0.0)) < FLAT_STD_M]]
     if len(ground) == 0:
         return np.zeros((0, 3))
@@ -177,9 +174,15 @@ def ground_positions(ndt_map: NdtMap, spacing_m: float) -> F64:
         return np.zeros((0, 3))
     block = np.floor(ground[:, :2] / spacing_m).astype(np.int64)
     d2 = np.sum((ground[:, :2] - (block + 0.5) * spacing_m) ** 2, axis=1)
-    order = np.lexsort((d2, block[:, 1], block[:, 0]))
-    first = np.r_[True, np.any(block[order][1:] != block[order][:-1], axis=1)]
-    return ground[order[first]]
+    return ground[_least_per_group(block, d2)]
+
+
+def _least_per_group(keys: NDArray[np.int64], by: F64) -> NDArray[np.int64]:
+    """For rows keys (N, 2) grouped by equal keys: the index of each group's smallest `by` (N,), groups in
+    key order (ties: the first)."""
+    order = np.lexsort((by, keys[:, 1], keys[:, 0]))
+    first = np.r_[True, np.any(keys[order][1:] != keys[order][:-1], axis=1)]
+    return order[first]
 
 
 def base_height(ndt_map: NdtMap, ground: F64) -> float:
