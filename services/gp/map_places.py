@@ -18,7 +18,7 @@ Rotation-invariant keys do not find it (the mean level per ring finds a place wi
 500), because what a render adds changes every ring. The full match does, so `search` matches every place, cheaply:
 at half resolution in rings and sectors (each bin the max of 2 × 2), which keeps the right place first for 72 %
 of those frames, then the `k` best again at full resolution for the heading and the distance that competes with
-the bank's candidates (74 % within 3 m, 6 ms a query on one core for the campus's 13 418 places).
+the bank's candidates (74 % within 3 m; the campus's 13 418 places add 2.7 ms to a verified seed on one core).
 
 Ground (`ground_positions`): a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M) is
 ground at that cell's mean z; a place needs no cell between CLEAR_LOW_M and CLEAR_HIGH_M above the ground within
@@ -83,8 +83,8 @@ def pool_descriptors(polar: U8, rings: int = 2, sectors: int = 2) -> U8:
 class PooledSpectra:
     """Place descriptors pooled by `factor` (rings, sectors), their column spectra laid out for one query against
     all of them: the column sums are a (1, rings) @ (rings, V) product per frequency, over contiguous rows of V.
-    The pass reads every place's spectra once, so its bytes are its cost; in this layout it runs about 2.5× faster
-    than with the places in the middle axis (the campus's 13 418: 2.5 instead of 7 ms on one core)."""
+    The pass reads every place's spectra once, so its bytes are its cost; pooled once at load and in this layout it
+    runs about twice as fast as pooling and gathering them per query (bench/RESULTS.md, thirteenth session)."""
 
     factor: tuple[int, int]
     columns: NDArray[np.complex64]  # (freqs, pooled rings, V)
