@@ -32,8 +32,9 @@ from common.ndt_map import NdtMap
 from common.splits import load_split
 from services.mcl.config import MclConfig
 from services.mcl.core import NdtMcl
-from services.mcl.lookalike import lookalike_check, pattern_search
+from services.mcl.lookalike import lookalike_check
 from services.mcl.ndt_score import resmoothed, scan_soa
+from services.mcl.refine import pattern_search
 from services.mcl.seeding import PosePrior
 
 

@@ -600,3 +600,22 @@ def test_an_ambiguous_check_withholds_the_declaration_and_is_repeated_every_rech
             assert est.status == "converging" and 29.0 < winter.error(est.T_map_base, k)[0] < 31.0
             break
     assert mcl.lookalike_moves == 1
+
+
+def test_the_refined_estimate_is_centimetres_off_while_the_set_still_converges(ndt_map: NdtMap,
+                                                                                winter: Drive) -> None:
+    """The same seeds with and without the estimate's refinement (refine_cells): on the updates where the set has
+    found the right place but is still converging (the mean within 1 m, not yet `localised`), the refined pose
+    is within 0.2 m, at most half the mean's median error; once the set is tight the mean is published
+    (nothing to gain), and the filter localises as without it."""
+    on = run_seeded(ndt_map, winter, MclConfig(init="gp"))
+    off = run_seeded(ndt_map, winter, MclConfig(init="gp", refine_cells=0))
+    e_on, e_off = ([winter.error(p, 20 + i)[0] if p is not None else math.inf for i, (_, p, _) in enumerate(r)]
+                   for r in (on, off))
+    near = [i for i, (s, _, _) in enumerate(off) if s == "converging" and e_off[i] < 1.0]
+    assert len(near) >= 5
+    assert max(e_on[i] for i in near) < 0.2
+    assert np.median([e_on[i] for i in near]) <= 0.5 * np.median([e_off[i] for i in near])
+    assert "localised" in [s for s, _, _ in on]
+    tight = [i for i, (s, _, _) in enumerate(off) if s == "localised"][-10:]
+    assert max(e_on[i] for i in tight) < 0.1

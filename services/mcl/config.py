@@ -122,6 +122,17 @@ class MclConfig(ServiceConfig):
                     "last estimate carried by odometry (False: the heaviest particle's, the original rule). Why: "
                     "while converging one fresh seed on a look-alike can be the heaviest particle and the "
                     "published estimate jumps there for an update though its mode holds little weight")
+    refine_cells: int = Field(
+        default=128, ge=0,
+        description="scan cells the estimate's refinement scores on (0: off): the published pose is the pose a "
+                    "pattern search reaches from the mode's mean on the exact score (services.mcl.refine), the "
+                    "set untouched. Why: while converging the mean sits 0.4-1 m off a right mode for the first "
+                    "updates; refined it is a few cm off (0.5 ms; bench/RESULTS.md, thirteenth session)")
+    refine_min_gain: float = Field(
+        default=0.02, ge=0,
+        description="publish the refined pose only when it explains more than this fraction of the scan more "
+                    "than the mean (exact score); a converged set's mean is at the optimum to the search's "
+                    "finest step (6 cm), where the gains are noise")
     localised_mode_weight: float = Field(default=0.85, gt=0, le=1,
                                          description="localised only if the dominant mode holds this weight")
     localised_after: int = Field(default=3, ge=1, description="... for this many consecutive updates")

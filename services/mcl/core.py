@@ -30,7 +30,9 @@ One update, in the order DESIGN §7 gives:
  5. normalise; the estimate is the weighted mean (position mean, chordal rotation mean) with the weighted
     6x6 covariance over x, y, z, roll, pitch, yaw (deviations in the mean's body frame) of the dominant
     mode: the particles within mode_radius_m of a mean shift started at the heaviest particle (the paper
-    averages all particles; fresh seeds spread over tens of metres would drag that mean and spread);
+    averages all particles; fresh seeds spread over tens of metres would drag that mean and spread); then
+    the published pose is that mean refined on this scan by a deterministic pattern search on the exact score,
+    where that explains noticeably more of the scan (services.mcl.refine, refine_cells; the set untouched);
  6. resample (low variance) to N_sys2 every update (`uniform`: ×0.6 of the set per update, down to
     uniform_min_particles). Only once localised, resampling is gated on n_eff: when the propagated set
     still has n_eff >= neff_gate·N and no seed scores better than its best particle, it keeps its
@@ -115,6 +117,7 @@ from services.mcl.config import MclConfig
 from services.mcl.lookalike import lookalike_check
 from services.mcl.motion import motion_noise_std, propagate, relative_motion
 from services.mcl.ndt_score import ScoreMap, d2d_constants, scan_soa, score_particles
+from services.mcl.refine import refine_pose
 from services.mcl.resampling import effective_sample_size, low_variance_resample, normalise_log_weights
 from services.mcl.seeding import PosePrior, sample_gaussian, sample_seed, uniform_particles
 
@@ -168,7 +171,8 @@ class Estimate:
     lookalike_margin, on an update that would declare `localised`, how much better (fraction of the scan) the
     best place near the lock explains the scan than the lock (nan: no check; > MclConfig.lookalike.margin: the
     declaration was refused and the set moved there; >= −lookalike.lead: withheld as ambiguous; see
-    _check_lookalike).
+    _check_lookalike); refine_gain how much more of the scan (exact score) the refined pose explains than the
+    mode's mean (nan: refinement off), T_map_base being the refined pose when it is > MclConfig.refine_min_gain.
     """
 
     stamp_ns: int
@@ -188,6 +192,7 @@ class Estimate:
     prior_offset_sigma: float = float("nan")
     sharp: bool = False
     lookalike_margin: float = float("nan")
+    refine_gain: float = float("nan")
 
     @property
     def update_ms(self) -> float:
@@ -438,6 +443,7 @@ class NdtMcl:
                             resampled=False, n_seeds=0, timings_ms=clock.ms)
         with clock("estimate"):
             mode = self._estimate(weighed, np.asarray(T_odom_base, float))
+            mode, refine_gain = self._refine(mode, scan)
         with clock("resampling"):
             resampled = self._resample(weighed)
         self._last_spread = (mode.spread_m, float(np.sqrt(max(mode.covariance[5, 5], 0.0))))
@@ -459,7 +465,7 @@ class NdtMcl:
                         score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
                         mode_weight=mode.weight, n_scan_cells=scan.n_cells, resampled=resampled,
                         n_seeds=weighed.n_seeds, timings_ms=clock.ms, prior_offset_sigma=offset, sharp=sharp,
-                        lookalike_margin=margin)
+                        lookalike_margin=margin, refine_gain=refine_gain)
 
     def _check_lookalike(self, scan: ScanCells, mode: ModeEstimate, best: float,
                          T_odom: F64) -> tuple[ModeEstimate, float]:
@@ -693,6 +699,19 @@ class NdtMcl:
         self._last_mode = (T, T_odom)
         spread = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
         return ModeEstimate(T, cov, weight, spread, float(np.degrees(np.sqrt(max(cov[5, 5], 0.0)))))
+
+    def _refine(self, mode: ModeEstimate, scan: ScanCells) -> tuple[ModeEstimate, float]:
+        """5b. The mode's mean refined on this scan (services.mcl.refine), kept when it explains more than
+        refine_min_gain of the scan more; the set untouched. Returns the mode (moved if so) and the gain."""
+        cfg = self.cfg
+        if cfg.refine_cells == 0:
+            return mode, float("nan")
+        T, gain = refine_pose(self._score, scan.soa, scan.n_cells, mode.T_map_base, cfg.refine_cells)
+        if not gain > cfg.refine_min_gain:
+            return mode, gain
+        assert self._last_mode is not None  # _estimate set it
+        self._last_mode = (T, self._last_mode[1])  # mode_keep carries the published pose
+        return replace(mode, T_map_base=T), gain
 
     def _resample(self, s: WeighedSet) -> bool:
         """6. Low-variance resampling to N_sys2 (`uniform`: the paper's ×0.6 schedule down to

@@ -8,7 +8,8 @@ exact score is higher (on the yard's wrong declarations by 0.06–0.16 of the sc
 never sees that, because once tight its particles only cover the look-alike. So the declaring update scores the
 lock's pose shifted over a grid of offsets (a coarse, smoothed score on a few cells), refines the best places by
 a deterministic pattern search and compares the best one's score with the lock's on the update's own cells and
-smoothing. A place more than `margin` better wins: the lock is not declared, and the set moves there.
+smoothing (the pattern search is services.mcl.refine's, which refines the published estimate too). A place
+more than `margin` better wins: the lock is not declared, and the set moves there.
 
 Deterministic on purpose: it draws no random numbers (cells are taken evenly from the update's, the grid and the
 pattern are fixed), so a filter whose declarations all pass behaves exactly as without the check.
@@ -21,7 +22,6 @@ pattern are fixed), so a filter whose declarations all pass behaves exactly as w
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,18 +30,9 @@ from numpy.typing import NDArray
 from common.geometry import euler_to_matrix, make_transform
 from services.mcl.config import LookalikeConfig
 from services.mcl.ndt_score import resmoothed
+from services.mcl.refine import ScoreFn, even_subset, pattern_search
 
 F64 = NDArray[np.float64]
-#: score(R (P, 3, 3), t (P, 3), soa (10, C), C) -> (P,) normalised scores (NdtMcl._score)
-ScoreFn = Callable[[F64, F64, NDArray[np.float32], int], F64]
-
-#: the pattern search's rounds: step in x, y (m), z (m), yaw (rad), and the smoothing the round scores with
-#: (translation m, rotation rad): coarse and smoothed first, so a grid pose within ~1 m climbs into the basin
-PATTERN_ROUNDS = ((0.5, 0.2, np.radians(2.0), 0.5, 0.03),
-                  (0.25, 0.1, np.radians(1.0), 0.25, 0.015),
-                  (0.12, 0.05, np.radians(0.5), 0.12, 0.008),
-                  (0.06, 0.03, np.radians(0.25), 0.0, 0.0))
-_STENCIL = np.stack(np.meshgrid(*([np.array([-1.0, 0.0, 1.0])] * 4), indexing="ij"), -1).reshape(-1, 4)  # (81, 4)
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,30 +71,6 @@ def _distinct_best(xy: F64, s: F64, k: int, apart_m: float) -> NDArray[np.intp]:
     return order[np.sort(first)[:k]]
 
 
-def _even_subset(soa: NDArray[np.float32], n_cells: int, m: int) -> NDArray[np.float32]:
-    """m of the cells taken evenly (the update's cells are already a random draw): no random numbers."""
-    if m >= n_cells:
-        return soa[:, :n_cells]
-    return np.ascontiguousarray(soa[:, np.linspace(0, n_cells - 1, m).astype(np.intp)])
-
-
-def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64) -> tuple[F64, F64]:
-    """Refine places (K, 3) of attitude R0 (3, 3) at once: each round moves every place to the best of the 3⁴
-    pattern (x, y, z, yaw) around it (itself included; the first on ties), steps and smoothing shrinking
-    (PATTERN_ROUNDS). Returns the positions (K, 3) and yaw offsets (K,) rad (the attitudes are Rz(yaw) R0)."""
-    k = len(pos)
-    pos, yaw = np.array(pos, float), np.zeros(k)
-    rows = np.arange(k)
-    for sx, sz, sa, st, sr in PATTERN_ROUNDS:
-        step = _STENCIL * np.array([sx, sx, sz, sa])
-        p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
-        a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
-        cells = resmoothed(soa, st, sr)
-        j = np.argmax(score(euler_to_matrix(0.0, 0.0, a) @ R0, p, cells, cells.shape[1]).reshape(k, len(step)), axis=1)
-        pos, yaw = p.reshape(k, -1, 3)[rows, j], a.reshape(k, -1)[rows, j]
-    return pos, yaw
-
-
 def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lock: F64, best: float,
                     cfg: LookalikeConfig, exclude_m: float) -> LookalikeResult:
     """Search within cfg.radius_m of the lock T_lock (4, 4) for a pose that explains the scan (cells `soa`
@@ -115,13 +82,13 @@ def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lo
     xy = grid_offsets(cfg, exclude_m)
     if len(xy) == 0:
         return LookalikeResult.nothing()
-    coarse = resmoothed(_even_subset(soa, n_cells, cfg.coarse_cells), max(0.5 * cfg.step_m, 0.3), 0.03)
+    coarse = resmoothed(even_subset(soa, n_cells, cfg.coarse_cells), max(0.5 * cfg.step_m, 0.3), 0.03)
     t = T_lock[:3, 3] + np.column_stack([xy, np.zeros(len(xy))])
     R = np.broadcast_to(T_lock[:3, :3], (len(xy), 3, 3))
     s = score(np.ascontiguousarray(R), t, coarse, coarse.shape[1])
     picks = _distinct_best(xy, s, cfg.candidates, 3.0)
     # 2. refine every pick at once
-    pos, yaw = pattern_search(score, _even_subset(soa, n_cells, cfg.refine_cells), T_lock[:3, :3], t[picks])
+    pos, yaw = pattern_search(score, even_subset(soa, n_cells, cfg.refine_cells), T_lock[:3, :3], t[picks])
     # 3. the refined places on the update's own cells and smoothing (where `best` was scored), away from the lock
     Rk = euler_to_matrix(0.0, 0.0, yaw) @ T_lock[:3, :3]
     final = score(Rk, pos, soa, n_cells)
