@@ -5,13 +5,14 @@ its particles are metres apart, so the weighted mean of its dominant mode sits 0
 first updates even where the mode is the right one, and the published pose wanders across the 0.75 m success
 radius for a few updates before the set has contracted (on the campus most of the successes not held were
 that: bench/RESULTS.md, thirteenth session). The pose that explains the scan best near that mean is found in
-0.5 ms: a pattern search from the mean on the exact score (coarse and smoothed first, so a mean within about a
+about 0.5 ms: a pattern search from the mean on the exact score (coarse and smoothed first, so a mean within about a
 metre climbs into the basin). The set is left as it is; only the published pose is the refined one, and only
 where it explains noticeably more of the scan (MclConfig.refine_min_gain), so a converged set's mean, already
 at the optimum to the search's finest step, stays the estimate.
 
 Deterministic on purpose (like the look-alike check, services.mcl.lookalike, which shares the search): it draws
-no random numbers and the particles do not see it, so the filter's set evolves exactly as without it.
+no random numbers and moves no particle. The set feels it only through what starts from the published pose (the
+mode kept by odometry, System 1's agreement test, the look-alike check), each of which it moves by under a metre.
 
     T, gain = refine_pose(score, soa, n_cells, T_mode, cells=128)
 """
