@@ -40,7 +40,7 @@ from common.nclt import NcltSession
 from common.ndt_map import NdtMap
 from common.recording import read_recording
 from common.splits import load_split, world_id
-from services.evaluate.attempt import AttemptRows, AttemptRunner, AttemptSpec, Kidnap, mcl_seed, outcome
+from services.evaluate.attempt import AttemptRows, AttemptRunner, AttemptSpec, Kidnap, Outcome, mcl_seed, outcome
 from services.evaluate.localisation import SessionFrames
 from services.gp.dataset import build_frames
 from services.gp.serve import SeedFields, SeedPredictor
@@ -58,13 +58,14 @@ pytestmark = [pytest.mark.integration, pytest.mark.skipif(not sim_available(), r
 SESSION = SIM_TEST[0]
 POSITION_TOL_M, ROTATION_TOL_DEG = 1e-3, 0.01  # DESIGN §6
 SEED_POSITION_TOL_M = 1e-5  # the same BEV through the same model: float32 equality
-#: (attempt, max_updates): a plain gp attempt, and the same start and filter seed kidnapped after it is localised
-#: (the trusted flag declared after 12-16 updates on an Intel Xeon, later on an AMD EPYC, whose float32 kernels
-#: train the tiny model slightly differently: the jump comes at 36)
-ATTEMPTS = {
-    "gp": (AttemptSpec(3, SESSION, 40, "gp", (9, 3)), 36),
-    "gp_kidnap": (AttemptSpec(4, SESSION, 40, "gp", (9, 3), Kidnap(after=36, to_frame=220)), 72),
-}
+#: the attempts: a plain gp attempt, and the same start and filter seed kidnapped after it is localised
+ATTEMPTS = ("gp", "gp_kidnap")
+#: updates of the plain attempt, and the kidnapped one's jump (it runs twice as many)
+KIDNAP_AFTER = 36
+#: candidate start frames: the attempt compared starts at the first whose in-process run converges in time. Why a
+#: choice: System 1 is trained in the fixture and CPUs' float32 kernels train it slightly differently, so one start
+#: is declared `localised` after 12-16 updates on an Intel Xeon, after 36 on one AMD EPYC and 53 on another
+STARTS = (40, 80, 120, 60, 100)
 #: mcl node settings: generous waits so a loaded machine cannot pair a scan with another seed (exact pairing)
 NODE_CONFIG = {"seed_wait_s": 5.0, "odom_wait_s": 5.0}
 
@@ -221,16 +222,34 @@ def run_on_bus(tiny: TinySim, model: Path, spec: AttemptSpec, n_updates: int, wo
 TIMED = ("cpu_s", "time_s", "time_to_localised_s", "tracking_error_m")
 
 
-@pytest.mark.parametrize("name", list(ATTEMPTS))
+def attempt(name: str, start: int) -> tuple[AttemptSpec, int]:
+    """The attempt `name` (ATTEMPTS) from frame `start` and its max_updates."""
+    if name == "gp":
+        return AttemptSpec(3, SESSION, start, "gp", (9, 3)), KIDNAP_AFTER
+    return AttemptSpec(4, SESSION, start, "gp", (9, 3), Kidnap(after=KIDNAP_AFTER, to_frame=220)), 2 * KIDNAP_AFTER
+
+
+def converging_attempt(tiny: TinySim, model: Path, name: str) -> tuple[AttemptSpec, int, InProcess, Outcome]:
+    """The attempt `name` from the first of STARTS whose in-process run succeeds and is declared `localised` (and,
+    kidnapped, is localised at the jump, detects it and re-localises), so that the comparison covers convergence,
+    `localised` and the kidnap; its spec, max_updates, in-process run and outcome. Fails when no start does."""
+    tried = []
+    for start in STARTS:
+        spec, max_updates = attempt(name, start)
+        ref = run_in_process(tiny, model, spec, max_updates)
+        want = outcome(ref.rows)
+        kidnap_ok = spec.kidnap is None or bool(want.localised_at_kidnap and want.detected
+                                                and want.updates_to_relocalise is not None)
+        if want.success and want.localised and kidnap_ok:
+            return spec, max_updates, ref, want
+        tried.append(want)
+    pytest.fail(f"no start of {STARTS} converges in time: {tried}")
+
+
+@pytest.mark.parametrize("name", ATTEMPTS)
 def test_the_attempt_through_the_processes_equals_the_in_process_one(tiny: TinySim, model: Path, tmp_path: Path,
                                                                      name: str) -> None:
-    spec, max_updates = ATTEMPTS[name]
-    ref = run_in_process(tiny, model, spec, max_updates)
-    want = outcome(ref.rows)
-    assert want.success and want.localised, want  # a converging attempt: the comparison covers `localised`
-    if spec.kidnap is not None:
-        assert want.localised_at_kidnap and want.detected and want.updates_to_relocalise is not None, want
-
+    spec, max_updates, ref, want = converging_attempt(tiny, model, name)
     bus = run_on_bus(tiny, model, spec, len(ref.stamps), tmp_path)
     assert [p.source_stamp_ns for p in bus.poses] == ref.stamps  # one pose per update, in order, none lost
     for i, t in enumerate(ref.stamps):
