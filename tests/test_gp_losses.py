@@ -95,7 +95,10 @@ def test_each_stage_trains_its_parameters_and_no_others() -> None:
     for stage in (1, 2):
         groups = stage_param_groups(net, stage, cfg)
         if stage == 2:
-            net.init_gp(net.features(torch.cat(imgs))[0].detach().repeat(8, 1))
+            # inducing points near the batch's features, not on them: at zero distance an RBF kernel's gradient
+            # is exactly zero, and where a CPU computes the features bit for bit alike the features' layers get none
+            f = net.features(torch.cat(imgs))[0].detach().repeat(8, 1)
+            net.init_gp(f + 0.1 * torch.randn(f.shape, generator=torch.Generator().manual_seed(0)))
         trained = {id(t) for g in groups for t in g["params"]}
         net.zero_grad(set_to_none=True)
         loss_fn = stage1_loss if stage == 1 else stage2_loss
