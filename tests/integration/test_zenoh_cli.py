@@ -14,6 +14,7 @@ import pytest
 
 from common import topics
 from common.bus import Bus, BusConfig, wait_for_subscribers
+from common.messages import PoseSeed
 from common.nclt import NcltSession
 from tests.support.handmade_nclt import write_session
 from tests.support.procs import REPO, Proc, free_port, hyloc, router
@@ -97,7 +98,9 @@ def test_zenoh_cli_decodes_a_running_pipeline(tmp_path: Path) -> None:
         bev_line
     poses = [ln for ln in lines if ln.startswith("hyloc/robot0/mcl/pose PoseEstimate/1 ")]
     assert poses and any("status localised" in p and "T_map_base xyz (" in p for p in poses), poses[:3]
-    assert any(ln.startswith("hyloc/robot0/gp/seed PoseSeed/1 ") and "position_cov σ xyz" in ln for ln in lines)
+    # the recording's seeds are of today's version (recordings/regression, tests.support.make_regression)
+    assert any(ln.startswith(f"hyloc/robot0/gp/seed PoseSeed/{PoseSeed.VERSION} ") and "position_cov σ xyz" in ln
+               for ln in lines)
 
     assert "hyloc/@alive/robot0/bev" in alive and "ALIVE" in alive, alive
     bev_info = [ln for ln in info.splitlines() if ln.startswith("hyloc/@info/robot0/bev info | service bev")]
