@@ -55,17 +55,15 @@ def yaw_of(q: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
-def test_pooling_keeps_the_highest_of_each_block() -> None:
+def test_pooling_keeps_the_highest_of_each_2x2() -> None:
     rng = np.random.default_rng(0)
-    d = rng.integers(0, 256, (3, 7, 10)).astype(np.uint8)  # ragged: the last ring (and for 3 × 4 sectors) dropped
-    for fr, fs in ((2, 2), (3, 4)):
-        want = np.zeros((3, 7 // fr, 10 // fs), np.uint8)
-        for n in range(3):
-            for r in range(7 // fr):
-                for s in range(10 // fs):
-                    want[n, r, s] = d[n, fr * r:fr * r + fr, fs * s:fs * s + fs].max()
-        np.testing.assert_array_equal(pool_descriptors(d, fr, fs), want)
-    np.testing.assert_array_equal(pool_descriptors(d), pool_descriptors(d, 2, 2))
+    d = rng.integers(0, 256, (3, 7, 10)).astype(np.uint8)  # an odd ring count: the last ring is dropped
+    want = np.zeros((3, 3, 5), np.uint8)
+    for n in range(3):
+        for r in range(3):
+            for s in range(5):
+                want[n, r, s] = d[n, 2 * r:2 * r + 2, 2 * s:2 * s + 2].max()
+    np.testing.assert_array_equal(pool_descriptors(d), want)
 
 
 def test_the_coarse_match_of_every_place_equals_best_matches_of_the_pooled_descriptors() -> None:

@@ -71,30 +71,30 @@ class GpPlacesConfig(ServiceConfig):
     progress: bool = Field(default=True, description="show progress")
 
 
-def pool_descriptors(polar: U8, rings: int = 2, sectors: int = 2) -> U8:
-    """(..., R, S) -> (..., R // rings, S // sectors): each bin the highest of its rings × sectors block (a ragged
-    last block is dropped): the coarse pass of `MapPlaces.search` pools 2 × 2."""
-    r, s = polar.shape[-2] // rings * rings, polar.shape[-1] // sectors * sectors
+def pool_descriptors(polar: U8) -> U8:
+    """(..., rings, sectors) -> (..., rings // 2, sectors // 2): each bin the highest of its 2 × 2 (an odd last
+    ring or sector is dropped): the coarse pass of `MapPlaces.search`."""
+    r, s = polar.shape[-2] // 2 * 2, polar.shape[-1] // 2 * 2
     d = np.asarray(polar, np.uint8)[..., :r, :s]
-    return d.reshape(*d.shape[:-2], r // rings, rings, s // sectors, sectors).max(axis=(-3, -1))
+    return d.reshape(*d.shape[:-2], r // 2, 2, s // 2, 2).max(axis=(-3, -1))
 
 
 @dataclass(frozen=True, eq=False)
 class PooledSpectra:
-    """Place descriptors pooled by `factor` (rings, sectors), their column spectra laid out for one query against
+    """Place descriptors pooled 2 × 2 (pool_descriptors), their column spectra laid out for one query against
     all of them: the column sums are a (1, rings) @ (rings, V) product per frequency, over contiguous rows of V.
-    The pass reads every place's spectra once, so its bytes are its cost; pooled once at load and in this layout it
-    runs about twice as fast as pooling and gathering them per query (bench/RESULTS.md, thirteenth session)."""
+    The pass reads every place's spectra once, so its bytes are its cost; in this layout, with no select and the
+    division in place, it costs a seed 1.75× less than with the places in the middle axis (bench/RESULTS.md,
+    thirteenth session)."""
 
-    factor: tuple[int, int]
     columns: NDArray[np.complex64]  # (freqs, pooled rings, V)
     valid: NDArray[np.complex64]  # (freqs, V)
     sectors: int  # pooled
 
     @staticmethod
-    def of(polar: U8, factor: tuple[int, int]) -> PooledSpectra:
-        spectra = ColumnSpectra.of(pool_descriptors(polar, *factor), np.complex64)
-        return PooledSpectra(factor, np.ascontiguousarray(spectra.columns.transpose(2, 1, 0)),
+    def of(polar: U8) -> PooledSpectra:
+        spectra = ColumnSpectra.of(pool_descriptors(polar), np.complex64)
+        return PooledSpectra(np.ascontiguousarray(spectra.columns.transpose(2, 1, 0)),
                              np.ascontiguousarray(spectra.valid.T), spectra.sectors)
 
     def distances(self, polar: U8) -> F64:
@@ -102,7 +102,7 @@ class PooledSpectra:
         shifts (V,), as services.gp.polar.best_matches of the pooled descriptors gives it. Where a pair has no
         column non-empty in both, its cosine sum is 0 too, so 1 − max(cos_sum / max(count, 1)) is best_matches'
         1 without a select; in place, as each pass over (sectors, V) floats costs as much as the product."""
-        q = ColumnSpectra.of(pool_descriptors(polar, *self.factor), np.complex64)
+        q = ColumnSpectra.of(pool_descriptors(polar), np.complex64)
         cos_sum = np.fft.irfft((np.conj(q.columns[0]).T[:, None, :] @ self.columns)[:, 0], n=self.sectors, axis=0)
         count = np.fft.irfft(np.conj(q.valid[0])[:, None] * self.valid, n=self.sectors, axis=0)
         np.maximum(np.rint(count, out=count), 1.0, out=count)
@@ -125,7 +125,7 @@ class MapPlaces:
             raise ValueError(f"MapPlaces: expected positions (V, 3) with V > 0 and polar descriptors (V, rings >= 2, "
                              f"sectors >= 4) u8, found {self.positions.shape} and {self.polar.shape} "
                              f"{self.polar.dtype}")
-        object.__setattr__(self, "_coarse", PooledSpectra.of(self.polar, (2, 2)))
+        object.__setattr__(self, "_coarse", PooledSpectra.of(self.polar))
 
     def __len__(self) -> int:
         return len(self.positions)
