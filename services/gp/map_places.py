@@ -84,7 +84,7 @@ class PooledSpectra:
     """Place descriptors pooled 2 × 2 (pool_descriptors), their column spectra laid out for one query against
     all of them: the column sums are a (1, rings) @ (rings, V) product per frequency, over contiguous rows of V.
     The pass reads every place's spectra once, so its bytes are its cost; in this layout, with no select and the
-    division in place, it costs a seed 1.75× less than with the places in the middle axis (bench/RESULTS.md,
+    division in place, it adds 1.75× less to a seed than with the places in the middle axis (bench/RESULTS.md,
     thirteenth session)."""
 
     columns: NDArray[np.complex64]  # (freqs, pooled rings, V)
