@@ -127,7 +127,7 @@ class MclConfig(ServiceConfig):
         description="scan cells the estimate's refinement scores on (0: off): the published pose is the pose a "
                     "pattern search reaches from the mode's mean on the exact score (services.mcl.refine), the "
                     "set untouched. Why: while converging the mean sits 0.4-1 m off a right mode for the first "
-                    "updates; refined it is a few cm off (0.5 ms; bench/RESULTS.md, thirteenth session)")
+                    "updates; refined it is mostly within 0.1 m (0.5 ms; bench/RESULTS.md, thirteenth session)")
     refine_min_gain: float = Field(
         default=0.02, ge=0,
         description="publish the refined pose only when it explains more than this fraction of the scan more "
