@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from common.geometry import euler_to_matrix, invert_transform, make_transform, rotation_angle
 from common.nclt import NcltSession
 from common.ndt_map import NdtMap
-from services.mcl.config import LookalikeConfig, MclConfig
+from services.mcl.config import LookalikeConfig, MclConfig, ProposalConfig
 from services.mcl.core import PRIOR_MIN, NdtMcl
 from services.mcl.seeding import PosePrior, uniform_particles
 from tests.mcl_fixtures import TinySim, make_tiny_sim, sim_available
@@ -387,6 +387,44 @@ def test_a_tight_right_set_is_not_dropped_before_system_1_can_agree(ndt_map: Ndt
     assert all(math.isnan(o) for o in offsets[:PRIOR_MIN - 1]) and not math.isnan(offsets[PRIOR_MIN])
     assert max(seeded) < cfg.n_sys1 + cfg.n_sys2, seeded  # no update started the set over
     assert max(errors) < 0.75, errors
+
+
+def test_a_right_set_is_kept_while_system_1_flips_to_a_place_the_scan_does_not_support(ndt_map: NdtMap,
+                                                                                        winter: Drive) -> None:
+    """A set tight on the truth; System 1 (gp priors, 2 m σ) alternates between the truth (1 m off) and a place on
+    the route far behind, so the mean of its offsets disagrees with the set by many σ (what the campus's
+    2012-12-01 stretch does, 140-190 m off). Its far place explains the scan much worse than the set, so the
+    disagreement is not counted (prior_proposal) and the set stays on the truth; with the check off (radius 0)
+    the same filter drops the right mode and the estimate leaves the truth."""
+    start = 160
+    far = 160  # frames behind: 25 m back along the route (the tiny world is a small loop)
+
+    def run(radius_m: float) -> tuple[list[float], list[float]]:
+        rng = np.random.default_rng(start)
+        cfg = MclConfig(init="gp", localised_min_score=0.0, confirm_sharp=False,
+                        lookalike=LookalikeConfig(radius_m=0.0), prior_proposal=ProposalConfig(radius_m=radius_m))
+        mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
+        mcl.reset(PosePrior.from_pose(winter.T_map_base[start], np.diag([0.01, 0.01, 0.0025]),
+                                      np.diag([1e-5, 1e-5, 1e-4]), 0))
+        errors, offsets = [], []
+        for i, k in enumerate(range(start, start + 16)):
+            if i % 2:
+                s = PosePrior.from_pose(winter.T_map_base[k - far], np.diag([4.0, 4.0, 1.0]), FIXED_ORI,
+                                        int(winter.stamps_ns[k]))
+            else:
+                s = noisy_seed(winter, k, rng, 1.0, np.diag([4.0, 4.0, 1.0]), FIXED_ORI)
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k], s)
+            errors.append(winter.error(est.T_map_base, k)[0])  # type: ignore[arg-type]
+            offsets.append(est.prior_offset_sigma)
+        return errors, offsets
+
+    kept, offsets = run(ProposalConfig().radius_m)
+    gap = np.linalg.norm(winter.T_map_base[start][:2, 3] - winter.T_map_base[start - far][:2, 3])
+    assert gap > 20.0, gap
+    assert min(offsets[PRIOR_MIN:]) > 3 * MclConfig().localised_prior_sigma, offsets  # System 1 disagrees
+    assert max(kept) < 0.75, kept
+    dropped, _ = run(0.0)
+    assert max(dropped) > 5.0, dropped
 
 
 def run_behind(ndt_map: NdtMap, winter: Drive, start: int, T_start: NDArray[np.float64], prior_sigma: float,

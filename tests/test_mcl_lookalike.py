@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 
 from common.geometry import matrix_to_euler
 from services.mcl.config import LookalikeConfig
-from services.mcl.lookalike import _distinct_best, grid_offsets, lookalike_check
+from services.mcl.lookalike import _distinct_best, best_place, grid_offsets, lookalike_check
 from services.mcl.ndt_score import resmoothed, scan_soa
 from tests.toy_score import cells, lock_at, peaks_score
 
@@ -47,6 +47,41 @@ def test_a_worse_look_alike_does_not_win_and_one_beyond_the_radius_is_not_seen()
     off = lookalike_check(peaks_score([(25.0, -3.0, 0.0, 0.9)]), soa, soa.shape[1], T, 0.6,
                           LookalikeConfig(radius_m=0.0), exclude_m=2.0)
     assert off.T_map_base is None and not off.wins(LookalikeConfig())
+
+
+def test_the_truth_behind_a_lock_turned_180_degrees_is_found_with_the_turned_search_only() -> None:
+    """The lock heads the wrong way along a row (the yard: a row explains a scan about as well driven the other
+    way); the truth 8 m along, turned 180° from the lock, scores 0.8 against the lock's 0.6. Only the turned
+    search sees it (the pattern search turns a place by a few degrees): it wins there and is found within 0.1 m
+    and 0.5°; without it nothing beats the lock."""
+    truth = (8.2, 1.1, np.radians(190.0), 0.8)
+    score = peaks_score([(0.0, 0.0, np.radians(10.0), 0.6), truth])
+    soa = cells()
+    T = lock_at(0.0, 0.0, np.radians(10.0))
+    res = lookalike_check(score, soa, soa.shape[1], T, 0.6, LookalikeConfig(), exclude_m=2.0)
+    assert res.T_map_base is not None and res.wins(LookalikeConfig())
+    assert np.linalg.norm(res.T_map_base[:2, 3] - truth[:2]) < 0.1
+    yaw = matrix_to_euler(res.T_map_base[None, :3, :3])[0, 2]
+    assert abs(np.degrees(np.angle(np.exp(1j * (yaw - truth[2]))))) < 0.5
+    plain = lookalike_check(score, soa, soa.shape[1], T, 0.6, LookalikeConfig(turned=False), exclude_m=2.0)
+    assert not plain.wins(LookalikeConfig())
+
+
+def test_best_place_keeps_away_from_the_given_position() -> None:
+    """Around a centre between two bumps, the best place is the higher bump; kept away from it, the lower one;
+    kept away from both (or the search off), nothing."""
+    score = peaks_score([(3.0, 0.0, 0.0, 0.9), (-3.0, 1.0, 0.0, 0.7)])
+    soa = cells()
+    T = lock_at(0.0, 0.0, 0.0)
+    cfg = LookalikeConfig(radius_m=8.0)
+    best, s = best_place(score, soa, soa.shape[1], T, cfg, 0.0, np.array([20.0, 0.0]), 1.5)
+    assert best is not None and np.linalg.norm(best[:2, 3] - [3.0, 0.0]) < 0.1 and s > 0.85
+    second, s2 = best_place(score, soa, soa.shape[1], T, cfg, 0.0, np.array([3.0, 0.0]), 1.5)
+    assert second is not None and np.linalg.norm(second[:2, 3] - [-3.0, 1.0]) < 0.1 and 0.65 < s2 < s
+    none, s3 = best_place(score, soa, soa.shape[1], T, cfg, 0.0, np.array([0.0, 0.5]), 9.5)
+    assert none is None and np.isnan(s3)
+    off, _ = best_place(score, soa, soa.shape[1], T, LookalikeConfig(radius_m=0.0), 0.0, np.array([20.0, 0.0]), 1.5)
+    assert off is None
 
 
 def test_grid_and_distinct_places() -> None:

@@ -57,7 +57,18 @@ class ScoreConfig(ServiceConfig):
     threads: int = Field(default=1, ge=1, description="numba threads of the kernel (1: the CPU-time figure)")
 
 
-class LookalikeConfig(ServiceConfig):
+class PlaceSearchConfig(ServiceConfig):
+    """A search of the ground around a pose for the place that explains a scan best (services.mcl.lookalike
+    .best_place): a coarse grid, its best distinct places refined by pattern search."""
+
+    radius_m: float = Field(default=8.0, ge=0, description="search within this (m) of the centre (0: off)")
+    step_m: float = Field(default=1.0, gt=0, description="the coarse grid's step (m); smoothed by half of it")
+    coarse_cells: int = Field(default=64, ge=8, description="scan cells the coarse grid is scored on")
+    candidates: int = Field(default=8, ge=1, description="best distinct grid places refined by pattern search")
+    refine_cells: int = Field(default=128, ge=8, description="scan cells the pattern search scores on")
+
+
+class LookalikeConfig(PlaceSearchConfig):
     """The look-alike check before `localised` is declared (services.mcl.lookalike); hyloc's addition."""
 
     radius_m: float = Field(
@@ -66,10 +77,6 @@ class LookalikeConfig(ServiceConfig):
                     "(0: off). Why: on the yard a tight lock on the container row next to the true one scores "
                     "0.06-0.16 below the true row, and nothing else tells them apart. 50 m covers two rows either side "
                     "(42 m): at 40 m locks two rows off were declared (bench/RESULTS.md)")
-    step_m: float = Field(default=1.0, gt=0, description="the coarse grid's step (m); smoothed by half of it")
-    coarse_cells: int = Field(default=64, ge=8, description="scan cells the coarse grid is scored on")
-    candidates: int = Field(default=8, ge=1, description="best distinct grid places refined by pattern search")
-    refine_cells: int = Field(default=128, ge=8, description="scan cells the pattern search scores on")
     margin: float = Field(
         default=0.03, ge=0,
         description="a place wins when its score (fraction of the scan) beats the lock's by more than this. "
@@ -83,6 +90,31 @@ class LookalikeConfig(ServiceConfig):
                     "within 0.025 of them, while at the truth the lock leads by a median 0.12 (bench/lookalike.py)")
     recheck_after: int = Field(default=5, ge=1,
                                description="updates an ambiguous candidate waits before it is checked again")
+    turned: bool = Field(
+        default=True,
+        description="also search the lock turned 180° (anywhere within the radius). Why: on the yard a row of "
+                    "containers explains a scan about as well driven the other way, so a lock turned 180° 5-10 m "
+                    "off was declared (and System 1, whose turned query matches the same rows, agreed with it)")
+
+
+class ProposalConfig(PlaceSearchConfig):
+    """System 1's disagreement acted on only where it proposes a place the scan supports (NdtMcl
+    ._system1_competes); hyloc's addition."""
+
+    radius_m: float = Field(
+        default=8.0, ge=0,
+        description="search within this (m) of each component of the update's prior that System 1 is heard "
+                    "through (prior_min_weight) for the place that explains the scan best (0: off, every "
+                    "disagreeing update counts, as before). Why: on the campus System 1 sometimes flips between "
+                    "the truth and a place 140-190 m off from scan to scan, so the mean of its offsets disagrees "
+                    "with a set tight on the truth (19-38σ) and the right mode was dropped; there its far place "
+                    "explained 0.2-0.5 less of the scan than the mode (bench/RESULTS.md)")
+    margin: float = Field(
+        default=0.1, ge=0,
+        description="System 1's proposal competes with the mode when its best place away from the mode explains "
+                    "at least the mode's score minus this (fractions of the scan, the update's own cells and "
+                    "smoothing); only then does a disagreeing update count towards dropping the mode or losing a "
+                    "lock")
 
 
 class MclConfig(ServiceConfig):
@@ -198,6 +230,7 @@ class MclConfig(ServiceConfig):
         description="lost when the best score falls below this fraction of its running value while localised")
     lost_patience: int = Field(default=3, ge=1, description="consecutive collapsed updates that mean lost")
     lost_spread_m: float = Field(default=2.0, gt=0, description="also lost when a localised set spreads past this")
+    prior_proposal: ProposalConfig = Field(default_factory=ProposalConfig)
     lookalike: LookalikeConfig = Field(default_factory=LookalikeConfig)
     motion: MotionConfig = Field(default_factory=MotionConfig)
     score: ScoreConfig = Field(default_factory=ScoreConfig)

@@ -67,6 +67,11 @@ bench/RESULTS.md; each an MclConfig option):
   rows 21 m apart) a wrong cluster explains the scan as well as the truth: no score or spread test can tell,
   System 1's global view can, averaged over scans (its per-scan error is large, its mean is not);
   prior_offset_clip (off by default) caps each offset first, so one seed wholly elsewhere is one vote;
+- System 1's proposal (prior_proposal): a disagreeing update counts towards dropping the mode (or losing a lock,
+  prior_keep) only where System 1 proposes a place the scan supports: near one of the update's heard prior
+  components, away from the mode, a place explaining the scan within a margin of the mode's score. A System 1
+  that flips between the truth and a far place (the campus's 2012-12-01 stretch: 19-38σ of disagreement with a
+  set on the truth) is no evidence against a mode its far place cannot match; declaring still needs agreement;
 - confirm_sharp: a tight mode is tracked as localised at once (sharper score) but published only when an exact
   score reaches localised_min_score (the declaring test saw the annealed score, which a mode metres off
   passes too); a candidate that stays below it is dropped quietly (`converging`, re-seeded);
@@ -77,7 +82,8 @@ bench/RESULTS.md; each an MclConfig option):
 - the look-alike check (lookalike, services.mcl.lookalike): the update that would declare `localised` first
   searches within 50 m of the lock for a place that explains the same scan better; if one does by more than
   the margin, nothing is declared and the set moves there rigidly (it converges on and is tested again); if
-  one comes within `lead` of the lock, the declaration waits for a decisive check on a later scan. Where
+  one comes within `lead` of the lock, the declaration waits for a decisive check on a later scan. The lock
+  turned 180° is searched too (a row of containers explains a scan about as well driven the other way). Where
   System 1's errors are as large as the spacing of repeated structure, its vote cannot tell the yard's rows
   apart; the scan can (containers moved, rows end differently), but a tight set only ever scores its own row.
 Lost triggers re-seeding: in `gp`/`fixed` the next update starts from its seed alone; `uniform`
@@ -102,7 +108,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
@@ -110,11 +116,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.errors import HylocError
-from common.geometry import make_transform, matrix_to_euler, matrix_to_quat
+from common.geometry import make_transform, matrix_to_euler, matrix_to_quat, quat_to_matrix
 from common.ndt_cells import ScanVoxeliser
 from common.ndt_map import NdtMap
 from services.mcl.config import MclConfig
-from services.mcl.lookalike import lookalike_check
+from services.mcl.lookalike import best_place, lookalike_check
 from services.mcl.motion import motion_noise_std, propagate, relative_motion
 from services.mcl.ndt_score import ScoreMap, d2d_constants, scan_soa, score_particles
 from services.mcl.refine import refine_pose
@@ -124,7 +130,8 @@ from services.mcl.seeding import PosePrior, sample_gaussian, sample_seed, unifor
 F64 = NDArray[np.float64]
 
 STATUSES = ("initialising", "converging", "localised", "lost")
-#: Phases of `update`, in `Estimate.timings_ms` (compute time, for diagnostics and bench/mcl.py).
+#: Phases of `update`, in `Estimate.timings_ms` (compute time, for diagnostics and bench/mcl.py); "lookalike" is the
+#: place searches: the look-alike check of a declaration and System 1's proposal (NdtMcl._system1_competes).
 PHASES = ("scan_cells", "motion", "seeds", "likelihood", "estimate", "resampling", "lookalike")
 #: Once localised, the score counts as sharp (fit to set the lost reference) when its translation smoothing
 #: is at most this (m): the set has contracted to a 1σ spread of twice this.
@@ -252,7 +259,7 @@ class PhaseClock:
         try:
             yield
         finally:
-            self.ms[phase] = 1e3 * (time.perf_counter() - t0)
+            self.ms[phase] = self.ms.get(phase, 0.0) + 1e3 * (time.perf_counter() - t0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -449,8 +456,13 @@ class NdtMcl:
         self._last_spread = (mode.spread_m, float(np.sqrt(max(mode.covariance[5, 5], 0.0))))
         sharp = scan.smoothing_m <= SHARP_SMOOTHING_M
         offset = self.prior_offset_sigma(mode.T_map_base, np.asarray(T_odom_base, float))
+
+        def competes() -> bool:  # asked only where a disagreement would count (a search: not on every update)
+            with clock("lookalike"):
+                return self._system1_competes(scan, mode, prior, offset)
+
         before = self.status
-        self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset)
+        self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset, competes=competes)
         margin = float("nan")
         if self.status == "localised" and before != "localised":  # a declaration: it must pass the check
             if self.updates < self._lookalike_next:  # ambiguous at the last check: withheld until the next
@@ -466,6 +478,33 @@ class NdtMcl:
                         mode_weight=mode.weight, n_scan_cells=scan.n_cells, resampled=resampled,
                         n_seeds=weighed.n_seeds, timings_ms=clock.ms, prior_offset_sigma=offset, sharp=sharp,
                         lookalike_margin=margin, refine_gain=refine_gain)
+
+    def _system1_competes(self, scan: ScanCells, mode: ModeEstimate, prior: PosePrior | None,
+                          offset: float) -> bool:
+        """Whether System 1's disagreement with the mode (offset σ, the agreement test's) has a place behind it
+        on this scan (MclConfig.prior_proposal): near a component of this update's prior that System 1 is heard
+        through, away from the mode, a place that explains the scan at least about as well as the mode. Only
+        then does the disagreement count towards dropping the mode or losing a lock: a System 1 that flips to
+        a far place the scan does not support is not evidence against a mode the scan does. Always True with
+        the check off (radius 0); False without disagreement or without a prior this update."""
+        cfg = self.cfg
+        pc = cfg.prior_proposal
+        if not (cfg.localised_prior_sigma > 0 and offset > cfg.localised_prior_sigma):
+            return False
+        if pc.radius_m <= 0:
+            return True
+        if prior is None or prior.positions is None or prior.quaternions is None or prior.weights is None:
+            return False
+        T = mode.T_map_base
+        own = float(self._score(T[None, :3, :3], T[None, :3, 3], scan.soa, scan.n_cells)[0])
+        heard = np.flatnonzero(prior.weights >= min(cfg.prior_min_weight, float(prior.weights.max())))
+        away_m = max(cfg.mode_radius_m, 2.0 * pc.step_m)
+        for j in heard[np.argsort(-prior.weights[heard], kind="stable")]:  # the heaviest first: most often decides
+            T_c = make_transform(quat_to_matrix(prior.quaternions[j]), prior.positions[j])
+            _, s = best_place(self._score, scan.soa, scan.n_cells, T_c, pc, 0.0, T[:2, 3], away_m)
+            if s >= own - pc.margin:  # nan (nothing away from the mode) is False
+                return True
+        return False
 
     def _check_lookalike(self, scan: ScanCells, mode: ModeEstimate, best: float,
                          T_odom: F64) -> tuple[ModeEstimate, float]:
@@ -729,9 +768,11 @@ class NdtMcl:
         self._set(s.R[idx], s.t[idx])
         return True
 
-    def _update_status(self, mode: ModeEstimate, best: float, sharp: bool, prior_offset: float) -> None:
+    def _update_status(self, mode: ModeEstimate, best: float, sharp: bool, prior_offset: float,
+                       competes: Callable[[], bool]) -> None:
         """`localised` / `lost` / `converging` from this update's dominant mode, best score and System 1's
-        disagreement with the mode (σ, nan: no evidence) (module docstring, Status)."""
+        disagreement with the mode (σ, nan: no evidence), which counts against the mode only where System 1
+        proposes a place the scan supports (competes(), _system1_competes) (module docstring, Status)."""
         cfg = self.cfg
         keep_floor = cfg.localised_min_score if cfg.lost_min_score is None else cfg.lost_min_score
         spread, mode_weight = mode.spread_m, mode.weight
@@ -749,8 +790,7 @@ class NdtMcl:
             collapsed = dropped or best < (keep_floor if self._proven else cfg.localised_min_score)
             self._proven = self._proven or (sharp and best >= cfg.localised_min_score)
             # System 1 disagrees with the lock (prior_keep): a look-alike that passed the declaring test
-            collapsed = collapsed or (cfg.prior_keep and cfg.localised_prior_sigma > 0
-                                      and prior_offset > cfg.localised_prior_sigma)
+            collapsed = collapsed or (cfg.prior_keep and competes())
             if ref is not None and not dropped:
                 self._ref_score = 0.9 * ref + 0.1 * best
             self._collapsed = self._collapsed + 1 if collapsed else 0
@@ -778,7 +818,10 @@ class NdtMcl:
         # on the truth after its first lost_patience updates, before System 1 could have agreed)
         against = gated and prior_offset > cfg.localised_prior_sigma
         heavy = cfg.prior_drop_after > 0 and mode_weight >= 0.5
-        self._disagree = self._disagree + 1 if against and (shape or heavy) else 0
+        if not (against and (shape or heavy)):
+            self._disagree = 0
+        elif competes():  # a disagreement without a competing place (prior_proposal) neither counts nor resets
+            self._disagree += 1
         patience = cfg.lost_patience if shape else cfg.prior_drop_after
         if self._disagree >= patience > 0:
             self._reseed = cfg.init in ("gp", "fixed")
