@@ -486,7 +486,8 @@ class NdtMcl:
         through, away from the mode, a place that explains the scan at least about as well as the mode. Only
         then does the disagreement count towards dropping the mode or losing a lock: a System 1 that flips to
         a far place the scan does not support is not evidence against a mode the scan does. Always True with
-        the check off (radius 0); False without disagreement or without a prior this update."""
+        the check off (radius 0); False without disagreement, without a prior this update or where a heard
+        component of this update's prior is itself within localised_prior_sigma of the mode."""
         cfg = self.cfg
         pc = cfg.prior_proposal
         if not (cfg.localised_prior_sigma > 0 and offset > cfg.localised_prior_sigma):
@@ -496,6 +497,9 @@ class NdtMcl:
         if prior is None or prior.positions is None or prior.quaternions is None or prior.weights is None:
             return False
         T = mode.T_map_base
+        _, xy, L_inv = self._priors[-1]  # this update's prior, as _remember_prior kept it
+        if np.linalg.norm(_nearest_whitened(L_inv, xy, T[:2, 3])) <= cfg.localised_prior_sigma:
+            return False  # this prior itself says the mode: its other places are no case against it
         own = float(self._score(T[None, :3, :3], T[None, :3, 3], scan.soa, scan.n_cells)[0])
         heard = np.flatnonzero(prior.weights >= min(cfg.prior_min_weight, float(prior.weights.max())))
         away_m = max(cfg.mode_radius_m, 2.0 * pc.step_m)
