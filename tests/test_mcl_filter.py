@@ -347,7 +347,9 @@ def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: Ndt
     disagree with it; without the agreement gate it is declared `localised` there, with it nothing wrong is
     declared, the set is dropped once System 1's disagreement is evidence (PRIOR_MIN priors: before that the
     agreement is nan, which drops nothing, so that a set tight on the truth is not thrown away either), and the
-    filter re-seeds and localises at the truth, for good (measured: dropped at update 9, localised from 32)."""
+    filter re-seeds and localises at the truth, for good (measured: dropped at update 9, localised from 32). The
+    disagreement counts because System 1's place, the truth, explains the scan as well as the look-alike
+    (prior_proposal; its counterpart, a far place that does not: the test after the next)."""
     start = 160
     T0 = winter.T_map_base[start]
     T_behind = make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0])

@@ -108,9 +108,11 @@ def lookalike_check(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_lo
                     cfg: LookalikeConfig, exclude_m: float) -> LookalikeResult:
     """Search within cfg.radius_m of the lock T_lock (4, 4) for a pose that explains the scan (cells `soa`
     (10, C) as the update scored them, its best particle scoring `best`) better. Places within exclude_m of the
-    lock are its own basin, not a look-alike. Returns the best refined place beyond exclude_m."""
+    lock are its own basin, not a look-alike; with cfg.turned the lock turned 180° is searched too, anywhere
+    within the radius. Returns the best refined place (beyond exclude_m where it keeps the lock's heading)."""
     T, s = best_place(score, soa, n_cells, T_lock, cfg, exclude_m, T_lock[:2, 3], exclude_m)
-    if cfg.turned:  # the lock turned 180°: any place, its own position included, is another pose
+    if cfg.turned:  # the lock turned 180°: another pose anywhere, at its own position too (the grid skips only its
+        # exact centre, which the pattern search reaches from the neighbours)
         T_turned = make_transform(euler_to_matrix(0.0, 0.0, np.pi) @ T_lock[:3, :3], T_lock[:3, 3])
         T2, s2 = best_place(score, soa, n_cells, T_turned, cfg, 0.0, T_lock[:2, 3], -1.0)
         if T is None or s2 > s:
