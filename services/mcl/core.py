@@ -494,15 +494,16 @@ class NdtMcl:
             return False
         if pc.radius_m <= 0:
             return True
-        if prior is None or prior.positions is None or prior.quaternions is None or prior.weights is None:
+        if prior is None:
             return False
+        assert prior.positions is not None and prior.quaternions is not None and prior.weights is not None
         T = mode.T_map_base
         _, xy, L_inv = self._priors[-1]  # this update's prior, as _remember_prior kept it
         if np.linalg.norm(_nearest_whitened(L_inv, xy, T[:2, 3])) <= cfg.localised_prior_sigma:
             return False  # this prior itself says the mode: its other places are no case against it
         own = float(self._score(T[None, :3, :3], T[None, :3, 3], scan.soa, scan.n_cells)[0])
-        heard = np.flatnonzero(prior.weights >= min(cfg.prior_min_weight, float(prior.weights.max())))
-        away_m = max(cfg.mode_radius_m, 2.0 * pc.step_m)
+        heard = np.flatnonzero(self._heard(prior.weights))
+        away_m = self._basin_m(pc.step_m)
         for j in heard[np.argsort(-prior.weights[heard], kind="stable")]:  # the heaviest first: most often decides
             T_c = make_transform(quat_to_matrix(prior.quaternions[j]), prior.positions[j])
             _, s = best_place(self._score, scan.soa, scan.n_cells, T_c, pc, 0.0, T[:2, 3], away_m)
@@ -525,7 +526,7 @@ class NdtMcl:
         cfg = self.cfg
         la = cfg.lookalike
         res = lookalike_check(self._score, scan.soa, scan.n_cells, mode.T_map_base, best, la,
-                              exclude_m=max(cfg.mode_radius_m, 2.0 * la.step_m))
+                              exclude_m=self._basin_m(la.step_m))
         if res.T_map_base is None or res.margin < -la.lead:
             return mode, res.margin
         if not res.wins(la):
@@ -602,9 +603,18 @@ class NdtMcl:
         covs = (np.broadcast_to(self.fixed_position_cov, prior.position_covs.shape) if self.cfg.init == "fixed"
                 else prior.position_covs)  # (K, 3, 3): one per component (K = 1 unimodal)
         assert prior.weights is not None
-        heard = prior.weights >= min(self.cfg.prior_min_weight, float(prior.weights.max()))
+        heard = self._heard(prior.weights)
         c2 = 0.5 * (covs[heard, :2, :2] + covs[heard, :2, :2].mT) + 1e-6 * np.eye(2)  # degenerate: invertible
         self._priors.append((T_odom, prior.positions[heard, :2].copy(), np.linalg.inv(np.linalg.cholesky(c2))))
+
+    def _heard(self, weights: F64) -> NDArray[np.bool_]:
+        """The components (K,) of a prior System 1 is heard through: at least prior_min_weight of its weight
+        (the heaviest always)."""
+        return weights >= min(self.cfg.prior_min_weight, float(weights.max()))
+
+    def _basin_m(self, step_m: float) -> float:
+        """How far (m) from the mode a place searched on a grid of step_m lies outside the mode's own basin."""
+        return max(self.cfg.mode_radius_m, 2.0 * step_m)
 
     def prior_offset_sigma(self, T_map_base: F64, T_odom_base: F64) -> float:
         """System 1's disagreement with a pose T_map_base (4, 4) at odometry pose T_odom_base (4, 4): the norm
