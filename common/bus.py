@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import contextlib
 import json
 import os
 import signal
@@ -285,14 +284,29 @@ class ServiceStats:
     bad: int = 0
     #: gaps in the publishers' seq on each key received (common.seq_gaps): messages the bus lost on the way
     seq: SeqGaps = field(default_factory=SeqGaps)
+    #: per key, messages with a hyloc encoding whose header did not parse (so not in `seq`'s accounting)
+    unnumbered: dict[str, int] = field(default_factory=lambda: collections.defaultdict(int))
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _lost_logged: dict[str, tuple[float, int]] = field(default_factory=dict, repr=False)
 
-    def count_in(self, key: str, nbytes: int) -> None:
+    def count_in(self, key: str, nbytes: int, seq: int | None = None, *, unnumbered: bool = False,
+                 clock: Callable[[], float] = time.monotonic) -> int:
+        """A message received on `key` (`nbytes` on the wire) with its header `seq` (None: not a hyloc message,
+        whose seq is not kept; `unnumbered`: one that says it is but whose header does not parse, counted per
+        key so that in = numbered + unnumbered and nothing is silent). One lock for all of it: totals() never
+        sees a message counted in but not yet in the seq accounting. Returns the messages it shows lost."""
+        first = False
         with self._lock:
             c = self.inbound[key]
             c.messages += 1
             c.bytes += nbytes
+            if unnumbered:
+                self.unnumbered[key] += 1
+                first = self.unnumbered[key] == 1
+        if unnumbered and first:  # the typed decoder (if any) logs each bad one: here once per key is enough
+            log.warning("%s: a message with a hyloc encoding but no readable header (counted `unnumbered`): its "
+                        "seq cannot show what the bus lost around it", key)
+        return 0 if seq is None else self.count_seq(key, seq, clock)
 
     def count_out(self, key: str, nbytes: int) -> None:
         with self._lock:
@@ -331,7 +345,8 @@ class ServiceStats:
         with self._lock:
             return {"in": sum(c.messages for c in self.inbound.values()),
                     "out": sum(c.messages for c in self.outbound.values()),
-                    "dropped": self.dropped, "bad": self.bad, "lost": self.seq.lost()}
+                    "dropped": self.dropped, "bad": self.bad, "lost": self.seq.lost(),
+                    "unnumbered": sum(self.unnumbered.values())}
 
     def received(self) -> dict[str, int]:
         """Messages in per key (the `in` total split by key: which stream a loss or a flood is on)."""
@@ -342,10 +357,15 @@ class ServiceStats:
         with self._lock:
             return {k: q.lost for k, q in sorted(self.seq.keys.items()) if q.lost}
 
+    def unnumbered_by_key(self) -> dict[str, int]:
+        with self._lock:
+            return {k: n for k, n in sorted(self.unnumbered.items()) if n}
+
     def summary(self, service: str) -> str:
         t = self.totals()
+        unnumbered = f", unnumbered {t['unnumbered']}" if t["unnumbered"] else ""
         return (f"{service}: done: messages in {t['in']}, out {t['out']}, dropped {t['dropped']}, bad {t['bad']}, "
-                f"lost {t['lost']}")
+                f"lost {t['lost']}{unnumbered}")
 
 
 # ---------------------------------------------------------------- publish / subscribe
@@ -432,10 +452,13 @@ class Subscription:
     def offer(self, rec: Received) -> None:
         """What the Zenoh callback does with a sample (tests hand samples in here without a network)."""
         payload = rec.payload
-        self._stats.count_in(rec.key, len(payload))
+        seq, unnumbered = None, False
         if parse_encoding(rec.encoding) is not None:  # a hyloc message: its seq shows what the bus lost
-            with contextlib.suppress(DecodeError):  # a bad header: the typed decoder (or the consumer) counts it
-                self._stats.count_seq(rec.key, peek_header(payload)["seq"])
+            try:
+                seq = peek_header(payload)["seq"]
+            except DecodeError:  # counted here; the typed decoder (or the consumer) also counts it bad
+                unnumbered = True
+        self._stats.count_in(rec.key, len(payload), seq, unnumbered=unnumbered)
         if self._on_sample is not None:
             try:
                 self._on_sample(rec)
@@ -619,7 +642,8 @@ class Bus:
         return {"service": self.service, "robot": self.robot, "pid": os.getpid(), "started_ns": self.started_ns,
                 "zid": str(self.session.info.zid()), "publishes": sorted(set(self._publishes)),
                 "subscribes": sorted(set(self._subscribes)), "counters": self.stats.totals(),
-                "received": self.stats.received(), "lost": self.stats.lost_by_key()}
+                "received": self.stats.received(), "lost": self.stats.lost_by_key(),
+                "unnumbered": self.stats.unnumbered_by_key()}
 
     def _on_info(self, query: zenoh.Query) -> None:
         # reply on the concrete key: replies on the query's wildcard would be consolidated into one

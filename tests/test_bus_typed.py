@@ -95,3 +95,29 @@ def test_bad_message_log_is_rate_limited_per_key(caplog) -> None:
     msgs = [r.getMessage() for r in caplog.records]
     assert [m.split(":")[0] for m in msgs] == ["k/a", "k/a", "k/b"]  # t=0, t=10.5 (period over), k/b's first
     assert "2 more bad on this key not logged" in msgs[1]
+
+
+def test_a_hyloc_message_whose_header_does_not_parse_is_counted_unnumbered(buses, caplog) -> None:
+    """Its seq cannot show what the bus lost around it, so it is counted apart: in = numbered + unnumbered."""
+    sub_bus, pub_bus = buses
+    key = sub_bus.key("odom")
+    got: list[Received] = []
+    sub_bus.subscribe(key, capacity=0, on_sample=got.append)  # raw: no typed decoder to count it bad
+    pub = pub_bus.publisher(key)
+    assert wait_until(lambda: pub._pub.matching_status.matching)
+    caplog.set_level(logging.WARNING, logger="hyloc.bus")
+    pub.publish(odom(1))
+    pub.put_raw(b"\x93garbage", encoding=Odometry.encoding())  # says it is hyloc's, has no header
+    pub.put_raw(b"\x81\xa6schema", encoding=Odometry.encoding())  # a header cut short
+    pub.put_raw(b"\x93garbage")  # no hyloc encoding: nothing to number
+    pub.publish(odom(3))
+    assert wait_until(lambda: len(got) == 5)
+    t = sub_bus.stats.totals()
+    q = sub_bus.stats.seq.keys[key]
+    assert (t["in"], t["unnumbered"], t["lost"], q.last) == (5, 2, 0, 1)
+    assert t["in"] - t["unnumbered"] - 1 + t["lost"] == q.last + 1  # the one without a hyloc encoding aside
+    [info] = pub_bus.service_infos(timeout=2.0)
+    assert info["unnumbered"] == {key: 2} and info["counters"]["unnumbered"] == 2
+    assert "unnumbered 2" in sub_bus.stats.summary("typedsub")
+    warnings = [r.getMessage() for r in caplog.records if "no readable header" in r.getMessage()]
+    assert len(warnings) == 1 and key in warnings[0]

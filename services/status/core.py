@@ -81,6 +81,7 @@ def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s
         for info in found:
             c = info.get("counters", {})
             lost = f" lost {c['lost']}" if c.get("lost") else ""  # older services send no `lost`
+            lost += f" unnumbered {c['unnumbered']}" if c.get("unnumbered") else ""
             lines.append(f"  {robot}/{svc}  pid {info.get('pid')}  in {c.get('in', 0)} out {c.get('out', 0)} "
                          f"dropped {c.get('dropped', 0)} bad {c.get('bad', 0)}{lost}")
             lines.append(f"      publishes {_short(info.get('publishes', []), robot)}; "

@@ -80,10 +80,11 @@ def test_a_transport_the_router_closes_shows_as_lost_messages(caplog: pytest.Log
     print(f"received {t['in']}, lost {t['lost']} of {q.last + 1} ({q}; {sent} sent); router: {closed[:1]}")
     assert closed, "the router did not close the transport: the stall did not reproduce the loss\n" + r.output()[-2000:]
     assert q.last >= SENT, q  # one came after the reconnection
-    # every message up to the last received was received or counted lost: one delivered twice counts once (a CI
-    # run saw in + lost one over the messages sent, not reproduced here since), one delivered late is taken off
-    # lost (common.seq_gaps)
-    assert t["lost"] > 0 and t["in"] - q.duplicates + t["lost"] == q.last + 1, (t, q)
+    # every message up to the last received was received or counted lost: one delivered twice counts once, one
+    # delivered late is taken off lost (common.seq_gaps), one whose header did not parse is counted `unnumbered`
+    # (a CI run saw in + lost one over the messages sent, with no duplicate, late or restart; not reproduced)
+    assert t["lost"] > 0 and t["in"] - t["unnumbered"] - q.duplicates + t["lost"] == q.last + 1, (t, q)
     assert info["counters"]["lost"] == t["lost"] and info["lost"] == {key: t["lost"]}
+    assert info["unnumbered"] == ({key: t["unnumbered"]} if t["unnumbered"] else {})
     warned = [rec.getMessage() for rec in caplog.records if "lost on the way" in rec.getMessage()]
     assert warned and key in warned[0], warned
