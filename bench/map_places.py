@@ -40,7 +40,7 @@ from bench.attempt_coverage import read_outcomes
 from common.cli_support import run_main
 from common.ndt_map import NdtMap
 from services.bev.config import BevConfig
-from services.gp.map_places import MapPlaces, MapRenderer, place_positions
+from services.gp.map_places import GpPlacesConfig, MapPlaces, MapRenderer, place_positions
 from services.gp.polar import best_matches
 
 
@@ -56,6 +56,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--model", required=True, help="the run's model, with a place bank holding polar descriptors")
     ap.add_argument("--attempts", required=True, help="the run's attempts.jsonl")
     ap.add_argument("--spacing-m", type=float, default=3.0, help="map places this far apart (default 3)")
+    ap.add_argument("--ground-fill-m", type=float, default=GpPlacesConfig().ground_fill_m,
+                    help="flat ground under each render out to this range (default: hyloc gp places')")
     ap.add_argument("--json", action="store_true", help="(the JSON object is always printed last)")
     args = ap.parse_args(argv)
     from services.bev.core import BevAccumulator
@@ -71,7 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ndt_map = NdtMap.load(args.map)
     t0 = time.perf_counter()
     places, h = place_positions(ndt_map, bank.positions, args.spacing_m, 4.0)
-    render = MapRenderer(ndt_map, bev, grid)
+    render = MapRenderer(ndt_map, bev, grid, args.ground_fill_m, h)
     polar = render.polar(places)
     ring_tree, searched = cKDTree(ring_keys(polar)), MapPlaces(places, polar)
     build_s = time.perf_counter() - t0

@@ -19,16 +19,22 @@ from common.errors import ModelError
 from common.geometry import quat_to_matrix
 from common.gp_checkpoint import load_checkpoint, save_checkpoint
 from common.nclt import NcltSession
-from common.ndt_map import NdtMap
+from common.ndt_map import NdtLevel, NdtMap
 from common.splits import load_split, world_id
 from services.bev.config import BevConfig
 from services.bev.core import BevAccumulator
 from services.gp.__main__ import main as gp_main
 from services.gp.map_places import (
+    CLEAR_RADIUS_M,
+    GROUND_FROM_M,
+    NEAR_CELLS_M,
+    GpPlacesConfig,
     MapPlaces,
+    MapRenderer,
     add_map_places,
     build_map_places,
-    ground_positions,
+    open_ground,
+    place_positions,
     pool_descriptors,
 )
 from services.gp.multimodal import MultimodalConfig, PlaceBank, add_place_bank, load_model_and_bank, seed_components
@@ -120,14 +126,16 @@ def test_the_map_places_a_robot_where_no_bank_frame_is(tiny: TinySim) -> None:
     """On the tiny simulated world, a bank of the southern half (x below its median) of one training session,
     map places from the map of all four: for every 10th test-session frame at least 8 m from every bank frame,
     the live BEV's best map place is within 3 m of the truth and its heading within a sector (6°) of the
-    truth's. Measured: 26 of 26 frames within 3 m, heading errors at most 3.5°. The places lie on open ground,
-    none nearer than min_bank_m to the bank, one per spacing block."""
+    truth's. Measured with the default ground fill: 25 of 26 frames within 3 m (24 without the fill; 26 with the
+    places on observed ground only, fewer competitors), heading errors at most 3.5°. The places lie on open
+    ground, none nearer than min_bank_m to the bank, one per spacing block."""
     ndt_map = NdtMap.load(tiny.map_path)
     train = NcltSession.open(str(tiny.root), SIM_TRAIN[0])
     route = train.T_map_base[:, :3, 3]
     bank_positions = route[route[:, 0] < np.median(route[:, 0])]
-    places, h = build_map_places(ndt_map, bank_positions, BEV80, GRID80, 3.0, 4.0)
-    assert places is not None and 200 < len(places) < len(ground_positions(ndt_map, 3.0))
+    places, h = build_map_places(ndt_map, bank_positions, BEV80, GRID80, 3.0, 4.0,
+                                 ground_fill_m=GpPlacesConfig().ground_fill_m)
+    assert places is not None and len(places) > 200
     assert h == pytest.approx(0.35, abs=0.1)  # the simulator's body_height_m, found from the map alone
     d_bank, _ = cKDTree(bank_positions[:, :2]).query(places.positions[:, :2])
     assert d_bank.min() >= 4.0
@@ -147,6 +155,65 @@ def test_the_map_places_a_robot_where_no_bank_frame_is(tiny: TinySim) -> None:
     assert len(off) >= 20
     assert np.mean(np.less(off, 3.0)) >= 0.9, off
     assert max(e for o, e in zip(off, yaw_err, strict=True) if o < 3.0) <= 6.0, yaw_err
+
+
+def synthetic_map(cells: list[tuple[float, float, float, float]], explored: np.ndarray) -> NdtMap:
+    """A one-level 1 m map of cells (x, y, z, std_z), each a voxel's mean with that vertical std."""
+    c = np.array(cells, np.float64)
+    covs = np.zeros((len(c), 6))
+    covs[:, 0] = covs[:, 3] = 0.08
+    covs[:, 5] = c[:, 3] ** 2
+    level = NdtLevel(1.0, np.floor(c[:, :3]).astype(np.int32), c[:, :3], covs, np.full(len(c), 20, np.int32))
+    return NdtMap((level,), explored, "synthetic:world", {})
+
+
+def test_open_ground_reaches_streets_the_map_never_saw_and_not_closed_rooms() -> None:
+    """A strip of observed ground (y 0-10 m, x 0-60 m, z 0.2) the training drove along; a street north of it
+    (x 41-49 m) that the map saw only as its two walls; a closed room (x 20-30 m, y 20-30 m) whose floor it
+    never saw either. Open ground takes in the street, at the observed ground's level, and not the room (no way
+    in), nor ground more than NEAR_CELLS_M from every cell, nor ground with no observed ground within
+    GROUND_FROM_M."""
+    cells = [(x + 0.5, y + 0.5, 0.2, 0.02) for x in range(60) for y in range(10)]
+    for y in range(10, 40):  # the street's walls, 1 and 2 m high
+        cells += [(x + 0.5, y + 0.5, z, 0.3) for x in (39, 51) for z in (1.0, 2.0)]
+    for t in range(20, 31):  # the room's walls
+        cells += [(a + 0.5, b + 0.5, z, 0.3) for a, b in ((t, 20), (t, 30), (20, t), (30, t)) for z in (1.0, 2.0)]
+    explored = np.array([[x, 5.0, 0.55] for x in np.arange(2.0, 58.0, 1.0)])
+    ground = open_ground(synthetic_map(cells, explored))
+    x, y, z = ground.T
+    street = (x > 41) & (x < 49) & (y > 10)
+    assert np.all(np.abs(z - 0.2) < 1e-9)  # the unobserved street stands on the level seen beside it
+    assert street.sum() >= 8 * 12 and y[street].max() <= 10 + GROUND_FROM_M + 1  # up to where that level is known
+    assert not np.any((x > 20) & (x < 30) & (y > 20) & (y < 30))  # the closed room
+    assert x.max() <= 60 + NEAR_CELLS_M + 1 and x.min() >= -NEAR_CELLS_M - 1
+    # room for the robot: nothing within CLEAR_RADIUS_M of a wall
+    walls = np.array([c[:2] for c in cells if c[2] > 0.5])
+    assert cKDTree(walls).query(ground[:, :2])[0].min() > CLEAR_RADIUS_M - 0.75  # column centres vs cell means
+    # and the places: one per block, away from the bank (here the explored line), on that ground + base height
+    places, h = place_positions(synthetic_map(cells, explored), explored, 3.0, 4.0)
+    assert h == pytest.approx(0.35) and np.allclose(places[:, 2], 0.2 + h)
+    assert cKDTree(explored[:, :2]).query(places[:, :2])[0].min() >= 4.0
+    assert np.sum((places[:, 0] > 41) & (places[:, 0] < 49) & (places[:, 1] > 14)) >= 6
+
+
+def test_a_render_stands_on_flat_ground_out_to_the_fill_range() -> None:
+    """MapRenderer's ground fill: every pixel within ground_fill_m holds at least the ground's level (base
+    height under base_link), the map's points stand on it (a pixel keeps its highest), nothing beyond."""
+    cells = [(0.5, 0.5, 0.2, 0.02), (11.5, 0.5, 2.0, 0.02)]  # the wall 11 m ahead: ring 4
+    ndt_map = synthetic_map(cells, np.array([[0.5, 0.5, 0.55]]))
+    bev = BevConfig(size_m=40.0, resolution_m=0.5)
+    render = MapRenderer(ndt_map, bev, PolarGrid(bev.pixels, 0.5, 8, 16, 20.0), ground_fill_m=12.0,
+                         base_height_m=0.35)
+    assert len(render.ground) == pytest.approx(np.pi * 12.0 ** 2 / 0.25, rel=0.02)
+    assert np.abs(render.ground[:, :2]).max() < 12.0 and np.all(render.ground[:, 2] == -0.35)
+    plain = MapRenderer(ndt_map, bev, PolarGrid(bev.pixels, 0.5, 8, 16, 20.0))
+    assert len(plain.ground) == 0
+    p = np.array([[0.5, 0.5, 0.55]])
+    filled, bare = render.polar(p)[0], plain.polar(p)[0]
+    ground_level = 1 + int((-0.35 - bev.z_min_m) * 254 / (bev.z_max_m - bev.z_min_m))
+    assert np.all(filled[:4] >= ground_level)  # rings out to 10 m: all ground, at least
+    assert filled[4].max() == bare[4].max() > ground_level  # the 2 m cell stands on it
+    assert np.all(filled[5:][bare[5:] == 0] == 0)  # beyond 12.5 m: only what the map has
 
 
 def test_a_verified_seed_proposes_a_place_only_the_map_has() -> None:

@@ -92,9 +92,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
     add_common_arguments(b)
     pl = sub.add_parser("places", help="add places rendered from the NDT map to a model (streets no training drove)",
-                        description="Find the map's open ground (flat lowest cells with room for the robot), one "
-                                    "place per --spacing-m, at least --min-bank-m from every bank frame, render the "
-                                    "BEV of the map's cells at each (means and tops, the live renderer) and store "
+                        description="Find the map's open ground a robot could reach (room for it over the "
+                                    "ground, connected to the streets the training drove; ground the map never saw "
+                                    "included), one place per --spacing-m, at least --min-bank-m from every bank "
+                                    "frame, render the BEV of the map's cells at each (means and tops, on flat "
+                                    "ground out to --ground-fill-m, through the live renderer) and store "
                                     "their positions and polar descriptors in the model file (state.map_places, "
                                     "covered by its SHA-256). Verified multimodal seeds then match every place too, "
                                     "so System 1 can propose a street that only the map saw. Run it again after "
@@ -104,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("-o", "--out", help="write the model with its places here instead")
     pl.add_argument("--spacing-m", type=float, help="one place per this many metres each way (default 3)")
     pl.add_argument("--min-bank-m", type=float, help="no place nearer than this to a bank frame (default 4 m)")
+    pl.add_argument("--ground-fill-m", type=float, help="render flat ground out to this range under each place "
+                    "(default 25 m; 0: the map's cells alone)")
     pl.add_argument("--no-progress", action="store_false", dest="progress", default=None, help="no progress bar")
     add_common_arguments(pl)
     return p
@@ -239,7 +243,8 @@ def _places(args: argparse.Namespace) -> int:
     from services.gp.multimodal import load_model_and_bank
 
     cfg = resolve_config(GpPlacesConfig, args, {k: getattr(args, k) for k in ("model", "map", "out", "spacing_m",
-                                                                             "min_bank_m", "progress")})
+                                                                             "min_bank_m", "ground_fill_m",
+                                                                             "progress")})
     if maybe_dump(cfg, args):
         return 0
     if not cfg.model or not cfg.map:
@@ -253,9 +258,10 @@ def _places(args: argparse.Namespace) -> int:
     grid = bank.polar_grid(bev.pixels, bev.resolution_m)
     assert grid is not None  # the bank holds descriptors
     t0 = time.perf_counter()
-    places, h = build_map_places(ndt_map, bank.positions, bev, grid, cfg.spacing_m, cfg.min_bank_m, cfg.progress)
+    places, h = build_map_places(ndt_map, bank.positions, bev, grid, cfg.spacing_m, cfg.min_bank_m, cfg.progress,
+                                 cfg.ground_fill_m)
     about = {"map": str(cfg.map), "map_world_id": ndt_map.world_id, "spacing_m": cfg.spacing_m,
-             "min_bank_m": cfg.min_bank_m, "base_height_m": round(h, 3)}
+             "min_bank_m": cfg.min_bank_m, "ground_fill_m": cfg.ground_fill_m, "base_height_m": round(h, 3)}
     add_map_places(cfg.model, places, about, cfg.out or None)
     n = 0 if places is None else len(places)
     log.info("map places: %d (%g m apart, >= %g m from the bank's %d frames, base %.2f m over the ground) in "

@@ -20,10 +20,27 @@ at half resolution in rings and sectors (each bin the max of 2 × 2), which keep
 of those frames, then the `k` best again at full resolution for the heading and the distance that competes with
 the bank's candidates (74 % within 3 m; the campus's 13 418 places add 2.7 ms to a verified seed on one core).
 
-Ground (`ground_positions`): a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M) is
-ground at that cell's mean z; a place needs no cell between CLEAR_LOW_M and CLEAR_HIGH_M above the ground within
-CLEAR_RADIUS_M (room for the robot). The base frame sits `base_height` above the ground: the median height of the
-map's explored (training) positions over the ground under them.
+Where (`open_ground`, `place_positions`): on the map's open ground a robot could reach. Observed ground
+(`ground_positions`) is a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M), at that
+cell's mean z. But the map was built from the training streets, and a street none of them drove is often only its
+walls in it: on the campus, 73 of 2 969 test frames (every 5th) had no observed-ground place within 3 m although
+the map has cells within 20 m, and System 1 missed 97 % of them. So every fine-level column counts, observed or
+not, at its own ground where observed and else at the median of the observed ground within GROUND_FROM_M (a street
+beside the explored ones is about as high as the ground seen around it); it is open where no cell lies between
+CLEAR_LOW_M and CLEAR_HIGH_M over that ground within CLEAR_RADIUS_M (room for the robot) and a cell lies within
+NEAR_CELLS_M (something to render); and a robot could reach it when it is connected through open columns to one a
+training session drove through (a room whose walls the map saw all round is not). One place per `spacing_m` block,
+the column nearest the block's centre. The base frame sits `base_height` above the ground: the median height of
+the map's explored (training) positions over the observed ground under them.
+
+How (`MapRenderer`): the map's cells and, where the map holds no point, flat ground out to `ground_fill_m`. A lidar
+sees the ground all round it, densely out to where its lower beams meet it (the HDL-32E's −4° and −2.67° beams at
+19 and 28 m on flat ground); the map, built from other streets, rarely holds the ground of the street itself, and
+a render without it differs from the live BEV most in the rings nearest the robot. On the campus (every 5th test
+frame) recall@1 within 5 m was 89.3 % with the observed-ground places and no fill, 89.7 % with the reachable ones,
+90.5 / 90.8 / 90.9 / 91.3 % with 15 / 20 / 25 / 30 m of fill; on the tiny world of the tests, places alone found
+the place within 3 m for 90 / 98 / 96 / 88 % of the frames away from the bank with 0 / 20 / 25 / 30 m. 25 m, the
+default, is good on both (bench/RESULTS.md, fifteenth session).
 
 Stored in the model file (state.map_places, covered by its SHA-256; `hyloc gp places`), next to the place bank.
 """
@@ -37,6 +54,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 from pydantic import Field
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from common.config import ServiceConfig
@@ -55,6 +73,11 @@ FLAT_STD_M = 0.15
 CLEAR_LOW_M, CLEAR_HIGH_M = 0.5, 2.5
 #: ... within this horizontal radius (m)
 CLEAR_RADIUS_M = 1.5
+#: ground the map never saw takes the median level of the observed ground within GROUND_FROM_M (its GROUND_K
+#: nearest columns): a street beside the explored ones is about as high as the ground seen around it
+GROUND_K, GROUND_FROM_M = 8, 15.0
+#: a place needs a map cell within this (m): a render of nothing matches nothing
+NEAR_CELLS_M = 10.0
 
 
 class GpPlacesConfig(ServiceConfig):
@@ -68,6 +91,9 @@ class GpPlacesConfig(ServiceConfig):
                              "each way (System 2 converges from seeds 3 m off)")
     min_bank_m: float = Field(default=4.0, ge=0, description="no place nearer than this to a bank frame (the "
                               "bank's own frames match four times closer where it has the place)")
+    ground_fill_m: float = Field(default=25.0, ge=0, description="render flat ground under the robot out to "
+                                 "this range where the map holds no point (a lidar sees the ground around it; the "
+                                 "map, built from other streets, rarely has it): 0 renders the map's cells alone")
     progress: bool = Field(default=True, description="show progress")
 
 
@@ -175,6 +201,54 @@ class MapPlaces:
         return places
 
 
+def open_ground(ndt_map: NdtMap) -> F64:
+    """The map's open ground a robot could reach (module docstring): one position per fine-level column, x, y
+    and the ground's z in `map` (P, 3), observed or not. Empty where the map has no ground or no explored
+    position on open ground."""
+    lev = ndt_map.fine
+    res = float(lev.resolution)
+    observed = ground_positions(ndt_map, res)
+    if len(observed) == 0:
+        return np.zeros((0, 3))
+    xy = lev.means[:, :2]
+    lo = np.floor(xy.min(axis=0) / res).astype(np.int64) - 1
+    shape = tuple(int(n) for n in np.floor(xy.max(axis=0) / res).astype(np.int64) - lo + 2)
+    col = np.floor(xy / res).astype(np.int64) - lo
+    centres = (np.stack(np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij"), -1) + lo + 0.5) * res
+    # the ground under each column: its own where observed, else the median of the observed ground near it
+    d, j = cKDTree(observed[:, :2]).query(centres.reshape(-1, 2), k=GROUND_K, distance_upper_bound=GROUND_FROM_M)
+    z_near = np.where(np.isfinite(d), observed[np.minimum(j, len(observed) - 1), 2], np.nan)
+    known = np.isfinite(d[:, 0])
+    z = np.full(len(z_near), np.nan)
+    z[known] = np.nanmedian(z_near[known], axis=1)
+    z = z.reshape(shape)
+    own = np.floor(observed[:, :2] / res).astype(np.int64) - lo
+    z[own[:, 0], own[:, 1]] = observed[:, 2]
+    # room for the robot: no cell in its height band over that ground within CLEAR_RADIUS_M
+    z_col = z[col[:, 0], col[:, 1]]
+    in_band = (lev.means[:, 2] > z_col + CLEAR_LOW_M) & (lev.means[:, 2] < z_col + CLEAR_HIGH_M)
+    blocked = np.zeros(shape, bool)
+    blocked[col[in_band, 0], col[in_band, 1]] = True
+    blocked = ndimage.binary_dilation(blocked, _disk(CLEAR_RADIUS_M, res))
+    seen = np.zeros(shape, bool)
+    seen[col[:, 0], col[:, 1]] = True
+    near_cells = ndimage.binary_dilation(seen, _disk(NEAR_CELLS_M, res))
+    # reachable: connected (8-neighbours) to a column a training session drove through
+    parts, _ = ndimage.label(~blocked & np.isfinite(z) & near_cells, np.ones((3, 3), bool))
+    e = np.floor(ndt_map.explored_positions[:, :2] / res).astype(np.int64) - lo
+    e = e[np.all((e >= 0) & (e < np.array(shape)), axis=1)]
+    reached = np.unique(parts[e[:, 0], e[:, 1]])
+    reach = np.isin(parts, reached[reached > 0])
+    return np.concatenate([centres[reach], z[reach][:, None]], axis=1)
+
+
+def _disk(radius_m: float, res: float) -> NDArray[np.bool_]:
+    """A structuring element: the columns within radius_m of the middle one, on a grid of res m."""
+    r = int(np.ceil(radius_m / res))
+    i, j = np.mgrid[-r:r + 1, -r:r + 1]
+    return np.asarray(np.hypot(i, j) * res <= radius_m + 1e-9)
+
+
 def ground_positions(ndt_map: NdtMap, spacing_m: float) -> F64:
     """Open ground of the map (module docstring), one position per spacing_m × spacing_m block (the ground
     column nearest the block's centre): (P, 3) x, y and the ground's z, in `map`."""
@@ -217,7 +291,8 @@ class MapRenderer:
     """BEVs rendered from the map's cells (their means and tops) at base_link positions, axes along the map's,
     as polar descriptors: the points and their tree are built once for every render of a run."""
 
-    def __init__(self, ndt_map: NdtMap, bev: BevConfig, grid: PolarGrid) -> None:
+    def __init__(self, ndt_map: NdtMap, bev: BevConfig, grid: PolarGrid, ground_fill_m: float = 0.0,
+                 base_height_m: float = 0.0) -> None:
         lev = ndt_map.fine
         top = lev.means.copy()
         top[:, 2] += np.sqrt(3.0) * np.sqrt(np.maximum(lev.covs[:, 5], 0.0))
@@ -227,6 +302,12 @@ class MapRenderer:
         # a descriptor bins pixels whose centres lie within range_m: points beyond that and half a pixel's
         # diagonal cannot reach one, so they are not gathered (half the points of a render at the BEV's corners)
         self.reach = min(0.5 * bev.size_m * np.sqrt(2.0), grid.range_m + bev.resolution_m)
+        # flat ground base_height_m under base_link at every pixel centre within ground_fill_m, in base_link:
+        # a pixel keeps its highest point, so the map's own points stand on it
+        c = (np.arange(bev.pixels) + 0.5) * bev.resolution_m - 0.5 * bev.size_m
+        x, y = (a.ravel() for a in np.meshgrid(c, c, indexing="ij"))
+        fill = np.hypot(x, y) < ground_fill_m
+        self.ground = np.stack([x[fill], y[fill], np.full(int(fill.sum()), -base_height_m)], axis=1)
 
     def polar(self, positions: F64, progress: Any = None) -> U8:
         """The polar descriptors (V, rings, sectors) u8 of the renders at positions (V, 3) in `map` (`progress`:
@@ -234,7 +315,8 @@ class MapRenderer:
         out = np.zeros((len(positions), self.grid.rings, self.grid.sectors), np.uint8)
         for v, p in enumerate(positions):
             near = self.points[self.tree.query_ball_point(p[:2], self.reach)]
-            out[v] = self.grid.descriptors(render_bev((near - p).astype(np.float32), self.bev))
+            local = np.concatenate([near - p, self.ground]).astype(np.float32)
+            out[v] = self.grid.descriptors(render_bev(local, self.bev))
             if progress is not None:
                 progress.update(1)
         return out
@@ -242,20 +324,27 @@ class MapRenderer:
 
 def place_positions(ndt_map: NdtMap, bank_positions: F64, spacing_m: float, min_bank_m: float
                     ) -> tuple[F64, float]:
-    """Map places' base_link positions (V, 3) in `map` (module docstring) at least min_bank_m from every bank
-    position (M, 3), and the base height over the ground (m) they sit at; V may be 0."""
-    ground = ground_positions(ndt_map, spacing_m)
-    if len(ground) == 0:
+    """Map places' base_link positions (V, 3) in `map` (module docstring): on open ground a robot could reach,
+    one per spacing_m × spacing_m block (the column nearest its centre), at least min_bank_m from every bank
+    position (M, 3); and the base height over the ground (m) they sit at. V may be 0."""
+    observed = ground_positions(ndt_map, spacing_m)
+    ground = open_ground(ndt_map)
+    if len(observed) == 0 or len(ground) == 0:
         return np.zeros((0, 3)), 0.0
-    h = base_height(ndt_map, ground)
+    h = base_height(ndt_map, observed)
+    block = np.floor(ground[:, :2] / spacing_m).astype(np.int64)
+    d2 = np.sum((ground[:, :2] - (block + 0.5) * spacing_m) ** 2, axis=1)
+    ground = ground[_least_per_group(block, d2)]
     d, _ = cKDTree(np.asarray(bank_positions, np.float64)[:, :2]).query(ground[:, :2])
     return ground[d >= min_bank_m] + np.array([0.0, 0.0, h]), h
 
 
 def build_map_places(ndt_map: NdtMap, bank_positions: F64, bev: BevConfig, grid: PolarGrid, spacing_m: float,
-                     min_bank_m: float, progress: bool = False) -> tuple[MapPlaces | None, float]:
+                     min_bank_m: float, progress: bool = False, ground_fill_m: float = 0.0
+                     ) -> tuple[MapPlaces | None, float]:
     """The map places (module docstring) at least min_bank_m from every bank position (M, 3), rendered on
-    `grid`, and their base height (m); None where the map has no open ground away from the bank."""
+    `grid` with flat ground out to ground_fill_m, and their base height (m); None where the map has no open
+    ground away from the bank."""
     from common.progress import progress_bar
 
     positions, h = place_positions(ndt_map, bank_positions, spacing_m, min_bank_m)
@@ -263,7 +352,7 @@ def build_map_places(ndt_map: NdtMap, bank_positions: F64, bev: BevConfig, grid:
         return None, h
     bar = progress_bar(total=len(positions), desc="map places", unit="place", disable=not progress)
     try:
-        polar = MapRenderer(ndt_map, bev, grid).polar(positions, bar)
+        polar = MapRenderer(ndt_map, bev, grid, ground_fill_m, h).polar(positions, bar)
     finally:
         bar.close()
     return MapPlaces(positions, polar), h
