@@ -295,7 +295,7 @@ def bench_gp_inference(model_path: str | None, frames: int = 100) -> dict[str, A
             "target_ms": 10.0, "target_met": full["cpu_median_ms"] <= 10.0}
 
 
-def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
+def bench_seed_serving(frames: int = 100, n_places: int = 22039) -> dict[str, Any]:
     """The serve node's per-BEV compute (its latency_ms) against the bare model call, one torch thread.
 
     A fresh `small` network (stage 2, GP at random features) wrapped in services.gp.serve.SeedPredictor
@@ -337,10 +337,10 @@ def bench_seed_serving(frames: int = 100) -> dict[str, Any]:
     polar = np.where(rng.random((n_bank, 20, 60)) < 0.5, rng.integers(1, 256, (n_bank, 20, 60)), 0).astype(np.uint8)
     bank_polar = PlaceBank(bank.features, bank.positions, bank.quaternions, polar, 50.0)
     sp_verified = SeedPredictor(net, meta, "fresh small preset", multimodal=MultimodalConfig(), bank=bank_polar)
-    # with map places (services/gp/map_places.py) of the campus's count: 13 418, each matched every seed
+    # with map places (services/gp/map_places.py), by default the campus's count (22 039 since the fifteenth
+    # session's reachable open ground; 13 418 before), each matched every seed
     from services.gp.map_places import MapPlaces
 
-    n_places = 13418
     place_polar = np.where(rng.random((n_places, 20, 60)) < 0.5, rng.integers(1, 256, (n_places, 20, 60)),
                            0).astype(np.uint8)
     bank_places = PlaceBank(bank.features, bank.positions, bank.quaternions, polar, 50.0,
@@ -407,6 +407,8 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print the figures as one JSON object last")
     ap.add_argument("--model", help="GP model for the inference section (default: a fresh small network)")
     ap.add_argument("--gp-frames", type=int, default=100, help="timed GP inference calls")
+    ap.add_argument("--map-places", type=int, default=22039, help="random map places every verified seed matches "
+                    "(default: the campus's count)")
     args = ap.parse_args()
     nb.set_num_threads(1)
     figures: dict[str, Any] = {"machine": machine("numpy", "numba"), "target_ms": TARGET_MS, "numba_threads": 1}
@@ -433,7 +435,7 @@ def main() -> int:
           f"{g['full']['cpu_median_ms']:.2f} ms CPU median (p90 {g['full']['cpu_p90_ms']:.2f}, wall "
           f"{g['full']['wall_median_ms']:.2f}), backbone alone {g['backbone_only']['cpu_median_ms']:.2f} ms "
           f"({g['full_over_backbone']:.2f}x); target 10 ms {'met' if g['target_met'] else 'NOT met'}")
-    sv = figures["gp_serve"] = bench_seed_serving(args.gp_frames)
+    sv = figures["gp_serve"] = bench_seed_serving(args.gp_frames, args.map_places)
     print(f"gp serve per BEV ({sv['bev_px']} px -> {sv['crop_px']} px crop): SeedPredictor "
           f"{sv['seed_predictor']['cpu_median_ms']:.2f} ms CPU median (p90 {sv['seed_predictor']['cpu_p90_ms']:.2f}), "
           f"+ PoseSeed encode {sv['seed_predictor_and_encode']['cpu_median_ms']:.2f} ms, model.predict alone "
