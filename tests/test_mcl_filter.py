@@ -357,7 +357,11 @@ def test_a_tight_look_alike_system_1_disagrees_with_is_not_declared(ndt_map: Ndt
     # the score floor, confirm_sharp and the look-alike check off, the estimate by the heaviest particle: the
     # agreement alone decides
     without = run_behind(ndt_map, winter, start, T_behind, prior_sigma=0.0, lookalike_m=0.0)
-    assert sum(st == "localised" and e > 15.0 for st, e, _ in without) >= 20  # the look-alike is trusted
+    declared = [i for i, (st, e, _) in enumerate(without) if st == "localised" and e > 15.0]
+    assert len(declared) >= 3 and declared == list(range(declared[0], declared[-1] + 1))  # the look-alike trusted
+    # until the heaviest particle is a seed at the truth: the estimate jumps 20 m, which ends the lock at once
+    # (lost_jump_m; before that rule the look-alike stayed `localised` for 20 updates and more, jumps and all)
+    assert without[declared[-1] + 1][0] == "lost" and without[declared[-1] + 1][1] < 15.0
     gated = run_behind(ndt_map, winter, start, T_behind, prior_sigma=1.75, lookalike_m=0.0)
     assert not [(i, round(e, 1)) for i, (st, e, _) in enumerate(gated) if st == "localised" and e > 0.75]
     dropped = next(i for i, (_, e, _) in enumerate(gated) if e < 15.0)
@@ -545,7 +549,10 @@ def test_prior_keep_loses_a_lock_on_a_look_alike_system_1_disagrees_with(ndt_map
 
     def run(keep: bool) -> tuple[list[str], list[float]]:
         rng = np.random.default_rng(start)
-        cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=1.75, prior_keep=keep)
+        # the jump rule off (lost_jump_m): at the first update a seed cluster at the truth outweighs the lock for
+        # that update alone, and the jump back would lose the lock whatever prior_keep says
+        cfg = MclConfig(init="fixed", localised_min_score=0.0, localised_prior_sigma=1.75, prior_keep=keep,
+                        lost_jump_m=1e6)
         mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(start))
         mcl.initialise_pose(make_transform(T0[:3, :3], T0[:3, 3] - 20.0 * T0[:3, 0]))
         st, er = [], []

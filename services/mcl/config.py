@@ -230,6 +230,10 @@ class MclConfig(ServiceConfig):
         description="lost when the best score falls below this fraction of its running value while localised")
     lost_patience: int = Field(default=3, ge=1, description="consecutive collapsed updates that mean lost")
     lost_spread_m: float = Field(default=2.0, gt=0, description="also lost when a localised set spreads past this")
+    lost_jump_m: float = Field(default=2.0, gt=0, description="also lost, at once, when the localised mode lies "
+                               "more than this from where odometry carries the last update's: the set's weight "
+                               "moved to another place (a seed cluster far off outgrew the lock), and that place "
+                               "was never declared")
     prior_proposal: ProposalConfig = Field(default_factory=ProposalConfig)
     lookalike: LookalikeConfig = Field(default_factory=LookalikeConfig)
     motion: MotionConfig = Field(default_factory=MotionConfig)

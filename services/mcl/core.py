@@ -54,7 +54,9 @@ localised_min_score of the scan, for localised_after updates in a row; `initiali
 `lost` (while localised, for lost_patience updates in a row: the best particle's score fell below
 lost_score_ratio × its running value (a sudden fall: kidnap) or below the keeping floor lost_min_score (a
 wrong but tight cluster: its own score sets its running value, so the relative test cannot see it, an
-absolute floor can); or the mode spread beyond lost_spread_m). The running value starts at the first sharp
+absolute floor can); or the mode spread beyond lost_spread_m; or at once, the mode jumped: it lies more than
+lost_jump_m from where odometry carries the last update's mode, so the set's weight moved to another place, and
+that place was never declared). The running value starts at the first sharp
 score after localising (smoothing <= SHARP_SMOOTHING_M; a smoothed one starts it too high and the sharp ones
 then look like a fall) and follows the score (×0.9 + 0.1 per update) unless it fell.
 
@@ -116,7 +118,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.errors import HylocError
-from common.geometry import make_transform, matrix_to_euler, matrix_to_quat, quat_to_matrix
+from common.geometry import invert_transform, make_transform, matrix_to_euler, matrix_to_quat, quat_to_matrix
 from common.ndt_cells import ScanVoxeliser
 from common.ndt_map import NdtMap
 from services.mcl.config import MclConfig
@@ -366,6 +368,7 @@ class NdtMcl:
         self._collapsed = 0
         self._tight = 0
         self._last_spread = (float("inf"), float("inf"))  # (position m, yaw rad) of the last update's mode
+        self._lock_pose: tuple[F64, F64] | None = None  # while tracking: the last mode's T_map_base and T_odom_base
         self._reseed = False
         self._n_target = self.cfg.n_sys2
         self._disagree = 0
@@ -462,7 +465,8 @@ class NdtMcl:
                 return self._system1_competes(scan, mode, prior, offset)
 
         before = self.status
-        self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset, competes=competes)
+        jumped = self._lock_jumped(mode.T_map_base, np.asarray(T_odom_base, float))
+        self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset, competes=competes, jumped=jumped)
         margin = float("nan")
         if self.status == "localised" and before != "localised":  # a declaration: it must pass the check
             if self.updates < self._lookalike_next:  # ambiguous at the last check: withheld until the next
@@ -472,6 +476,8 @@ class NdtMcl:
                     mode, margin = self._check_lookalike(scan, mode, weighed.best, np.asarray(T_odom_base, float))
         if not self._tracking:  # the candidate is gone: the next one is checked at its first declaration
             self._lookalike_next = 0
+        # what the next update's jump test carries forward: the mode as published (after any look-alike move)
+        self._lock_pose = (mode.T_map_base, np.asarray(T_odom_base, float)) if self._tracking else None
         return Estimate(stamp_ns=int(stamp_ns), status=self.status, T_map_base=mode.T_map_base,
                         covariance=mode.covariance, n_particles=len(weighed.t), n_eff=weighed.n_eff,
                         score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
@@ -782,11 +788,21 @@ class NdtMcl:
         self._set(s.R[idx], s.t[idx])
         return True
 
+    def _lock_jumped(self, T_map_base: F64, T_odom_base: F64) -> bool:
+        """While tracking: whether this update's mode T_map_base (4, 4) lies more than lost_jump_m from the last
+        update's carried by odometry (T_odom_base (4, 4) now): the weight went to another place."""
+        if not self._tracking or self._lock_pose is None:
+            return False
+        T_prev, odom_prev = self._lock_pose
+        expected = T_prev[:3, :3] @ (invert_transform(odom_prev) @ T_odom_base)[:3, 3] + T_prev[:3, 3]
+        return bool(np.linalg.norm(T_map_base[:3, 3] - expected) > self.cfg.lost_jump_m)
+
     def _update_status(self, mode: ModeEstimate, best: float, sharp: bool, prior_offset: float,
-                       competes: Callable[[], bool]) -> None:
+                       competes: Callable[[], bool], jumped: bool = False) -> None:
         """`localised` / `lost` / `converging` from this update's dominant mode, best score and System 1's
         disagreement with the mode (σ, nan: no evidence), which counts against the mode only where System 1
-        proposes a place the scan supports (competes(), _system1_competes) (module docstring, Status)."""
+        proposes a place the scan supports (competes(), _system1_competes), and whether the mode jumped away
+        from the lock (_lock_jumped) (module docstring, Status)."""
         cfg = self.cfg
         keep_floor = cfg.localised_min_score if cfg.lost_min_score is None else cfg.lost_min_score
         spread, mode_weight = mode.spread_m, mode.weight
@@ -808,7 +824,7 @@ class NdtMcl:
             if ref is not None and not dropped:
                 self._ref_score = 0.9 * ref + 0.1 * best
             self._collapsed = self._collapsed + 1 if collapsed else 0
-            if self._collapsed >= cfg.lost_patience or spread > cfg.lost_spread_m:
+            if jumped or self._collapsed >= cfg.lost_patience or spread > cfg.lost_spread_m:
                 # a candidate never published is rejected quietly (`converging`): there was no lock to lose
                 self.status = "lost" if confirmed else "converging"
                 self._tracking = self._proven = False
