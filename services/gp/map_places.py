@@ -215,13 +215,17 @@ def open_ground(ndt_map: NdtMap) -> F64:
     shape = tuple(int(n) for n in np.floor(xy.max(axis=0) / res).astype(np.int64) - lo + 2)
     col = np.floor(xy / res).astype(np.int64) - lo
     centres = (np.stack(np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij"), -1) + lo + 0.5) * res
+    seen = np.zeros(shape, bool)
+    seen[col[:, 0], col[:, 1]] = True
+    near_cells = ndimage.binary_dilation(seen, _disk(NEAR_CELLS_M, res))  # (the only columns that can be places)
     # the ground under each column: its own where observed, else the median of the observed ground near it
-    d, j = cKDTree(observed[:, :2]).query(centres.reshape(-1, 2), k=GROUND_K, distance_upper_bound=GROUND_FROM_M)
+    d, j = cKDTree(observed[:, :2]).query(centres[near_cells], k=GROUND_K, distance_upper_bound=GROUND_FROM_M)
     z_near = np.where(np.isfinite(d), observed[np.minimum(j, len(observed) - 1), 2], np.nan)
     known = np.isfinite(d[:, 0])
-    z = np.full(len(z_near), np.nan)
-    z[known] = np.nanmedian(z_near[known], axis=1)
-    z = z.reshape(shape)
+    z_known = np.full(len(z_near), np.nan)
+    z_known[known] = np.nanmedian(z_near[known], axis=1)
+    z = np.full(shape, np.nan)
+    z[near_cells] = z_known
     own = np.floor(observed[:, :2] / res).astype(np.int64) - lo
     z[own[:, 0], own[:, 1]] = observed[:, 2]
     # room for the robot: no cell in its height band over that ground within CLEAR_RADIUS_M
@@ -230,9 +234,6 @@ def open_ground(ndt_map: NdtMap) -> F64:
     blocked = np.zeros(shape, bool)
     blocked[col[in_band, 0], col[in_band, 1]] = True
     blocked = ndimage.binary_dilation(blocked, _disk(CLEAR_RADIUS_M, res))
-    seen = np.zeros(shape, bool)
-    seen[col[:, 0], col[:, 1]] = True
-    near_cells = ndimage.binary_dilation(seen, _disk(NEAR_CELLS_M, res))
     # reachable: connected (8-neighbours) to a column a training session drove through
     parts, _ = ndimage.label(~blocked & np.isfinite(z) & near_cells, np.ones((3, 3), bool))
     e = np.floor(ndt_map.explored_positions[:, :2] / res).astype(np.int64) - lo
@@ -250,8 +251,9 @@ def _disk(radius_m: float, res: float) -> NDArray[np.bool_]:
 
 
 def ground_positions(ndt_map: NdtMap, spacing_m: float) -> F64:
-    """Open ground of the map (module docstring), one position per spacing_m × spacing_m block (the ground
-    column nearest the block's centre): (P, 3) x, y and the ground's z, in `map`."""
+    """The map's observed open ground (module docstring: flat lowest cells with room for the robot), one position
+    per spacing_m × spacing_m block (the ground column nearest the block's centre): (P, 3) x, y and the ground's
+    z, in `map`."""
     lev = ndt_map.fine
     z, zz = lev.means[:, 2], lev.covs[:, 5]
     low = _least_per_group(lev.ijk[:, :2].astype(np.int64), z)  # the lowest cell of each column
@@ -289,7 +291,8 @@ def base_height(ndt_map: NdtMap, ground: F64) -> float:
 
 class MapRenderer:
     """BEVs rendered from the map's cells (their means and tops) at base_link positions, axes along the map's,
-    as polar descriptors: the points and their tree are built once for every render of a run."""
+    standing on flat ground base_height_m below base_link out to ground_fill_m (0: none; module docstring), as
+    polar descriptors: the points and their tree are built once for every render of a run."""
 
     def __init__(self, ndt_map: NdtMap, bev: BevConfig, grid: PolarGrid, ground_fill_m: float = 0.0,
                  base_height_m: float = 0.0) -> None:
