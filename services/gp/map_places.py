@@ -18,13 +18,14 @@ Rotation-invariant keys do not find it (the mean level per ring finds a place wi
 500), because what a render adds changes every ring. The full match does, so `search` matches every place, cheaply:
 at half resolution in rings and sectors (each bin the max of 2 × 2), which keeps the right place first for 72 %
 of those frames, then the `k` best again at full resolution for the heading and the distance that competes with
-the bank's candidates (74 % within 3 m; the campus's 13 418 places add 2.7 ms to a verified seed on one core).
+the bank's candidates (74 % within 3 m; the campus's 13 418 places of then added 2.7 ms to a verified seed on one
+core; its 22 039 reachable ones are searched only where the bank's best match is poor, MultimodalConfig.map_places_above).
 
 Where (`open_ground`, `place_positions`): on the map's open ground a robot could reach. Observed ground
 (`ground_positions`) is a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M), at that
 cell's mean z. But the map was built from the training streets, and a street none of them drove is often only its
 walls in it: on the campus, 73 of 2 969 test frames (every 5th) had no observed-ground place within 3 m although
-the map has cells within 20 m, and System 1 missed 97 % of them. So every fine-level column counts, observed or
+the map has cells within 20 m, and System 1 missed every one. So every fine-level column counts, observed or
 not, at its own ground where observed and else at the median of the observed ground within GROUND_FROM_M (a street
 beside the explored ones is about as high as the ground seen around it); it is open where no cell lies between
 CLEAR_LOW_M and CLEAR_HIGH_M over that ground within CLEAR_RADIUS_M (room for the robot) and a cell lies within
