@@ -19,7 +19,8 @@ Rotation-invariant keys do not find it (the mean level per ring finds a place wi
 at half resolution in rings and sectors (each bin the max of 2 × 2), which keeps the right place first for 72 %
 of those frames, then the `k` best again at full resolution for the heading and the distance that competes with
 the bank's candidates (74 % within 3 m; the campus's 13 418 places of then added 2.7 ms to a verified seed on one
-core; its 22 039 reachable ones are searched only where the bank's best match is poor, MultimodalConfig.map_places_above).
+core; its 22 039 reachable ones are searched only where the bank's best match is poor,
+MultimodalConfig.map_places_above).
 
 Where (`open_ground`, `place_positions`): on the map's open ground a robot could reach. Observed ground
 (`ground_positions`) is a map column (the cells of one x, y) whose lowest cell is flat (σ_z < FLAT_STD_M), at that
