@@ -162,6 +162,7 @@ class WorkerSetup:
 _RUNNER: AttemptRunner | None = None
 _SESSIONS: dict[str, SessionFrames] = {}
 _DATA = ""
+_PARENT: int | None = None  # a pool worker's parent pid (init_pool_worker); None in the evaluation's own process
 
 
 def init_worker(setup: WorkerSetup) -> None:
@@ -200,8 +201,19 @@ def init_worker(setup: WorkerSetup) -> None:
     _SESSIONS.clear()
 
 
+def init_pool_worker(setup: WorkerSetup) -> None:
+    """init_worker in a pool's worker process, which also remembers its parent: see run_task."""
+    global _PARENT
+    _PARENT = os.getppid()
+    init_worker(setup)
+
+
 def run_task(spec: AttemptSpec, max_updates: int) -> Outcome:
-    """One attempt in this worker (init_worker first)."""
+    """One attempt in this worker (init_worker first). A pool worker whose parent is gone (the evaluation was
+    killed: SIGTERM or SIGKILL give it no time to stop its pool) exits instead: its results go nowhere, and the
+    queued attempts would keep the cores busy for minutes (one run left two such workers on a 2-core machine)."""
+    if _PARENT is not None and os.getppid() != _PARENT:
+        os._exit(1)
     assert _RUNNER is not None, "init_worker was not called"
     if spec.session not in _SESSIONS:
         _SESSIONS[spec.session] = SessionFrames(_DATA, spec.session)
@@ -260,7 +272,7 @@ def run_tasks(setup: WorkerSetup, tasks: Sequence[AttemptSpec], max_updates: int
                 finished(k, run_task(tasks[k], max_updates))
         else:
             # spawn: a fork would copy torch's and numba's thread pools mid-state
-            pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_worker,
+            pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=init_pool_worker,
                                        initargs=(setup,))
             try:
                 futs = {pool.submit(run_task, tasks[k], max_updates): k for k in todo}
