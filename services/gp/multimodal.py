@@ -110,8 +110,9 @@ class MultimodalConfig(BaseModel):
     map_places_above: float = Field(default=0.2, ge=0, le=1, description="verify: search the map places only when "
                                     "the bank's best match is at least this far (0: always). Where the bank knows "
                                     "the place its frames match closer than any render: the bank's best match is "
-                                    "under 0.2 on 79 % of the campus's test frames and searching those changes no "
-                                    "seed there nor on the yard (bench/RESULTS.md, fifteenth session)")
+                                    "under 0.2 on 79 % of the campus's test frames, and searching those changes no "
+                                    "frame's heaviest component there (minor ones differ) nor recall on the campus "
+                                    "or the yard (bench/RESULTS.md, fifteenth session)")
 
     def queries_turned(self, verified: bool) -> bool:
         """Whether a seed made this way (verified or not) needs the feature of the BEV turned 180°."""
