@@ -109,5 +109,6 @@ def test_bridge_advertises_and_serves_foxglove_channels(tmp_path: Path) -> None:
     scene = decoded["/hyloc/map"]
     assert scene.entities[0].id == "ndt_map" and len(scene.entities[0].cubes) == 300
     out = bridge.output()
-    assert "bad 1, lost 0;" in out and "failed to decode 1," in out and "ground_truth: failed to decode" in out, \
-        out[-2000:]
+    # the garbage has a hyloc encoding but no header: bad (refused) and unnumbered (no seq to count gaps by)
+    assert "bad 1, lost 0, unnumbered 1;" in out and "failed to decode 1," in out \
+        and "ground_truth: failed to decode" in out, out[-2000:]
