@@ -535,8 +535,8 @@ def test_mode_keep_stays_with_the_heavier_mode_not_the_heaviest_particle(ndt_map
     t1 = t + np.array([0.5, 0.0, 0.0]) * (np.arange(n + 1) < n)[:, None]  # the cluster drove 0.5 m
     for keep, expect_x in ((False, 20.0), (True, 0.5)):
         mcl = NdtMcl(ndt_map, MclConfig(init="fixed", mode_keep=keep), np.random.default_rng(0))
-        mcl._estimate(WeighedSet(R, t, w_first, float(n), 0.7, 0, False), odom0)
-        mode = mcl._estimate(WeighedSet(R, t1, w, 10.0, 0.7, 0, False), odom1)
+        mcl._estimate(WeighedSet(R, t, w_first, float(n), 0.7, 0, False), odom0, mcl._carried_last_mode(odom0))
+        mode = mcl._estimate(WeighedSet(R, t1, w, 10.0, 0.7, 0, False), odom1, mcl._carried_last_mode(odom1))
         assert abs(mode.T_map_base[0, 3] - expect_x) < 0.1, (keep, mode.T_map_base[:3, 3])
 
 

@@ -118,7 +118,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from common.errors import HylocError
-from common.geometry import invert_transform, make_transform, matrix_to_euler, matrix_to_quat, quat_to_matrix
+from common.geometry import make_transform, matrix_to_euler, matrix_to_quat, quat_to_matrix
 from common.ndt_cells import ScanVoxeliser
 from common.ndt_map import NdtMap
 from services.mcl.config import MclConfig
@@ -368,7 +368,6 @@ class NdtMcl:
         self._collapsed = 0
         self._tight = 0
         self._last_spread = (float("inf"), float("inf"))  # (position m, yaw rad) of the last update's mode
-        self._lock_pose: tuple[F64, F64] | None = None  # while tracking: the last mode's T_map_base and T_odom_base
         self._reseed = False
         self._n_target = self.cfg.n_sys2
         self._disagree = 0
@@ -452,7 +451,8 @@ class NdtMcl:
                             yaw_spread_deg=float("inf"), mode_weight=0.0, n_scan_cells=scan.n_cells,
                             resampled=False, n_seeds=0, timings_ms=clock.ms)
         with clock("estimate"):
-            mode = self._estimate(weighed, np.asarray(T_odom_base, float))
+            carried = self._carried_last_mode(np.asarray(T_odom_base, float))
+            mode = self._estimate(weighed, np.asarray(T_odom_base, float), carried)
             mode, refine_gain = self._refine(mode, scan)
         with clock("resampling"):
             resampled = self._resample(weighed)
@@ -465,7 +465,9 @@ class NdtMcl:
                 return self._system1_competes(scan, mode, prior, offset)
 
         before = self.status
-        jumped = self._lock_jumped(mode.T_map_base, np.asarray(T_odom_base, float))
+        # a lock whose mode is not where odometry carries the last published one: the weight went elsewhere
+        jumped = (self._tracking and carried is not None
+                  and bool(np.linalg.norm(mode.T_map_base[:3, 3] - carried[:3, 3]) > self.cfg.lost_jump_m))
         self._update_status(mode, weighed.best, sharp=sharp, prior_offset=offset, competes=competes, jumped=jumped)
         margin = float("nan")
         if self.status == "localised" and before != "localised":  # a declaration: it must pass the check
@@ -476,8 +478,6 @@ class NdtMcl:
                     mode, margin = self._check_lookalike(scan, mode, weighed.best, np.asarray(T_odom_base, float))
         if not self._tracking:  # the candidate is gone: the next one is checked at its first declaration
             self._lookalike_next = 0
-        # what the next update's jump test carries forward: the mode as published (after any look-alike move)
-        self._lock_pose = (mode.T_map_base, np.asarray(T_odom_base, float)) if self._tracking else None
         return Estimate(stamp_ns=int(stamp_ns), status=self.status, T_map_base=mode.T_map_base,
                         covariance=mode.covariance, n_particles=len(weighed.t), n_eff=weighed.n_eff,
                         score=weighed.best, spread_m=mode.spread_m, yaw_spread_deg=mode.yaw_spread_deg,
@@ -592,7 +592,7 @@ class NdtMcl:
         w = normalise_log_weights(self.log_w)
         held = WeighedSet(self.R, self.t, w, effective_sample_size(w), 0.0, 0, keep_weights=True)
         with clock("estimate"):
-            mode = self._estimate(held, T_odom)
+            mode = self._estimate(held, T_odom, self._carried_last_mode(T_odom))
         self._last_spread = (mode.spread_m, float(np.sqrt(max(mode.covariance[5, 5], 0.0))))
         return Estimate(stamp_ns=stamp_ns, status=self.status, T_map_base=mode.T_map_base,
                         covariance=mode.covariance, n_particles=self.n_particles, n_eff=held.n_eff, score=0.0,
@@ -743,15 +743,21 @@ class NdtMcl:
         w = normalise_log_weights(log_prior + lik / tau)
         return WeighedSet(R, t, w, effective_sample_size(w), float(lik.max()), len(seeds), keep_weights)
 
-    def _estimate(self, s: WeighedSet, T_odom: F64) -> ModeEstimate:
+    def _carried_last_mode(self, T_odom: F64) -> F64 | None:
+        """The last published estimate (4, 4) carried by odometry to T_odom (4, 4): T_last · odom_last⁻¹ · T_odom;
+        None without one (none yet, or a time jump backwards cleared it)."""
+        if self._last_mode is None:
+            return None
+        T_last, odom_last = self._last_mode
+        return np.asarray(T_last @ np.linalg.inv(odom_last) @ T_odom)
+
+    def _estimate(self, s: WeighedSet, T_odom: F64, carried: F64 | None) -> ModeEstimate:
         """5. The estimate: weighted mean and 6x6 covariance of the dominant mode (mode_keep: the heavier of the
-        mode at the heaviest particle and the mode at the last estimate carried by odometry)."""
+        mode at the heaviest particle and the mode at `carried`, the last estimate carried by odometry)."""
         mode = dominant_mode(s.t, s.w, self.cfg.mode_radius_m)
         weight = float(s.w[mode].sum())
-        if self.cfg.mode_keep and self._last_mode is not None:
-            T_last, odom_last = self._last_mode
-            carried = (T_last @ np.linalg.inv(odom_last) @ T_odom)[:2, 3]
-            kept = dominant_mode(s.t, s.w, self.cfg.mode_radius_m, start_xy=carried)
+        if self.cfg.mode_keep and carried is not None:
+            kept = dominant_mode(s.t, s.w, self.cfg.mode_radius_m, start_xy=carried[:2, 3])
             if float(s.w[kept].sum()) > weight:
                 mode, weight = kept, float(s.w[kept].sum())
         T, cov = weighted_pose_stats(s.R[mode], s.t[mode], s.w[mode] / weight)
@@ -788,21 +794,12 @@ class NdtMcl:
         self._set(s.R[idx], s.t[idx])
         return True
 
-    def _lock_jumped(self, T_map_base: F64, T_odom_base: F64) -> bool:
-        """While tracking: whether this update's mode T_map_base (4, 4) lies more than lost_jump_m from the last
-        update's carried by odometry (T_odom_base (4, 4) now): the weight went to another place."""
-        if not self._tracking or self._lock_pose is None:
-            return False
-        T_prev, odom_prev = self._lock_pose
-        expected = T_prev[:3, :3] @ (invert_transform(odom_prev) @ T_odom_base)[:3, 3] + T_prev[:3, 3]
-        return bool(np.linalg.norm(T_map_base[:3, 3] - expected) > self.cfg.lost_jump_m)
-
     def _update_status(self, mode: ModeEstimate, best: float, sharp: bool, prior_offset: float,
                        competes: Callable[[], bool], jumped: bool = False) -> None:
         """`localised` / `lost` / `converging` from this update's dominant mode, best score and System 1's
         disagreement with the mode (σ, nan: no evidence), which counts against the mode only where System 1
         proposes a place the scan supports (competes(), _system1_competes), and whether the mode jumped away
-        from the lock (_lock_jumped) (module docstring, Status)."""
+        from the lock (lost_jump_m) (module docstring, Status)."""
         cfg = self.cfg
         keep_floor = cfg.localised_min_score if cfg.lost_min_score is None else cfg.lost_min_score
         spread, mode_weight = mode.spread_m, mode.weight
