@@ -100,8 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "their positions and polar descriptors in the model file (state.map_places, "
                                     "covered by its SHA-256). Verified multimodal seeds then match every place too "
                                     "wherever the bank's own best match is poor (map_places_above in the components "
-                                    "config), so System 1 can propose a street that only the map saw. Run it again after "
-                                    "`hyloc gp bank` (the places keep away from the bank they were built beside).")
+                                    "config), so System 1 can propose a street that only the map saw. Run it again "
+                                    "after `hyloc gp bank` (the places keep away from the bank they were built "
+                                    "beside).")
     pl.add_argument("--model", help="trained model with a verified place bank (rewritten in place unless -o)")
     pl.add_argument("--map", help="the NDT map of the model's world (hyloc map build -o MAP)")
     pl.add_argument("-o", "--out", help="write the model with its places here instead")
