@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.machine_info import machine
-from common.geometry import euler_to_matrix, make_transform
+from common.geometry import make_transform
 from common.nclt import NcltSession
 from common.ndt_map import NdtMap
 from common.splits import load_split
@@ -66,8 +66,8 @@ def main() -> int:
             if len(cells) == 0:
                 continue
             soa = scan_soa(cells.means, cells.covs, 0.05, 0.0025)  # a tight lock's sharp score (SHARP_SMOOTHING_M)
-            pos, yaw = pattern_search(mcl._score, resmoothed(soa, 0.0, 0.0), G[:3, :3], G[None, :3, 3])
-            T = make_transform(euler_to_matrix(0.0, 0.0, yaw[0]) @ G[:3, :3], pos[0])
+            pos, R = pattern_search(mcl._score, resmoothed(soa, 0.0, 0.0), G[:3, :3], G[None, :3, 3])
+            T = make_transform(R[0], pos[0])
             best = float(mcl._score(T[None, :3, :3], T[None, :3, 3], soa, len(cells))[0])
             t0 = time.thread_time()
             res = lookalike_check(mcl._score, soa, len(cells), T, best, cfg.lookalike,

@@ -8,23 +8,22 @@ import pytest
 
 from common.geometry import euler_to_matrix, matrix_to_euler
 from services.mcl.ndt_score import resmoothed
-from services.mcl.refine import PATTERN_ROUNDS, pattern_search, refine_pose
-from tests.toy_score import cells, lock_at, peaks_score
+from services.mcl.refine import PATTERN_ROUNDS, TILT_STEP, pattern_search, refine_pose
+from tests.toy_score import cells, lock_at, peaks_score, tilted
 
 
-def test_the_batched_pattern_search_equals_a_per_place_loop() -> None:
-    """Each place's pattern search, done for all places at once, against the obvious loop: for one place,
-    try the 81 neighbours of each round one by one and keep the best (first on ties)."""
-    rng = np.random.default_rng(3)
-    score = peaks_score([(3.3, -7.1, 0.2, 0.7), (-12.0, 4.0, -0.4, 0.8)])
-    soa = cells(64)
-    R0 = euler_to_matrix(0.0, 0.0, 0.1)
-    starts = rng.uniform(-15, 15, (5, 3)) * [1, 1, 0]
-    pos, yaw = pattern_search(score, soa, R0, starts)
-    for i, s0 in enumerate(starts):
-        q, b = s0.copy(), 0.0
-        for sx, sz, sa, st, sr in PATTERN_ROUNDS:
-            c = resmoothed(soa, st, sr)
+def _slow_pattern_search(score, soa, R0, start, moves, tilt):  # type: ignore[no-untyped-def]
+    """The obvious per-place loop of pattern_search: try the neighbours of each round one by one, keep the best
+    (first on ties), again while the best beat staying; with tilt, the 3² roll/pitch pattern after each move."""
+    q, b, rp = start.copy(), 0.0, np.zeros(2)
+
+    def att(yaw: float, r: float, p: float):  # type: ignore[no-untyped-def]
+        return euler_to_matrix(0.0, 0.0, yaw) @ R0 @ euler_to_matrix(r, p, 0.0)
+
+    for sx, sz, sa, st, sr in PATTERN_ROUNDS:
+        c = resmoothed(soa, st, sr)
+        for _ in range(moves):
+            here = score(att(b, *rp)[None], q[None], c, c.shape[1])[0]
             best_v, best_qb = -np.inf, (q, b)
             for dx in (-1, 0, 1):
                 for dy in (-1, 0, 1):
@@ -32,12 +31,69 @@ def test_the_batched_pattern_search_equals_a_per_place_loop() -> None:
                         for da in (-1, 0, 1):
                             qq = q + np.array([dx * sx, dy * sx, dz * sz])
                             bb = b + da * sa
-                            v = score((euler_to_matrix(0.0, 0.0, bb) @ R0)[None], qq[None], c, c.shape[1])[0]
+                            v = score(att(bb, *rp)[None], qq[None], c, c.shape[1])[0]
                             if v > best_v:
                                 best_v, best_qb = v, (qq, bb)
+            gained = best_v > here
             q, b = best_qb
+            if tilt:
+                here = score(att(b, *rp)[None], q[None], c, c.shape[1])[0]
+                best_t, best_rp = -np.inf, rp
+                for dr in (-1, 0, 1):
+                    for dp in (-1, 0, 1):
+                        r2 = rp + TILT_STEP * sa * np.array([dr, dp])
+                        v = score(att(b, *r2)[None], q[None], c, c.shape[1])[0]
+                        if v > best_t:
+                            best_t, best_rp = v, r2
+                gained = gained or best_t > here
+                rp = best_rp
+            if not gained:
+                break
+    return q, att(b, *rp)
+
+
+@pytest.mark.parametrize("moves, tilt", [(1, False), (3, False), (3, True)])
+def test_the_batched_pattern_search_equals_a_per_place_loop(moves: int, tilt: bool) -> None:
+    """Each place's pattern search, done for all places at once, against the obvious loop (one move per round,
+    the original search; up to three while they gain; with the roll/pitch pattern)."""
+    rng = np.random.default_rng(3)
+    score = tilted(peaks_score([(3.3, -7.1, 0.2, 0.7), (-12.0, 4.0, -0.4, 0.8)]))
+    soa = cells(64)
+    R0 = euler_to_matrix(0.004, -0.003, 0.1)
+    starts = rng.uniform(-15, 15, (5, 3)) * [1, 1, 0]
+    starts[:2] = [[3.3 + 1.1, -7.1 - 0.9, 0.0], [-12.0 - 1.3, 4.0 + 0.4, 0.0]]  # near the peaks: moves that gain
+    pos, R = pattern_search(score, soa, R0, starts, moves, tilt)
+    for i, s0 in enumerate(starts):
+        q, Rq = _slow_pattern_search(score, soa, R0, s0, moves, tilt)
         np.testing.assert_allclose(pos[i], q, atol=1e-9)
-        assert yaw[i] == pytest.approx(b, abs=1e-12)
+        np.testing.assert_allclose(R[i], Rq, atol=1e-12)
+
+
+def test_more_moves_reach_a_peak_that_one_move_per_round_stops_short_of() -> None:
+    """A mean 1.6 m off: one move per round can go 0.93 m at most; three while they gain reach the peak."""
+    best = (5.0, 2.0, 0.3, 0.8)
+    score = peaks_score([best])
+    soa = cells(200, smoothing=0.5)
+    T0 = lock_at(best[0] + 1.3, best[1] - 0.9, best[2])
+    one, _ = refine_pose(score, soa, soa.shape[1], T0, cells=128)
+    three, _ = refine_pose(score, soa, soa.shape[1], T0, cells=128, moves=3)
+    assert np.linalg.norm(one[:3, 3] - [best[0], best[1], 0.0]) > 0.3
+    assert np.linalg.norm(three[:3, 3] - [best[0], best[1], 0.0]) < 0.05
+
+
+def test_the_tilt_search_finds_roll_and_pitch_that_the_mean_has_wrong() -> None:
+    """On a score that also peaks in roll and pitch (0.4° and -0.3°, as a scan's far cells and the ground plane
+    make it), a mean with level attitude refines to them with tilt, and keeps its level attitude without."""
+    best = (5.0, 2.0, 0.3, 0.8)
+    score = tilted(peaks_score([best]), roll=np.radians(0.4), pitch=np.radians(-0.3))
+    soa = cells(200, smoothing=0.05)
+    T0 = lock_at(best[0] + 0.2, best[1] - 0.1, best[2])
+    flat, _ = refine_pose(score, soa, soa.shape[1], T0, cells=128, moves=3)
+    T, gain = refine_pose(score, soa, soa.shape[1], T0, cells=128, moves=3, tilt=True)
+    roll, pitch = np.degrees(matrix_to_euler(T[None, :3, :3])[0, :2])
+    assert roll == pytest.approx(0.4, abs=0.07) and pitch == pytest.approx(-0.3, abs=0.07)
+    np.testing.assert_allclose(matrix_to_euler(flat[None, :3, :3])[0, :2], 0.0, atol=1e-12)
+    assert gain > 0
 
 
 @pytest.mark.parametrize("dx, dy, dyaw_deg", [(0.7, -0.5, 3.0), (-0.9, 0.2, -2.0), (0.3, 0.8, 0.0)])

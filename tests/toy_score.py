@@ -29,6 +29,17 @@ def peaks_score(peaks: list[tuple[float, float, float, float]]):  # type: ignore
     return score
 
 
+def tilted(score, roll: float = 0.0, pitch: float = 0.0, width: float = np.radians(0.2)):  # type: ignore[no-untyped-def]
+    """The score times a Gaussian in the attitude's roll and pitch about (roll, pitch) rad of this width: a scan's
+    far cells and the ground plane make the real score as sharp in them (tenths of a degree)."""
+
+    def f(R: F64, t: F64, soa: NDArray[np.float32], n: int) -> F64:
+        e = matrix_to_euler(R)
+        return score(R, t, soa, n) * np.exp(-0.5 * (((e[:, 0] - roll) ** 2 + (e[:, 1] - pitch) ** 2) / width**2))
+
+    return f
+
+
 def cells(n: int = 200, smoothing: float = 0.05) -> NDArray[np.float32]:
     """n scan cells (10, n) in the kernel layout, spread over ±30 m, with this translation smoothing."""
     rng = np.random.default_rng(0)

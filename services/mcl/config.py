@@ -155,11 +155,30 @@ class MclConfig(ServiceConfig):
                     "while converging one fresh seed on a look-alike can be the heaviest particle and the "
                     "published estimate jumps there for an update though its mode holds little weight")
     refine_cells: int = Field(
-        default=128, ge=0,
+        default=256, ge=0,
         description="scan cells the estimate's refinement scores on (0: off): the published pose is the pose a "
                     "pattern search reaches from the mode's mean on the exact score (services.mcl.refine), the "
                     "set untouched. Why: while converging the mean sits 0.4-1 m off a right mode for the first "
                     "updates; refined it is mostly within 0.1 m (0.5 ms; bench/RESULTS.md, thirteenth session)")
+    refine_moves: int = Field(
+        default=3, ge=1,
+        description="moves the refinement's pattern search makes per round at most, while they gain "
+                    "(services.mcl.refine.pattern_search). Why: one move per round reaches 0.93 m and stops a step "
+                    "short of the optimum; on the campus's first 20 updates of 23 attempts the published pose's "
+                    "median error fell 0.045 -> 0.037 m and the share over 0.75 m in the first 5 updates 10.4 -> "
+                    "4.3 % with 3 moves and 256 cells (bench/RESULTS.md, sixteenth session)")
+    refine_tilt: bool = Field(
+        default=False,
+        description="the refinement searches roll and pitch too (after each move, a 3x3 pattern about the body "
+                    "axes) instead of keeping the mean's. Off: it explains more of the scan (the campus's exact "
+                    "score 0.60 -> 0.67) but trades z for tilt on the yard's open ground, where 5 of 100 attempts "
+                    "then declared `localised` later or not at all")
+    refine_reach_sigma: float = Field(
+        default=3.0, gt=0,
+        description="publish the refined pose only within this many of the mode's spreads (1σ, largest axis; at "
+                    "least the search's first step, 0.5 m) of its mean: the search reaches 2.8 m, and a "
+                    "published pose that has left its own set (a tight wrong set, its refined pose pulled to a "
+                    "better place nearby) would carry the set's mode-keeping and look-alike moves with it")
     refine_min_gain: float = Field(
         default=0.02, ge=0,
         description="publish the refined pose only when it explains more than this fraction of the scan more "
@@ -172,10 +191,12 @@ class MclConfig(ServiceConfig):
                                       description="localised when the position spread (1σ, largest axis) < this")
     localised_yaw_deg: float = Field(default=8.0, gt=0, description="... and the yaw spread (1σ) < this")
     localised_min_score: float = Field(
-        default=0.6, ge=0, lt=1,
+        default=0.5, ge=0, lt=1,
         description="declare `localised` only while the best particle explains at least this fraction "
                     "of the scan (Estimate.score; keeping it: lost_min_score; 0: off); hyloc's "
-                    "choice: 0.8 x the median exact score at ground truth on the simulated worlds (0.75); "
+                    "choice: 2/3 of the median exact score at ground truth on the simulated worlds (0.75; it was "
+                    "0.6, and right locks on the campus's streets the map saw in part, scoring 0.55-0.6, were "
+                    "dropped; at 0.45 the yard declared a look-alike); "
                     "bench/localise.py prints that map-consistent score to calibrate it on other data")
     localised_prior_sigma: float = Field(
         default=1.75, ge=0,

@@ -125,7 +125,7 @@ from services.mcl.config import MclConfig
 from services.mcl.lookalike import best_place, lookalike_check
 from services.mcl.motion import motion_noise_std, propagate, relative_motion
 from services.mcl.ndt_score import ScoreMap, d2d_constants, scan_soa, score_particles
-from services.mcl.refine import refine_pose
+from services.mcl.refine import PATTERN_ROUNDS, refine_pose
 from services.mcl.resampling import effective_sample_size, low_variance_resample, normalise_log_weights
 from services.mcl.seeding import PosePrior, sample_gaussian, sample_seed, uniform_particles
 
@@ -767,12 +767,15 @@ class NdtMcl:
 
     def _refine(self, mode: ModeEstimate, scan: ScanCells) -> tuple[ModeEstimate, float]:
         """5b. The mode's mean refined on this scan (services.mcl.refine), kept when it explains more than
-        refine_min_gain of the scan more; the set untouched. Returns the mode (moved if so) and the gain."""
+        refine_min_gain of the scan more and stays within refine_reach_sigma spreads of the mean; the set
+        untouched. Returns the mode (moved if so) and the gain."""
         cfg = self.cfg
         if cfg.refine_cells == 0:
             return mode, float("nan")
-        T, gain = refine_pose(self._score, scan.soa, scan.n_cells, mode.T_map_base, cfg.refine_cells)
-        if not gain > cfg.refine_min_gain:
+        T, gain = refine_pose(self._score, scan.soa, scan.n_cells, mode.T_map_base, cfg.refine_cells,
+                              cfg.refine_moves, cfg.refine_tilt)
+        reach = max(PATTERN_ROUNDS[0][0], cfg.refine_reach_sigma * mode.spread_m)
+        if not gain > cfg.refine_min_gain or np.linalg.norm(T[:3, 3] - mode.T_map_base[:3, 3]) > reach:
             return mode, gain
         assert self._last_mode is not None  # _estimate set it
         self._last_mode = (T, self._last_mode[1])  # mode_keep carries the published pose

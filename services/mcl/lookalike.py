@@ -93,9 +93,8 @@ def best_place(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_centre:
     s = score(np.ascontiguousarray(R), t, coarse, coarse.shape[1])
     picks = _distinct_best(xy, s, cfg.candidates, 3.0)
     # 2. refine every pick at once
-    pos, yaw = pattern_search(score, even_subset(soa, n_cells, cfg.refine_cells), T_centre[:3, :3], t[picks])
+    pos, Rk = pattern_search(score, even_subset(soa, n_cells, cfg.refine_cells), T_centre[:3, :3], t[picks])
     # 3. the refined places on the update's own cells and smoothing, away from away_xy
-    Rk = euler_to_matrix(0.0, 0.0, yaw) @ T_centre[:3, :3]
     final = score(Rk, pos, soa, n_cells)
     away = np.linalg.norm(pos[:, :2] - away_xy, axis=1) > away_m
     if not away.any():

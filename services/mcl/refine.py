@@ -38,6 +38,10 @@ PATTERN_ROUNDS = ((0.5, 0.2, np.radians(2.0), 0.5, 0.03),
                   (0.12, 0.05, np.radians(0.5), 0.12, 0.008),
                   (0.06, 0.03, np.radians(0.25), 0.0, 0.0))
 _STENCIL = np.stack(np.meshgrid(*([np.array([-1.0, 0.0, 1.0])] * 4), indexing="ij"), -1).reshape(-1, 4)  # (81, 4)
+_TILT_STENCIL = np.stack(np.meshgrid(*([np.array([-1.0, 0.0, 1.0])] * 2), indexing="ij"), -1).reshape(-1, 2)  # (9, 2)
+_CENTRE, _TILT_CENTRE = 40, 4  # the stencils' zero steps
+#: the roll/pitch step of a round (tilt), as a share of its yaw step: 0.5° in the first round, 0.06° in the last
+TILT_STEP = 0.25
 
 
 def even_subset(soa: NDArray[np.float32], n_cells: int, m: int) -> NDArray[np.float32]:
@@ -47,31 +51,54 @@ def even_subset(soa: NDArray[np.float32], n_cells: int, m: int) -> NDArray[np.fl
     return np.ascontiguousarray(soa[:, np.linspace(0, n_cells - 1, m).astype(np.intp)])
 
 
-def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64) -> tuple[F64, F64]:
-    """Refine places (K, 3) of attitude R0 (3, 3) at once: each round moves every place to the best of the 3⁴
-    pattern (x, y, z, yaw) around it (itself included; the first on ties), steps and smoothing shrinking
-    (PATTERN_ROUNDS). Returns the positions (K, 3) and yaw offsets (K,) rad (the attitudes are Rz(yaw) R0)."""
+def attitudes(R0: F64, yaw: F64, tilt: F64) -> F64:
+    """Rz(yaw) · R0 · Ry(pitch) Rx(roll) for yaw offsets (K,) rad and body tilts (K, 2) rad (roll, pitch): (K, 3, 3)."""
+    return np.asarray(euler_to_matrix(0.0, 0.0, yaw) @ R0 @ euler_to_matrix(tilt[:, 0], tilt[:, 1], 0.0))
+
+
+def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64, moves: int = 1,
+                   tilt: bool = False) -> tuple[F64, F64]:
+    """Refine places (K, 3) of attitude R0 (3, 3) at once. Each round (PATTERN_ROUNDS: steps and smoothing
+    shrinking) moves every place to the best of the 3⁴ pattern (x, y, z, yaw) around it (itself included; the
+    first on ties), and again, up to `moves` times in all, while a move still gained (a place that starts more
+    than one step from the optimum reaches it in the round of that step instead of stopping one step short).
+    With tilt, each move is followed by one over roll and pitch (the 3² pattern of TILT_STEP × the yaw step,
+    about the body axes): the set's mean attitude is off by a few tenths of a degree while it converges, which
+    at 40 m range is decimetres, and the x/y optimum with it. Returns the positions (K, 3) and attitudes
+    (K, 3, 3) (see attitudes)."""
     k = len(pos)
-    pos, yaw = np.array(pos, float), np.zeros(k)
+    pos, yaw, rp = np.array(pos, float), np.zeros(k), np.zeros((k, 2))
     rows = np.arange(k)
     for sx, sz, sa, st, sr in PATTERN_ROUNDS:
-        step = _STENCIL * np.array([sx, sx, sz, sa])
-        p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
-        a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
         cells = resmoothed(soa, st, sr)
-        j = np.argmax(score(euler_to_matrix(0.0, 0.0, a) @ R0, p, cells, cells.shape[1]).reshape(k, len(step)), axis=1)
-        pos, yaw = p.reshape(k, -1, 3)[rows, j], a.reshape(k, -1)[rows, j]
-    return pos, yaw
+        step = _STENCIL * np.array([sx, sx, sz, sa])
+        for _ in range(moves):
+            p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
+            a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
+            v = score(attitudes(R0, a, np.repeat(rp, len(step), axis=0)), p, cells, cells.shape[1]).reshape(k, -1)
+            j = np.argmax(v, axis=1)
+            gained = v[rows, j] > v[:, _CENTRE]
+            pos, yaw = p.reshape(k, -1, 3)[rows, j], a.reshape(k, -1)[rows, j]
+            if tilt:
+                m = len(_TILT_STENCIL)
+                q = (rp[:, None, :] + TILT_STEP * sa * _TILT_STENCIL[None]).reshape(-1, 2)
+                w = score(attitudes(R0, np.repeat(yaw, m), q), np.repeat(pos, m, axis=0), cells,
+                          cells.shape[1]).reshape(k, -1)
+                i = np.argmax(w, axis=1)
+                gained |= w[rows, i] > w[:, _TILT_CENTRE]
+                rp = q.reshape(k, -1, 2)[rows, i]
+            if not gained.any():
+                break
+    return pos, attitudes(R0, yaw, rp)
 
 
 def refine_pose(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_map_base: F64,
-                cells: int) -> tuple[F64, float]:
-    """The pose (4, 4) the pattern search reaches from T_map_base (4, 4) on `cells` of the scan's cells (10, C),
-    and its gain: how much more of the scan (exact score on all n_cells cells, a fraction) it explains than
-    T_map_base does. Roll and pitch stay T_map_base's (the set's own are exact where the ground plane decides)."""
+                cells: int, moves: int = 1, tilt: bool = False) -> tuple[F64, float]:
+    """The pose (4, 4) the pattern search (moves, tilt: pattern_search) reaches from T_map_base (4, 4) on `cells`
+    of the scan's cells (10, C), and its gain: how much more of the scan (exact score on all n_cells cells, a
+    fraction) it explains than T_map_base does. Without tilt roll and pitch stay T_map_base's."""
     R0 = T_map_base[:3, :3]
-    pos, yaw = pattern_search(score, even_subset(soa, n_cells, cells), R0, T_map_base[None, :3, 3])
-    R = euler_to_matrix(0.0, 0.0, yaw) @ R0
+    pos, R = pattern_search(score, even_subset(soa, n_cells, cells), R0, T_map_base[None, :3, 3], moves, tilt)
     exact = resmoothed(soa[:, :n_cells], 0.0, 0.0)
     s = score(np.concatenate([R, R0[None]]), np.concatenate([pos, T_map_base[None, :3, 3]]), exact, n_cells)
     return make_transform(R[0], pos[0]), float(s[0] - s[1])
