@@ -301,6 +301,26 @@ def test_a_tight_cluster_5m_off_the_truth_is_found_out_and_lost(ndt_map: NdtMap,
     assert statuses(0.0) == ["localised"] * 8  # without the floor it is trusted throughout
 
 
+def test_the_reach_bound_keeps_a_tight_sets_published_pose_on_the_set(ndt_map: NdtMap, winter: Drive) -> None:
+    """Three moves a round reach 2.8 m: a tight set 5 m off the truth then publishes a pose pulled 2-3 m towards
+    the truth (a better place nearby), off its own set; with refine_reach_sigma the refined pose is published only
+    within 3 spreads (at least 0.5 m) of the mode's mean, so it stays on the set."""
+
+    def gaps(reach: float | None) -> list[float]:
+        cfg = MclConfig(init="pose", refine_moves=3, refine_reach_sigma=reach, localised_min_score=0.0)
+        mcl = NdtMcl(ndt_map, cfg, np.random.default_rng(40))
+        mcl.initialise_pose(side_offset(winter.T_map_base[40], 5.0))
+        out = []
+        for k in range(40, 48):
+            est = mcl.update(winter.scans[k], int(winter.stamps_ns[k]), winter.T_odom_base[k])
+            assert est.T_map_base is not None
+            out.append(float(np.linalg.norm(est.T_map_base[:3, 3] - mcl.t.mean(axis=0))))  # published vs its set
+        return out
+
+    assert max(gaps(None)) > 1.5
+    assert max(gaps(3.0)) <= 0.55  # the tight set's 3 spreads are under the 0.5 m floor (+ the set's own mean shift)
+
+
 def test_fixed_seeds_recover_from_a_wrong_tight_start(ndt_map: NdtMap, winter: Drive) -> None:
     """Started tight and 5 m off, `fixed` mode finds out, re-seeds and localises where the truth is."""
     rng = np.random.default_rng(21)

@@ -155,13 +155,13 @@ class MclConfig(ServiceConfig):
                     "while converging one fresh seed on a look-alike can be the heaviest particle and the "
                     "published estimate jumps there for an update though its mode holds little weight")
     refine_cells: int = Field(
-        default=256, ge=0,
+        default=128, ge=0,
         description="scan cells the estimate's refinement scores on (0: off): the published pose is the pose a "
                     "pattern search reaches from the mode's mean on the exact score (services.mcl.refine), the "
                     "set untouched. Why: while converging the mean sits 0.4-1 m off a right mode for the first "
                     "updates; refined it is mostly within 0.1 m (0.5 ms; bench/RESULTS.md, thirteenth session)")
     refine_moves: int = Field(
-        default=3, ge=1,
+        default=1, ge=1,
         description="moves the refinement's pattern search makes per round at most, while they gain "
                     "(services.mcl.refine.pattern_search). Why: one move per round reaches 0.93 m and stops a step "
                     "short of the optimum; on the campus's first 20 updates of 23 attempts the published pose's "
@@ -173,12 +173,13 @@ class MclConfig(ServiceConfig):
                     "axes) instead of keeping the mean's. Off: it explains more of the scan (the campus's exact "
                     "score 0.60 -> 0.67) but trades z for tilt on the yard's open ground, where 5 of 100 attempts "
                     "then declared `localised` later or not at all")
-    refine_reach_sigma: float = Field(
-        default=3.0, gt=0,
+    refine_reach_sigma: float | None = Field(
+        default=None, gt=0,
         description="publish the refined pose only within this many of the mode's spreads (1σ, largest axis; at "
-                    "least the search's first step, 0.5 m) of its mean: the search reaches 2.8 m, and a "
-                    "published pose that has left its own set (a tight wrong set, its refined pose pulled to a "
-                    "better place nearby) would carry the set's mode-keeping and look-alike moves with it")
+                    "least the search's first step, 0.5 m) of its mean (None: anywhere the search reaches, 0.93 m "
+                    "with one move a round, 2.8 m with three). With more moves a tight wrong set's published pose "
+                    "can leave its set for a better place nearby, and the look-alike check's rigid move carries "
+                    "the set by that gap (two tiny-world tests; 3 keeps the published pose on its set)")
     refine_min_gain: float = Field(
         default=0.02, ge=0,
         description="publish the refined pose only when it explains more than this fraction of the scan more "

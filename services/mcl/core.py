@@ -774,7 +774,8 @@ class NdtMcl:
             return mode, float("nan")
         T, gain = refine_pose(self._score, scan.soa, scan.n_cells, mode.T_map_base, cfg.refine_cells,
                               cfg.refine_moves, cfg.refine_tilt)
-        reach = max(PATTERN_ROUNDS[0][0], cfg.refine_reach_sigma * mode.spread_m)
+        reach = np.inf if cfg.refine_reach_sigma is None else max(PATTERN_ROUNDS[0][0],
+                                                                    cfg.refine_reach_sigma * mode.spread_m)
         if not gain > cfg.refine_min_gain or np.linalg.norm(T[:3, 3] - mode.T_map_base[:3, 3]) > reach:
             return mode, gain
         assert self._last_mode is not None  # _estimate set it
