@@ -166,7 +166,9 @@ class MclConfig(ServiceConfig):
                     "(services.mcl.refine.pattern_search). Why: one move per round reaches 0.93 m and stops a step "
                     "short of the optimum; on the campus's first 20 updates of 23 attempts the published pose's "
                     "median error fell 0.045 -> 0.037 m and the share over 0.75 m in the first 5 updates 10.4 -> "
-                    "4.3 % with 3 moves and 256 cells (bench/RESULTS.md, sixteenth session)")
+                    "4.3 % with 3 moves and 256 cells (bench/RESULTS.md, sixteenth session). 1 by default: with "
+                    "3 moves, 256 cells and refine_reach_sigma 3, the campus's 1 000 + 100 attempts held 94.3 % "
+                    "against 94.2 %, and one lock 0.8 m off was declared")
     refine_tilt: bool = Field(
         default=False,
         description="the refinement searches roll and pitch too (after each move, a 3x3 pattern about the body "
