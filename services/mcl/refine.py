@@ -64,8 +64,8 @@ def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64, 
     than one step from the optimum reaches it in the round of that step instead of stopping one step short).
     With tilt, each move is followed by one over roll and pitch (the 3² pattern of TILT_STEP × the yaw step,
     about the body axes): the set's mean attitude is off by a few tenths of a degree while it converges, which
-    at 40 m range is decimetres, and the x/y optimum with it. Returns the positions (K, 3) and attitudes
-    (K, 3, 3) (see attitudes)."""
+    at 40 m range is decimetres, and the x/y optimum with it (but on open ground it trades height for tilt:
+    MclConfig.refine_tilt is off). Returns the positions (K, 3) and attitudes (K, 3, 3) (see attitudes)."""
     k = len(pos)
     pos, yaw, rp = np.array(pos, float), np.zeros(k), np.zeros((k, 2))
     rows = np.arange(k)
