@@ -37,9 +37,16 @@ PATTERN_ROUNDS = ((0.5, 0.2, np.radians(2.0), 0.5, 0.03),
                   (0.25, 0.1, np.radians(1.0), 0.25, 0.015),
                   (0.12, 0.05, np.radians(0.5), 0.12, 0.008),
                   (0.06, 0.03, np.radians(0.25), 0.0, 0.0))
-_STENCIL = np.stack(np.meshgrid(*([np.array([-1.0, 0.0, 1.0])] * 4), indexing="ij"), -1).reshape(-1, 4)  # (81, 4)
-_TILT_STENCIL = np.stack(np.meshgrid(*([np.array([-1.0, 0.0, 1.0])] * 2), indexing="ij"), -1).reshape(-1, 2)  # (9, 2)
-_CENTRE, _TILT_CENTRE = 40, 4  # the stencils' zero steps
+
+
+def _stencil(dims: int) -> tuple[F64, int]:
+    """The pattern of steps -1, 0, 1 along each of dims axes (3^dims, dims) and the row of its zero step."""
+    s = np.stack(np.meshgrid(*([np.array([-1.0, 0.0, 1.0])] * dims), indexing="ij"), -1).reshape(-1, dims)
+    return s, int(np.flatnonzero(~s.any(axis=1))[0])
+
+
+_STENCIL, _CENTRE = _stencil(4)  # (81, 4): x, y, z, yaw
+_TILT_STENCIL, _TILT_CENTRE = _stencil(2)  # (9, 2): roll, pitch
 #: the roll/pitch step of a round (tilt), as a share of its yaw step: 0.5° in the first round, 0.06° in the last
 TILT_STEP = 0.25
 
@@ -51,9 +58,11 @@ def even_subset(soa: NDArray[np.float32], n_cells: int, m: int) -> NDArray[np.fl
     return np.ascontiguousarray(soa[:, np.linspace(0, n_cells - 1, m).astype(np.intp)])
 
 
-def attitudes(R0: F64, yaw: F64, tilt: F64) -> F64:
-    """Rz(yaw) · R0 · Ry(pitch) Rx(roll) for yaw offsets (K,) rad and body tilts (K, 2) rad (roll, pitch): (K, 3, 3)."""
-    return np.asarray(euler_to_matrix(0.0, 0.0, yaw) @ R0 @ euler_to_matrix(tilt[:, 0], tilt[:, 1], 0.0))
+def attitudes(R0: F64, yaw: F64, tilt: F64 | None = None) -> F64:
+    """Rz(yaw) · R0 · Ry(pitch) Rx(roll) for yaw offsets (K,) rad and body tilts (K, 2) rad (roll, pitch), or
+    Rz(yaw) · R0 without tilts: (K, 3, 3)."""
+    R = euler_to_matrix(0.0, 0.0, yaw) @ R0
+    return np.asarray(R if tilt is None else R @ euler_to_matrix(tilt[:, 0], tilt[:, 1], 0.0))
 
 
 def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64, moves: int = 1,
@@ -67,7 +76,9 @@ def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64, 
     at 40 m range is decimetres, and the x/y optimum with it (but on open ground it trades height for tilt:
     MclConfig.refine_tilt is off). Returns the positions (K, 3) and attitudes (K, 3, 3) (see attitudes)."""
     k = len(pos)
-    pos, yaw, rp = np.array(pos, float), np.zeros(k), np.zeros((k, 2))
+    # the tilts only where searched: the default search (every update's refinement, every look-alike check)
+    # builds no tilt matrices
+    pos, yaw, rp = np.array(pos, float), np.zeros(k), (np.zeros((k, 2)) if tilt else None)
     rows = np.arange(k)
     for sx, sz, sa, st, sr in PATTERN_ROUNDS:
         cells = resmoothed(soa, st, sr)
@@ -75,11 +86,12 @@ def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64, 
         for _ in range(moves):
             p = (pos[:, None, :] + step[None, :, :3]).reshape(-1, 3)
             a = (yaw[:, None] + step[None, :, 3]).reshape(-1)
-            v = score(attitudes(R0, a, np.repeat(rp, len(step), axis=0)), p, cells, cells.shape[1]).reshape(k, -1)
+            Ra = attitudes(R0, a, None if rp is None else np.repeat(rp, len(step), axis=0))
+            v = score(Ra, p, cells, cells.shape[1]).reshape(k, -1)
             j = np.argmax(v, axis=1)
             gained = v[rows, j] > v[:, _CENTRE]
             pos, yaw = p.reshape(k, -1, 3)[rows, j], a.reshape(k, -1)[rows, j]
-            if tilt:
+            if rp is not None:
                 m = len(_TILT_STENCIL)
                 q = (rp[:, None, :] + TILT_STEP * sa * _TILT_STENCIL[None]).reshape(-1, 2)
                 w = score(attitudes(R0, np.repeat(yaw, m), q), np.repeat(pos, m, axis=0), cells,
