@@ -560,6 +560,29 @@ def test_mode_keep_stays_with_the_heavier_mode_not_the_heaviest_particle(ndt_map
         assert abs(mode.T_map_base[0, 3] - expect_x) < 0.1, (keep, mode.T_map_base[:3, 3])
 
 
+def test_mode_switch_ratio_leaves_the_carried_mode_only_for_a_clearly_heavier_one(ndt_map: NdtMap) -> None:
+    """Two clusters, the last estimate's (carried by odometry) and one 20 m away. With ratio 1 the estimate takes
+    the heavier one, 0.6 against 0.4; with ratio 2 it stays until the other holds more than twice its weight."""
+    from services.mcl.core import WeighedSet
+
+    rng = np.random.default_rng(0)
+    n = 200
+    t = np.concatenate([rng.normal(0.0, 0.2, (n, 3)), rng.normal(0.0, 0.2, (n, 3)) + [20.0, 0.0, 0.0]])
+    R = np.repeat(np.eye(3)[None], 2 * n, axis=0)
+    w_first = np.concatenate([np.full(n, 0.9 / n), np.full(n, 0.1 / n)])  # the first estimate: the near cluster
+
+    def second_x(ratio: float, far_weight: float) -> float:
+        mcl = NdtMcl(ndt_map, MclConfig(init="fixed", mode_switch_ratio=ratio), np.random.default_rng(0))
+        mcl._estimate(WeighedSet(R, t, w_first, float(n), 0.7, 0, False), np.eye(4), mcl._carried_last_mode(np.eye(4)))
+        w = np.concatenate([np.full(n, (1.0 - far_weight) / n), np.full(n, far_weight / n)])
+        mode = mcl._estimate(WeighedSet(R, t, w, float(n), 0.7, 0, False), np.eye(4), mcl._carried_last_mode(np.eye(4)))
+        return float(mode.T_map_base[0, 3])
+
+    assert abs(second_x(1.0, 0.6) - 20.0) < 0.1
+    assert abs(second_x(2.0, 0.6)) < 0.1
+    assert abs(second_x(2.0, 0.7) - 20.0) < 0.1  # 0.7 > 2 x 0.3
+
+
 def test_prior_keep_loses_a_lock_on_a_look_alike_system_1_disagrees_with(ndt_map: NdtMap, winter: Drive) -> None:
     """Started `localised` on the look-alike 20 m behind the truth (score floor off): without prior_keep the
     wrong lock is kept throughout; with it System 1's disagreement grows as priors accumulate and makes it

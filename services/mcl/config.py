@@ -154,6 +154,13 @@ class MclConfig(ServiceConfig):
                     "last estimate carried by odometry (False: the heaviest particle's, the original rule). Why: "
                     "while converging one fresh seed on a look-alike can be the heaviest particle and the "
                     "published estimate jumps there for an update though its mode holds little weight")
+    mode_switch_ratio: float = Field(
+        default=2.0, ge=1,
+        description="with mode_keep, the estimate leaves the carried mode only for a mode holding more than this "
+                    "many times its weight (1: the heavier of the two). Why: while a set converges its modes "
+                    "hold 5-30 % each, and the published pose hopped to whichever led by a hair, across the "
+                    "0.75 m success radius; at 2 the campus's 1 000 attempts held 94.2 -> 94.8 %, success and "
+                    "`localised` unchanged (bench/RESULTS.md, seventeenth session)")
     refine_cells: int = Field(
         default=128, ge=0,
         description="scan cells the estimate's refinement scores on (0: off): the published pose is the pose a "

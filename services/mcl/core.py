@@ -79,8 +79,9 @@ bench/RESULTS.md; each an MclConfig option):
   passes too); a candidate that stays below it is dropped quietly (`converging`, re-seeded);
 - a lower floor to keep than to declare (lost_min_score): a right lock on a route the map saw only in part
   scores 0.40-0.46 exact, under the declaring floor; the kidnap is the relative fall's job;
-- mode_keep: the estimate follows the heavier of the heaviest particle's mode and the last estimate's mode
-  carried by odometry, so one fresh seed on a look-alike does not move the published pose for an update;
+- mode_keep: the estimate follows the last estimate's mode carried by odometry unless the heaviest particle's
+  mode holds more than mode_switch_ratio (2) times its weight, so one fresh seed on a look-alike does not move
+  the published pose for an update, nor does a mode that leads a converging set by a hair;
 - the look-alike check (lookalike, services.mcl.lookalike): the update that would declare `localised` first
   searches within 50 m of the lock for a place that explains the same scan better; if one does by more than
   the margin, nothing is declared and the set moves there rigidly (it converges on and is tested again); if
@@ -752,14 +753,16 @@ class NdtMcl:
         return np.asarray(T_last @ np.linalg.inv(odom_last) @ T_odom)
 
     def _estimate(self, s: WeighedSet, T_odom: F64, carried: F64 | None) -> ModeEstimate:
-        """5. The estimate: weighted mean and 6x6 covariance of the dominant mode (mode_keep: the heavier of the
-        mode at the heaviest particle and the mode at `carried`, the last estimate carried by odometry)."""
+        """5. The estimate: weighted mean and 6x6 covariance of the dominant mode (mode_keep: the mode at
+        `carried`, the last estimate carried by odometry, unless the mode at the heaviest particle holds more than
+        mode_switch_ratio times its weight)."""
         mode = dominant_mode(s.t, s.w, self.cfg.mode_radius_m)
         weight = float(s.w[mode].sum())
         if self.cfg.mode_keep and carried is not None:
             kept = dominant_mode(s.t, s.w, self.cfg.mode_radius_m, start_xy=carried[:2, 3])
-            if float(s.w[kept].sum()) > weight:
-                mode, weight = kept, float(s.w[kept].sum())
+            kept_weight = float(s.w[kept].sum())
+            if kept_weight * self.cfg.mode_switch_ratio > weight:
+                mode, weight = kept, kept_weight
         T, cov = weighted_pose_stats(s.R[mode], s.t[mode], s.w[mode] / weight)
         self._last_mode = (T, T_odom)
         spread = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
