@@ -158,7 +158,7 @@ class MclConfig(ServiceConfig):
         default=2.0, ge=1,
         description="with mode_keep, the estimate leaves the carried mode only for a mode holding more than this "
                     "many times its weight (1: the heavier of the two). Why: while a set converges its modes "
-                    "hold 5-30 % each, and the published pose hopped to whichever led by a hair, across the "
+                    "hold 4-33 % each, and the published pose hopped to whichever led by a hair, across the "
                     "0.75 m success radius; at 2 the campus's 1 000 attempts held 94.2 -> 94.8 %, success and "
                     "`localised` unchanged (bench/RESULTS.md, seventeenth session)")
     refine_cells: int = Field(
