@@ -176,6 +176,15 @@ class NdtMap:
         arrays["explored_positions"] = np.ascontiguousarray(self.explored_positions, np.float64)
         return arrays
 
+    def content_sha256(self) -> str:
+        """One SHA-256 of what the map holds (world, NdtMapConfig, every array), not of when or from where
+        it was made: two builds of the same data are equal by it though their files' bytes differ (the
+        header's created_utc and the data folder it was built from)."""
+        h = hashlib.sha256(json.dumps([self.world_id, self.build_config.get("map")], sort_keys=True).encode())
+        for name, a in sorted(self._arrays().items()):
+            h.update(f"{name}:{_digest(a)}".encode())
+        return h.hexdigest()
+
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the map atomically (temporary file, then rename). Returns the path."""
         p = Path(path)

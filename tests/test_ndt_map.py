@@ -107,6 +107,23 @@ def test_save_load_roundtrip_and_grid_lookup(tmp_path: Path) -> None:
     assert lv.index.lookup(far[None])[0] == -1
 
 
+def test_content_digest_ignores_the_build_time_and_sees_every_array_and_the_world(tmp_path: Path) -> None:
+    m = small_map()
+    a = NdtMap.load(m.save(tmp_path / "a.npz"))
+    elsewhere = {**m.build_config, "data": "/another/folder"}
+    later = NdtMap(m.levels, m.explored_positions, m.world_id, elsewhere, "2030-01-01T00:00:00+00:00")
+    b = NdtMap.load(later.save(tmp_path / "b.npz"))
+    assert (tmp_path / "a.npz").read_bytes() != (tmp_path / "b.npz").read_bytes()
+    assert a.content_sha256() == b.content_sha256() == m.content_sha256()
+    moved = m.explored_positions.copy()
+    moved[0, 0] += 1e-9
+    assert NdtMap(m.levels, moved, m.world_id, m.build_config).content_sha256() != m.content_sha256()
+    assert NdtMap(m.levels, m.explored_positions, "test:0001", m.build_config).content_sha256() != m.content_sha256()
+    assert small_map((1.0,)).content_sha256() != m.content_sha256()
+    other_config = {**m.build_config, "map": {**m.build_config["map"], "min_points": 7}}
+    assert NdtMap(m.levels, m.explored_positions, m.world_id, other_config).content_sha256() != m.content_sha256()
+
+
 def _rewrite(src: Path, dst: Path, edit: Callable[[Arrays], None]) -> None:
     with np.load(src) as z:
         arrays = {k: z[k] for k in z.files}

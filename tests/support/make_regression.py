@@ -26,6 +26,10 @@ What it writes, beside a sidecar .json per file saying how the file was made:
   System 1's and System 2's own. Made alone (the committed map kept as it is) by
   `python -m tests.support.make_regression --only tiny_gp_kidnap`.
 
+The committed map and model are kept where the ones this run would write hold the same (the map's cells by
+NdtMap.content_sha256; the model when the sidecar says it was trained for this plan and its checksum holds;
+`--retrain-model` trains it anyway): after a filter change only the recordings and sidecars change.
+
 Each recording is what `hyloc record` captured while `hyloc mcl` ran: the inputs as received and the outputs
 (mcl/pose). tests/integration/test_regression.py replays the inputs through a fresh `hyloc mcl` with the
 committed map and compares the poses. Re-run this after an intentional change of the filter (with the
@@ -362,9 +366,30 @@ def train_gp_model(root: Path, world_id: str, out: Path) -> dict[str, object]:
             "made_by": "tests.support.make_regression.train_gp_model (tests.test_gp_synth.tiny_config)"}
 
 
-def make_gp_kidnap(root: Path, work: Path, common: dict[str, object], world_id: str) -> None:
-    """The System 1 in the loop recording (module docstring): its model, its input, the run."""
-    model = train_gp_model(root, world_id, GP_MODEL)
+def committed_gp_model(world_id: str) -> dict[str, object] | None:
+    """The committed model's entry of the last sidecar when it is still the model this plan would train (the
+    same world, training and BEV config, the file's checksum): retraining it would only churn the file's
+    bytes in git's history. None when it must be trained."""
+    from tests.test_gp_synth import BEV
+
+    try:
+        model = json.loads(GP_KIDNAP.sidecar.read_text())["model"]
+    except (OSError, ValueError, KeyError):
+        return None
+    same = (model.get("world_id") == world_id and model.get("train_config") == GP_TRAIN
+            and model.get("bev_config") == json.loads(BEV.model_dump_json())
+            and GP_MODEL.exists() and model.get("sha256") == sha256_file(GP_MODEL))
+    return dict(model) if same else None
+
+
+def make_gp_kidnap(root: Path, work: Path, common: dict[str, object], world_id: str, retrain: bool) -> None:
+    """The System 1 in the loop recording (module docstring): its model (the committed one unless it is
+    stale or `retrain`), its input, the run."""
+    model = None if retrain else committed_gp_model(world_id)
+    if model is None:
+        model = train_gp_model(root, world_id, GP_MODEL)
+    else:
+        print(f"kept {GP_MODEL}: trained for this plan already (--retrain-model trains it again)")
     inp = work / "gp_kidnap_input.mcap"
     plan = write_pipeline_input(NcltSession.open(root, SESSION), inp)
     mcl_args = ["--init", "gp", "--seed", str(GP_FILTER_RNG)]
@@ -402,6 +427,11 @@ def finish(reg: Regression, meta: dict[str, object]) -> None:
           f"{status_runs(statuses)}) and {reg.sidecar.name}")
 
 
+def same_map_content(built: Path, committed: Path) -> bool:
+    """Whether the committed map file holds what the one built now holds (NdtMap.content_sha256)."""
+    return committed.exists() and NdtMap.load(built).content_sha256() == NdtMap.load(committed).content_sha256()
+
+
 def make_map(work: Path) -> tuple[Path, dict[str, object]]:
     sim_built = not (work / ".complete").exists()  # make_tiny_sim reuses a finished work folder
     tiny = make_tiny_sim(work)
@@ -410,16 +440,19 @@ def make_map(work: Path) -> tuple[Path, dict[str, object]]:
         raise SystemExit(f"{tiny.map_path}: {size / 1e6:.2f} MB, over the {MAP_MAX_BYTES / 1e6} MB committed maps "
                          f"may take; build it from fewer sessions or coarser cells")
     DIR.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(tiny.map_path, MAP)
+    kept = same_map_content(tiny.map_path, MAP)
+    if not kept:  # an equal map has other bytes (its header's time and data folder): copying it would churn git
+        shutil.copyfile(tiny.map_path, MAP)
     m = NdtMap.load(MAP)
-    meta = {"file": MAP.name, "sha256": sha256_file(MAP), "world_id": m.world_id, "bytes": size,
+    meta = {"file": MAP.name, "sha256": sha256_file(MAP), "world_id": m.world_id, "bytes": MAP.stat().st_size,
             "built_this_run": sim_built,
             "cells": len(m.fine), "resolution_m": m.fine.resolution,
             "made_by": "tests.mcl_fixtures.make_tiny_sim: hyloc sim --preset tiny --seed 0 "
                        f"--config {json.dumps(SIM_CONFIG)} --sessions {' '.join(SIM_TRAIN + SIM_TEST)}; "
                        f"hyloc map build --split train {list(SIM_TRAIN)}"}
     (DIR / "tiny_map.json").write_text(json.dumps({**meta, "command": COMMAND}, indent=2) + "\n")
-    print(f"wrote {MAP} ({size / 1e6:.2f} MB, world {m.world_id})")
+    print(f"{'kept' if kept else 'wrote'} {MAP} ({MAP.stat().st_size / 1e6:.2f} MB, world {m.world_id})"
+          + (": the map built now holds the same" if kept else ""))
     return tiny.root, meta
 
 
@@ -428,6 +461,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--work", type=Path, help="work folder for the simulated world (default: a fresh temporary one)")
     p.add_argument("--only", choices=[GP_KIDNAP.name],
                    help="make this recording alone, with the committed map as it is (the others untouched)")
+    p.add_argument("--retrain-model", action="store_true",
+                   help=f"train {GP_MODEL.name} again even where the committed one fits the plan")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="hyloc_regression_") as tmp:
         work = args.work or Path(tmp)
@@ -443,7 +478,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.only is None:
             make_pose(root, work, common)
             make_kidnap(root, work, common, str(map_meta["world_id"]))
-        make_gp_kidnap(root, work, common, str(map_meta["world_id"]))
+        make_gp_kidnap(root, work, common, str(map_meta["world_id"]), args.retrain_model)
     return 0
 
 
