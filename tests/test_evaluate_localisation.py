@@ -390,6 +390,21 @@ def test_the_plan_has_room_and_depends_on_the_seed_only() -> None:
     assert all(t.seed == (7, t.index) for t in tasks)
 
 
+def test_a_filter_seed_draws_the_same_attempts_particles_again() -> None:
+    from services.evaluate.config import LocalisationEvalConfig
+
+    base = LocalisationEvalConfig(seed=7)
+    again = LocalisationEvalConfig(seed=7, filter_seed=3)
+    assert base.filters_seed == 7 and again.filters_seed == 3
+    lengths = {"2012-02-12": 400}
+    positions = {"2012-02-12": np.cumsum(np.full((400, 3), 0.3), axis=0)}
+    plan = plan_attempts(lengths, positions, 20, 2, 9, 150, 70, 5.0, seed=base.seed)  # the plan: base seed alone
+    first, second = tasks_of(plan, ["gp"], {}, base.filters_seed), tasks_of(plan, ["gp"], {}, again.filters_seed)
+    assert [(t.index, t.session, t.start, t.kidnap) for t in first] == [(t.index, t.session, t.start, t.kidnap)
+                                                                        for t in second]
+    assert all(a.seed == (7, a.index) and b.seed == (3, b.index) for a, b in zip(first, second, strict=True))
+
+
 def test_sc_without_bench_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
     import importlib
 

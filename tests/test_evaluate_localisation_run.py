@@ -191,6 +191,40 @@ def test_the_command_writes_table2(two_runs: tuple[Path, Path], tiny: TinySim) -
     assert doc["config"]["world_id"] == world_id(tiny.root, load_split(tiny.split))
 
 
+def test_a_filter_seed_runs_the_same_attempts_with_other_draws(two_runs: tuple[Path, Path], tiny: TinySim,
+                                                              model: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--filter-seed: the base seed's attempts (same starts, kidnaps), each filter's generator from (filter
+    seed, attempt) (test_one_attempt_is_deterministic_for_a_seed: another seed, other errors); the base seed
+    itself as the filter seed gives the default run exactly."""
+    import services.evaluate.localisation as loc
+
+    real_run_task, specs = loc.run_task, []
+
+    def recorded(spec: Any, max_updates: int) -> Any:
+        specs.append(spec)
+        return real_run_task(spec, max_updates)
+
+    monkeypatch.setattr(loc, "run_task", recorded)
+    rows = {}
+    for fs in ("4", "9"):
+        out = two_runs[0].parent / f"filter_seed{fs}"
+        assert evaluate_main(["localisation", "--data", str(tiny.root), "--split", str(tiny.split), "--map",
+                              str(tiny.map_path), "--model", str(model), "--methods", "gp", "--attempts", "3",
+                              "--max-updates", "6", "--kidnaps", "1", "--kidnap-after", "3", "--seed", "4",
+                              "--filter-seed", fs, "-o", str(out), "--no-progress"]) == 0
+        lines = [json.loads(x) for x in (out / "attempts.jsonl").read_text().splitlines()]
+        rows[fs] = [strip_timings(r) for r in lines]
+    default = [strip_timings(json.loads(x)) for x in (two_runs[0] / "attempts.jsonl").read_text().splitlines()]
+    assert rows["4"] == [r for r in default if r["method"] == "gp"]
+    first, again = specs[:4], specs[4:]
+    assert [(s.index, s.session, s.start, s.kidnap) for s in again] == [(s.index, s.session, s.start, s.kidnap)
+                                                                        for s in first]
+    assert [s.seed for s in first] == [(4, i) for i in range(4)] and [s.seed for s in again] == [(9, i)
+                                                                                                for i in range(4)]
+    assert "filter seed 9" in (out / "table2.md").read_text()
+    assert json.loads((out / "table2.json").read_text())["config"]["evaluate"]["filter_seed"] == 9
+
+
 def test_an_interrupted_run_resumes_to_the_same_table(two_runs: tuple[Path, Path], tiny: TinySim, model: Path,
                                                       monkeypatch: pytest.MonkeyPatch,
                                                       capsys: pytest.CaptureFixture[str]) -> None:

@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("-o", "--out", metavar="OUTDIR", help="output folder")
     loc.add_argument("--workers", type=int, metavar="W", help="worker processes (default 1)")
     loc.add_argument("--seed", type=int, metavar="S", help="base seed (default 0)")
+    loc.add_argument("--filter-seed", type=int, metavar="S",
+                     help="the filters' particle draws from S instead of the base seed: the same attempts drawn "
+                          "again, to see how much the figures (false `localised` most) owe to the draw")
     loc.add_argument("--max-updates", type=int, metavar="U", help="updates per attempt (default 140)")
     loc.add_argument("--kidnaps", type=int, metavar="N", help="extra attempts with a kidnap (default 0)")
     loc.add_argument("--kidnap-after", type=int, metavar="U", help="updates before the kidnap's jump (default 70)")
@@ -195,8 +198,8 @@ def _localisation(args: argparse.Namespace) -> int:
 
     overrides = {k: getattr(args, k) for k in ("data", "split", "map", "model", "methods", "attempts",
                                                 "uniform_attempts", "method_attempts", "out", "workers", "seed",
-                                                "max_updates", "kidnaps", "kidnap_after", "progress", "resume",
-                                                "budget_minutes", "turned_choice")}
+                                                "filter_seed", "max_updates", "kidnaps", "kidnap_after", "progress",
+                                                "resume", "budget_minutes", "turned_choice")}
     cfg = resolve_config(LocalisationEvalConfig, args, overrides)
     if maybe_dump(cfg, args):
         return 0

@@ -59,6 +59,10 @@ class LocalisationEvalConfig(ServiceConfig):
     kidnap_min_jump_m: float = Field(20.0, ge=0, description="the jump lands at least this far from where it left")
     workers: int = Field(1, ge=1, description="worker processes (spawned; results do not depend on the count)")
     seed: int = Field(0, description="base seed: start frames, kidnaps and each attempt's filter generator")
+    filter_seed: int | None = Field(
+        None, description="the filters' generators from (this, attempt index) instead of the base seed: the same "
+                          "attempts with other particle draws, to see how much a figure owes to the draw "
+                          "(null: the base seed)")
     filter: MclConfig = Field(default_factory=MclConfig, description="the filter (init is set per method)")
     sc: dict[str, Any] = Field(default_factory=dict,
                                description="ScanContextConfig overrides for method sc (bench/scancontext.py)")
@@ -84,6 +88,11 @@ class LocalisationEvalConfig(ServiceConfig):
         if u is not None and self.uniform_attempts is not None and u != self.uniform_attempts:
             raise ValueError(f"uniform_attempts {self.uniform_attempts} and method_attempts.uniform {u} disagree")
         return self
+
+    @property
+    def filters_seed(self) -> int:
+        """The seed of the attempts' filter generators (filter_seed, else the base seed)."""
+        return self.seed if self.filter_seed is None else self.filter_seed
 
     def attempt_limits(self) -> dict[str, int]:
         """Method -> how many of the first normal attempts it runs (methods absent run all of them)."""

@@ -5,7 +5,8 @@
   optionally only the first N); optional kidnap attempts come after them (their own starts; the jump lands
   uniformly in the session, at least kidnap_min_jump_m from where it left), run by every method but `uniform`
   and reported apart from the Table II rates. The plan is drawn from the base seed alone; attempt i's filter
-  generator from (base seed, i): results do not depend on the worker count or the order of completion.
+  generator from (base seed, i), or (filter_seed, i): the same attempts with other particle draws; results do
+  not depend on the worker count or the order of completion.
 - Workers: spawned processes (never forked: torch and numba start threads), each loading the map, the model
   (and the Scan Context database) once; torch and numba on one thread, so the CPU time of an attempt is that
   of one core (time.thread_time).
@@ -416,6 +417,10 @@ def table2_markdown(doc: dict[str, Any]) -> str:
              f"Success: 3D position error < {SUCCESS_M} m within {cfg['evaluate']['max_updates']} updates; held: "
              f"it stays < {SUCCESS_M} m for the next {HELD_UPDATES}. Times: CPU seconds (one thread) of BEV + seed "
              "+ MCL from the start to the first success, over the successes. [lo, hi]: Wilson 95 % interval.", ""]
+    ev = cfg["evaluate"]
+    if ev.get("filter_seed") is not None:
+        lines += [f"Attempts of base seed {ev['seed']}, their filters' particles drawn from filter seed "
+                  f"{ev['filter_seed']}.", ""]
     if "partial" in doc:
         p = doc["partial"]
         lines += [f"**Partial run**: the time budget ran out after {p['runs_done']} of {p['runs_planned']} runs "
@@ -520,7 +525,7 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
                          k - 1, after, cfg.kidnap_after, cfg.kidnap_min_jump_m, cfg.seed)
     del sessions
     limits: dict[str, int] = {m: n for m, n in cfg.attempt_limits().items() if m in cfg.methods}
-    tasks = tasks_of(plan, cfg.methods, limits, cfg.seed)
+    tasks = tasks_of(plan, cfg.methods, limits, cfg.filters_seed)
     # the journal first: one of another run is refused before minutes of Scan Context database are built
     out = Path(cfg.out)
     fp = fingerprint(cfg.model_dump(mode="json"), world, cfg.map, cfg.model if needs_model else None)
