@@ -58,7 +58,8 @@ class LocalisationEvalConfig(ServiceConfig):
     kidnap_after: int = Field(70, ge=1, description="updates before the kidnap's jump")
     kidnap_min_jump_m: float = Field(20.0, ge=0, description="the jump lands at least this far from where it left")
     workers: int = Field(1, ge=1, description="worker processes (spawned; results do not depend on the count)")
-    seed: int = Field(0, description="base seed: start frames, kidnaps and each attempt's filter generator")
+    seed: int = Field(0, description="base seed: start frames, kidnaps and (unless filter_seed) each attempt's "
+                                     "filter generator")
     filter_seed: int | None = Field(
         None, description="the filters' generators from (this, attempt index) instead of the base seed: the same "
                           "attempts with other particle draws, to see how much a figure owes to the draw "
