@@ -64,6 +64,19 @@ def test_one_attempt_is_deterministic_for_a_seed(tiny: TinySim, runner: AttemptR
     assert not np.array_equal(a.error_m, other.error_m)  # the seed is what drives the filter's randomness
 
 
+def test_an_observer_sees_every_update_of_the_attempt(tiny: TinySim, runner: AttemptRunner) -> None:
+    frames = SessionFrames(str(tiny.root), SESSION)
+    spec = AttemptSpec(0, SESSION, 40, "gp", (5, 0))
+    views: list[Any] = []
+    rows = runner.run(spec, frames, 10, observe=views.append)
+    assert [v.n for v in views] == list(range(len(rows.error_m))) and [v.frame for v in views] == rows.frame.tolist()
+    assert [v.estimate.status for v in views] == list(rows.status)
+    errors = [np.linalg.norm(v.estimate.T_map_base[:3, 3] - v.truth[:3, 3]) for v in views]
+    np.testing.assert_allclose(errors, rows.error_m)
+    again = runner.run(spec, frames, 10)  # observing changes nothing
+    np.testing.assert_array_equal(again.error_m, rows.error_m)
+
+
 def test_cpu_time_is_the_sum_of_the_update_times(tiny: TinySim, tmp_path: Path, model: Path) -> None:
     """The clock is read around each update (BEV + seed + MCL) and nowhere else; the attempt's time is their sum."""
     reads: list[float] = []
@@ -223,6 +236,28 @@ def test_a_filter_seed_runs_the_same_attempts_with_other_draws(two_runs: tuple[P
                                                                                                 for i in range(4)]
     assert "filter seed 9" in (out / "table2.md").read_text()
     assert json.loads((out / "table2.json").read_text())["config"]["evaluate"]["filter_seed"] == 9
+
+
+def test_trace_attempt_reruns_an_attempt_of_a_run(two_runs: tuple[Path, Path],
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """bench/trace_attempt.py on a finished run: the same attempts (start, outcome) as the run's, one line per
+    update of each."""
+    from bench.trace_attempt import main as trace_main
+
+    out = two_runs[0]
+    rows = {(r["method"], r["index"]): r for r in map(json.loads, (out / "attempts.jsonl").read_text().splitlines())}
+    capsys.readouterr()
+    assert trace_main([str(out), "0,3", "--method", "gp"]) == 0
+    text = capsys.readouterr().out
+    heads = [ln for ln in text.splitlines() if ln.startswith("== attempt")]
+    assert len(heads) == 2
+    for head, i in zip(heads, (0, 3), strict=True):
+        r = rows["gp", i]
+        assert head.startswith(f"== attempt {i} {r['session']} start {r['start']} gp: success {r['success']} "
+                               f"held {r['held']} updates to success {r['updates_to_success']}, to localised "
+                               f"{r['updates_to_localised']}, false localised {r['false_localised']}"), head
+    updates = [ln for ln in text.splitlines() if ln.lstrip().split(" ")[0].isdigit()]
+    assert len(updates) >= 2 * 6 and all("|" in ln for ln in updates)
 
 
 def test_an_interrupted_run_resumes_to_the_same_table(two_runs: tuple[Path, Path], tiny: TinySim, model: Path,

@@ -38,7 +38,7 @@ from services.bev.config import BevConfig
 from services.bev.core import BevAccumulator
 from services.gp.serve import SeedFields, SeedPredictor
 from services.mcl.config import MclConfig
-from services.mcl.core import NdtMcl
+from services.mcl.core import Estimate, NdtMcl
 from services.mcl.seeding import PosePrior
 from services.replayer.kidnap import Jump, PlayedSequence, play_sequence
 
@@ -159,6 +159,20 @@ def prior_of(f: SeedFields) -> PosePrior:
     return PosePrior.of_components(f.components, f.source_stamp_ns, f.orientation_cov)
 
 
+@dataclass(frozen=True)
+class UpdateView:
+    """One update of an attempt as an observer sees it: its number n (0 = the first), the session frame, the
+    filter's estimate, this scan's System 1 / Scan Context prior (None: none), the filter itself (its set after
+    the update) and the ground truth T_map_base (4, 4)."""
+
+    n: int
+    frame: int
+    estimate: Estimate
+    prior: PosePrior | None
+    filter: NdtMcl
+    truth: F64
+
+
 class AttemptRunner:
     """The systems of one worker, loaded once, and `run(spec, frames, max_updates)` for each attempt.
 
@@ -194,7 +208,9 @@ class AttemptRunner:
         for m in methods:  # (uniform alone: its kernels are the same, and its attempts last minutes)
             self.run(AttemptSpec(-1, "warm-up", start, m, (0,)), frames, 1)
 
-    def run(self, spec: AttemptSpec, frames: Frames, max_updates: int) -> AttemptRows:
+    def run(self, spec: AttemptSpec, frames: Frames, max_updates: int,
+            observe: Callable[[UpdateView], None] | None = None) -> AttemptRows:
+        """The attempt's rows; `observe`, when given, sees every update as it happens (bench/trace_attempt.py)."""
         if spec.method not in METHODS:
             raise AttemptError(f"attempt {spec.index}: method {spec.method!r} is not one of {', '.join(METHODS)}")
         uses_bev = spec.method in SYSTEM1_METHODS
@@ -237,6 +253,8 @@ class AttemptRunner:
             e = float("inf") if est.T_map_base is None else float(np.linalg.norm(est.T_map_base[:3, 3] - G[:3, 3]))
             err.append(e)
             status.append(est.status)
+            if observe is not None:
+                observe(UpdateView(n, int(seq[m]), est, prior, mcl, G))
             seg_end = spec.kidnap.after if spec.kidnap is not None else max_updates
             if first_success is None and e < SUCCESS_M and n < min(seg_end, max_updates):
                 first_success = n

@@ -131,6 +131,19 @@ def tasks_of(plan: Sequence[Planned], methods: Sequence[str], limits: Mapping[st
 # ---------------------------------------------------------------------------------------------- workers
 
 
+def planned_tasks(cfg: LocalisationEvalConfig, sessions: Mapping[str, SessionFrames], k: int
+                  ) -> tuple[list[Planned], list[AttemptSpec]]:
+    """The run's plan (from the base seed) and its tasks (seeded by cfg.filters_seed) over the test sessions,
+    with room for System 1's k−1 BEV scans before each start."""
+    if cfg.kidnaps and not cfg.kidnap_after < cfg.max_updates:
+        raise ConfigError(f"kidnap_after {cfg.kidnap_after}: expected fewer than max_updates {cfg.max_updates}")
+    plan = plan_attempts({d: len(s.stamps_ns) for d, s in sessions.items()},
+                         {d: s.T_map_base[:, :3, 3] for d, s in sessions.items()}, cfg.attempts, cfg.kidnaps,
+                         k - 1, cfg.max_updates + HELD_UPDATES, cfg.kidnap_after, cfg.kidnap_min_jump_m, cfg.seed)
+    limits: dict[str, int] = {m: n for m, n in cfg.attempt_limits().items() if m in cfg.methods}
+    return plan, tasks_of(plan, cfg.methods, limits, cfg.filters_seed)
+
+
 class SessionFrames:
     """A test session as the attempt's Frames (common.nclt.NcltSession, scans decoded on demand)."""
 
@@ -169,6 +182,14 @@ _PARENT: int | None = None  # a pool worker's parent pid (init_pool_worker); Non
 def init_worker(setup: WorkerSetup) -> None:
     """Load the systems once per process, all on one thread (the CPU-time figure is one core's)."""
     global _RUNNER, _DATA
+    _RUNNER = make_runner(setup)
+    _DATA = setup.data
+    _SESSIONS.clear()
+
+
+def make_runner(setup: WorkerSetup) -> AttemptRunner:
+    """The systems of a setup loaded (map, filter config, System 1, the Scan Context retriever), torch, BLAS and
+    numba on one thread."""
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -196,10 +217,8 @@ def init_worker(setup: WorkerSetup) -> None:
             multi = SeedPredictor(net, meta, setup.model_path,
                                   multimodal=MultimodalConfig.model_validate_json(setup.components_json),
                                   bank=bank, turned_choice=setup.turned_choice)
-    _RUNNER = AttemptRunner(NdtMap.load(setup.map_path), MclConfig.model_validate_json(setup.filter_json),
-                            predictor, bev, setup.retriever, multi_predictor=multi)
-    _DATA = setup.data
-    _SESSIONS.clear()
+    return AttemptRunner(NdtMap.load(setup.map_path), MclConfig.model_validate_json(setup.filter_json),
+                         predictor, bev, setup.retriever, multi_predictor=multi)
 
 
 def init_pool_worker(setup: WorkerSetup) -> None:
@@ -516,16 +535,8 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
         if any(m.endswith("_multi") for m in cfg.methods) and bank is None:
             raise ModelError(f"{cfg.model}: methods gp_multi and fixed_multi need the model's place bank, and it has "
                              f"none (add one: hyloc gp bank --model {cfg.model} --data DIR)")
-    sessions = {d: SessionFrames(cfg.data, d) for d in split.test}
-    after = cfg.max_updates + HELD_UPDATES
-    if cfg.kidnaps and not cfg.kidnap_after < cfg.max_updates:
-        raise ConfigError(f"kidnap_after {cfg.kidnap_after}: expected fewer than max_updates {cfg.max_updates}")
-    plan = plan_attempts({d: len(s.stamps_ns) for d, s in sessions.items()},
-                         {d: s.T_map_base[:, :3, 3] for d, s in sessions.items()}, cfg.attempts, cfg.kidnaps,
-                         k - 1, after, cfg.kidnap_after, cfg.kidnap_min_jump_m, cfg.seed)
-    del sessions
+    plan, tasks = planned_tasks(cfg, {d: SessionFrames(cfg.data, d) for d in split.test}, k)
     limits: dict[str, int] = {m: n for m, n in cfg.attempt_limits().items() if m in cfg.methods}
-    tasks = tasks_of(plan, cfg.methods, limits, cfg.filters_seed)
     # the journal first: one of another run is refused before minutes of Scan Context database are built
     out = Path(cfg.out)
     fp = fingerprint(cfg.model_dump(mode="json"), world, cfg.map, cfg.model if needs_model else None)
