@@ -9,7 +9,8 @@ as in that run (`--filter-seed`: as `evaluate --filter-seed` draws it; `--config
 MclConfig overrides on top of the run's), re-run in this process, and printed per update:
 
     n  frame  error (m)  dx dy dz (m)  yaw error (°)  status  spread (m)  yaw spread (°)  mode weight  score
-    prior offset (σ)  seeds  | set share: in the mode's 1.5 m, within --far-m of it, beyond
+    prior offset (σ)  seeds  | set share: within mode_radius_m (1.5 m) of the published pose, within --far-m
+    of it, beyond
 
 The set shares are of the particles after the update's resampling (so in proportion to their weights): where a
 converging set's weight sits that is not in the published mode (bench/RESULTS.md, eighteenth session). The first
