@@ -24,13 +24,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.gp_checkpoint import load_checkpoint
+from common.config import deep_update
+from common.geometry import matrix_to_euler
 from common.splits import load_split
 from services.evaluate.attempt import UpdateView, outcome
 from services.evaluate.config import LocalisationEvalConfig
@@ -41,19 +41,6 @@ from services.evaluate.localisation import (
     planned_tasks,
 )
 from services.mcl.config import MclConfig
-
-
-def merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """base with over's keys replaced, nested dicts merged (a config override)."""
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def yaw_error_deg(T: np.ndarray, G: np.ndarray) -> float:
-    dR = G[:3, :3].T @ T[:3, :3]
-    return float(np.degrees(np.arctan2(dR[1, 0], dR[0, 0])))
 
 
 def set_shares(view: UpdateView, mode_radius_m: float, far_m: float) -> tuple[float, float, float]:
@@ -72,7 +59,7 @@ def line(view: UpdateView, mode_radius_m: float, far_m: float) -> str:
     else:
         d = est.T_map_base[:3, 3] - G[:3, 3]
         where = (f"{np.linalg.norm(d):7.2f} {d[0]:+6.2f} {d[1]:+6.2f} {d[2]:+6.2f} "
-                 f"{yaw_error_deg(est.T_map_base, G):+6.1f}")
+                 f"{np.degrees(matrix_to_euler(G[:3, :3].T @ est.T_map_base[:3, :3])[2]):+6.1f}")
     near, within, beyond = set_shares(view, mode_radius_m, far_m)
     return (f"{view.n:3d} f{view.frame:<6d} {where} {est.status[:5]:5s} {est.spread_m:5.2f} "
             f"{est.yaw_spread_deg:5.1f} {est.mode_weight:4.2f} {est.score:5.3f} {est.prior_offset_sigma:6.2f} "
@@ -95,24 +82,23 @@ def main(argv: list[str] | None = None) -> int:
         cfg = cfg.model_copy(update={"filter_seed": args.filter_seed})
     filter_json = cfg.filter.model_dump(mode="json")
     if args.config is not None:
-        filter_json = merged(filter_json, json.loads(args.config.read_text()).get("filter", {}))
+        filter_json = deep_update(filter_json, json.loads(args.config.read_text()).get("filter", {}))
     filter_cfg = MclConfig.model_validate(filter_json)
     method = args.method or cfg.methods[0]
     wanted = {int(i) for i in args.attempts.split(",")}
     assert cfg.data is not None and cfg.map is not None
-    sessions = {d: SessionFrames(cfg.data, d) for d in load_split(cfg.split).test}
-    # the BEV window (k scans) sets where attempts may start: the model's, as the run read it
-    k = int(load_checkpoint(cfg.model)[0]["bev_config"]["k"]) if cfg.model and method != "uniform" else 1
-    _, tasks = planned_tasks(cfg, sessions, k)
-    specs = [t for t in tasks if t.index in wanted and t.method == method]
-    if not specs:
-        raise SystemExit(f"{args.out}: no attempt {sorted(wanted)} of method {method} in that run's plan")
     if method == "sc":
         raise SystemExit("method sc: its Scan Context database is not rebuilt here; trace another method")
     multi = method.endswith("_multi")
     runner = make_runner(WorkerSetup(cfg.data, cfg.map, cfg.model if method != "uniform" else None,
                                      filter_cfg.model_dump_json(), None,
                                      cfg.components.model_dump_json() if multi else None, cfg.turned_choice))
+    sessions = {d: SessionFrames(cfg.data, d) for d in load_split(cfg.split).test}
+    # the BEV window (k scans) sets where attempts may start: the model's, as the run read it
+    _, tasks = planned_tasks(cfg, sessions, runner.warmup_scans + 1)
+    specs = [t for t in tasks if t.index in wanted and t.method == method]
+    if not specs:
+        raise SystemExit(f"{args.out}: no attempt {sorted(wanted)} of method {method} in that run's plan")
     lines: list[str] = []
     for spec in specs:
         lines.clear()

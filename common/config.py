@@ -46,6 +46,15 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `over` laid over it, nested dicts merged key by key; unlike merge_overrides every value of
+    `over`, None too, is taken (a config file's null sets the field to null)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_update(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def merge_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """`data` with `overrides` laid over it, nested dicts merged key by key (a nested model's flag, e.g.
     {"filter": {"init": "pose"}}, keeps the file's other filter keys); None means "flag not given"."""

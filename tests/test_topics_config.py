@@ -337,3 +337,14 @@ def test_overrides_keep_an_explicitly_empty_section_but_not_one_of_flags_not_giv
     assert merge_overrides({}, {"filter": {"init": None, "n_sys2": None}}) == {}  # no flag given: nothing added
     assert merge_overrides({"filter": {"n_sys2": 7}}, {"filter": {"init": "pose", "n_sys1": None}}) == \
         {"filter": {"n_sys2": 7, "init": "pose"}}
+
+
+def test_deep_update_merges_sections_and_takes_a_files_null() -> None:
+    from common.config import deep_update
+
+    base = {"filter": {"n_sys2": 7, "lost_min_score": 0.35, "motion": {"floor_xy": 0.02}}, "seed": 0}
+    over = {"filter": {"lost_min_score": None, "motion": {"unlocalised_gain": 4}}, "seed": 3}
+    assert deep_update(base, over) == {"filter": {"n_sys2": 7, "lost_min_score": None,
+                                                  "motion": {"floor_xy": 0.02, "unlocalised_gain": 4}}, "seed": 3}
+    assert base["filter"]["lost_min_score"] == 0.35  # base untouched
+    assert deep_update({"a": 1}, {"a": {"b": 2}}) == {"a": {"b": 2}}  # a section replaces a plain value

@@ -95,6 +95,10 @@ class LocalisationEvalConfig(ServiceConfig):
         """The seed of the attempts' filter generators (filter_seed, else the base seed)."""
         return self.seed if self.filter_seed is None else self.filter_seed
 
+    def run_limits(self) -> dict[str, int]:
+        """attempt_limits of the methods this run runs."""
+        return {m: n for m, n in self.attempt_limits().items() if m in self.methods}
+
     def attempt_limits(self) -> dict[str, int]:
         """Method -> how many of the first normal attempts it runs (methods absent run all of them)."""
         limits: dict[str, int] = {m: n for m, n in self.method_attempts.items() if n < self.attempts}

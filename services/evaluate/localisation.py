@@ -140,8 +140,7 @@ def planned_tasks(cfg: LocalisationEvalConfig, sessions: Mapping[str, SessionFra
     plan = plan_attempts({d: len(s.stamps_ns) for d, s in sessions.items()},
                          {d: s.T_map_base[:, :3, 3] for d, s in sessions.items()}, cfg.attempts, cfg.kidnaps,
                          k - 1, cfg.max_updates + HELD_UPDATES, cfg.kidnap_after, cfg.kidnap_min_jump_m, cfg.seed)
-    limits: dict[str, int] = {m: n for m, n in cfg.attempt_limits().items() if m in cfg.methods}
-    return plan, tasks_of(plan, cfg.methods, limits, cfg.filters_seed)
+    return plan, tasks_of(plan, cfg.methods, cfg.run_limits(), cfg.filters_seed)
 
 
 class SessionFrames:
@@ -536,7 +535,7 @@ def evaluate_localisation(cfg: LocalisationEvalConfig) -> dict[str, Any]:
             raise ModelError(f"{cfg.model}: methods gp_multi and fixed_multi need the model's place bank, and it has "
                              f"none (add one: hyloc gp bank --model {cfg.model} --data DIR)")
     plan, tasks = planned_tasks(cfg, {d: SessionFrames(cfg.data, d) for d in split.test}, k)
-    limits: dict[str, int] = {m: n for m, n in cfg.attempt_limits().items() if m in cfg.methods}
+    limits = cfg.run_limits()
     # the journal first: one of another run is refused before minutes of Scan Context database are built
     out = Path(cfg.out)
     fp = fingerprint(cfg.model_dump(mode="json"), world, cfg.map, cfg.model if needs_model else None)

@@ -16,7 +16,7 @@ from pydantic import ValidationError
 
 from common.bus import add_bus_arguments
 from common.cli_support import add_common_arguments, maybe_dump, resolve_bus, resolve_config, run_main
-from common.config import dump_config, read_config_file, validation_fields
+from common.config import deep_update, dump_config, read_config_file, validation_fields
 from common.errors import ConfigError
 from common.log import get_logger
 from services.gp.config import GpTrainConfig, preset
@@ -115,18 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def resolve_train_config(args: argparse.Namespace) -> GpTrainConfig:
     """Preset <- --config FILE <- flags."""
     data = preset(args.preset).model_dump(mode="json")
     if args.config:
-        data = _merge(data, read_config_file(args.config))
+        data = deep_update(data, read_config_file(args.config))
     flags: dict[str, Any] = {"device": args.device, "seed": args.seed, "threads": args.threads}
     data.update({k: v for k, v in flags.items() if v is not None})
     for stage, epochs in (("stage1", args.epochs1), ("stage2", args.epochs2)):

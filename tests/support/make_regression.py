@@ -427,11 +427,6 @@ def finish(reg: Regression, meta: dict[str, object]) -> None:
           f"{status_runs(statuses)}) and {reg.sidecar.name}")
 
 
-def same_map_content(built: Path, committed: Path) -> bool:
-    """Whether the committed map file holds what the one built now holds (NdtMap.content_sha256)."""
-    return committed.exists() and NdtMap.load(built).content_sha256() == NdtMap.load(committed).content_sha256()
-
-
 def make_map(work: Path) -> tuple[Path, dict[str, object]]:
     sim_built = not (work / ".complete").exists()  # make_tiny_sim reuses a finished work folder
     tiny = make_tiny_sim(work)
@@ -440,10 +435,11 @@ def make_map(work: Path) -> tuple[Path, dict[str, object]]:
         raise SystemExit(f"{tiny.map_path}: {size / 1e6:.2f} MB, over the {MAP_MAX_BYTES / 1e6} MB committed maps "
                          f"may take; build it from fewer sessions or coarser cells")
     DIR.mkdir(parents=True, exist_ok=True)
-    kept = same_map_content(tiny.map_path, MAP)
-    if not kept:  # an equal map has other bytes (its header's time and data folder): copying it would churn git
+    m = NdtMap.load(tiny.map_path)
+    # an equal map has other bytes (its header's time and data folder): copying it would only churn git
+    kept = MAP.exists() and NdtMap.load(MAP).content_sha256() == m.content_sha256()
+    if not kept:
         shutil.copyfile(tiny.map_path, MAP)
-    m = NdtMap.load(MAP)
     meta = {"file": MAP.name, "sha256": sha256_file(MAP), "world_id": m.world_id, "bytes": MAP.stat().st_size,
             "built_this_run": sim_built,
             "cells": len(m.fine), "resolution_m": m.fine.resolution,
