@@ -442,6 +442,7 @@ class Subscription:
         self._stats = stats
         self._queue: collections.deque[Received] = collections.deque()
         self._bytes = 0
+        self._peak = (0, 0)  # the most messages and bytes ever queued at once: a backlog the reader fell into
         self._cond = threading.Condition()
         self._on_sample = on_sample
         self._sub: Any = session.declare_subscriber(key_expr, self._callback)
@@ -474,6 +475,7 @@ class Subscription:
                 return
             self._queue.append(rec)
             self._bytes += len(payload)
+            self._peak = (max(self._peak[0], len(self._queue)), max(self._peak[1], self._bytes))
             self._cond.notify()
 
     def get(self, timeout: float | None = None) -> Received | None:
@@ -494,6 +496,12 @@ class Subscription:
 
     def __len__(self) -> int:
         return len(self._queue)
+
+    def backlog(self) -> dict[str, int]:
+        """What waits in the queue now and the most it ever held (messages, bytes), with its bounds."""
+        with self._cond:
+            return {"messages": len(self._queue), "bytes": self._bytes, "peak_messages": self._peak[0],
+                    "peak_bytes": self._peak[1], "capacity": self.capacity, "max_bytes": self.max_bytes}
 
     def undeclare(self) -> None:
         """Stop receiving (idempotent); what is queued stays readable with get()/drain()."""
@@ -623,6 +631,7 @@ class Bus:
         self.started_ns = time.time_ns()
         self._publishes: list[str] = []
         self._subscribes: list[str] = []
+        self._queues: list[Subscription] = []  # the subscriptions that queue (capacity > 0): their backlog in info
         # `hyloc status` asks every service what it publishes and subscribes, with its counters
         self._info = self.session.declare_queryable(topics.info_key(service, self.robot), self._on_info) \
             if token else None
@@ -643,7 +652,8 @@ class Bus:
                 "zid": str(self.session.info.zid()), "publishes": sorted(set(self._publishes)),
                 "subscribes": sorted(set(self._subscribes)), "counters": self.stats.totals(),
                 "received": self.stats.received(), "lost": self.stats.lost_by_key(),
-                "unnumbered": self.stats.unnumbered_by_key()}
+                "unnumbered": self.stats.unnumbered_by_key(),
+                "queued": {q.key_expr: q.backlog() for q in self._queues}}
 
     def _on_info(self, query: zenoh.Query) -> None:
         # reply on the concrete key: replies on the query's wildcard would be consolidated into one
@@ -662,6 +672,8 @@ class Bus:
         sub = Subscription(self.session, key_expr, self.stats, **kwargs)
         self._closables.append(sub)
         self._subscribes.append(key_expr)
+        if sub.capacity > 0:
+            self._queues.append(sub)
         return sub
 
     def subscribe_typed(self, key_expr: str, schema: type[T] | Callable[[bytes], T],

@@ -121,3 +121,22 @@ def test_a_hyloc_message_whose_header_does_not_parse_is_counted_unnumbered(buses
     assert "unnumbered 2" in sub_bus.stats.summary("typedsub")
     warnings = [r.getMessage() for r in caplog.records if "no readable header" in r.getMessage()]
     assert len(warnings) == 1 and key in warnings[0]
+
+
+def test_info_shows_each_queue_backlog_and_its_peak(buses) -> None:
+    """A reader that fell behind shows in @info: what waits now and the most that ever waited."""
+    sub_bus, pub_bus = buses
+    key = sub_bus.key("odom")
+    sub = sub_bus.subscribe(key, capacity=4, max_bytes=2**20)
+    sub_bus.subscribe_typed(sub_bus.key("tf"), Odometry, lambda m, rec: None)  # no queue: not listed
+    pub = pub_bus.publisher(key)
+    assert wait_until(lambda: pub._pub.matching_status.matching)
+    sent = [odom(i).encode() for i in range(6)]
+    for p in sent:
+        pub.put_raw(p)
+    assert wait_until(lambda: sub_bus.stats.totals()["in"] == 6)
+    assert sub.get(timeout=1.0) is not None  # the reader takes one of the four it kept
+    [info] = pub_bus.service_infos(timeout=2.0)
+    assert info["queued"] == {key: {"messages": 3, "bytes": sum(map(len, sent[1:4])), "peak_messages": 4,
+                                    "peak_bytes": sum(map(len, sent[:4])), "capacity": 4, "max_bytes": 2**20}}
+    assert info["counters"]["dropped"] == 2

@@ -92,3 +92,16 @@ def test_table_shows_what_each_service_publishes_and_subscribes() -> None:
     assert "robot0/mcl  pid 42  in 10 out 3 dropped 0 bad 1" in text
     assert "publishes mcl/pose; subscribes lidar/points, odom" in text
     assert "  robot0/router" in text  # alive, but did not answer: still listed
+    assert "queued" not in text  # a service that says nothing of its queues (an older one) gets no line
+
+
+def test_table_shows_a_queue_that_fell_behind() -> None:
+    mib = 2**20
+    q = {"messages": 3, "bytes": 3 * mib, "peak_messages": 40, "peak_bytes": 50 * mib, "capacity": 64,
+         "max_bytes": 512 * mib}
+    idle = dict(q, messages=0, bytes=0, peak_messages=0, peak_bytes=0)
+    infos = [{"service": "record", "robot": "robot0", "pid": 7, "counters": {},
+              "queued": {"hyloc/robot0/**": q, "hyloc/robot0/odom": idle}}]
+    text = format_table([("robot0", "record")], [], 1.0, infos)
+    assert "queued ** 3 msgs 3.0 MiB now, peak 40 msgs 50.0 of 512 MiB" in text
+    assert "odom" not in text  # a queue that never held a message is not listed

@@ -65,6 +65,14 @@ def _short(keys: list[str], robot: str) -> str:
     return ", ".join(k.removeprefix(prefix) for k in keys) or "-"
 
 
+def _backlog(queued: dict[str, dict[str, int]], robot: str) -> str:
+    """The queues that ever held a message: now and at their peak, against their byte bound."""
+    mib = 2.0**20
+    return "; ".join(f"{_short([k], robot)} {q['messages']} msgs {q['bytes'] / mib:.1f} MiB now, peak "
+                     f"{q['peak_messages']} msgs {q['peak_bytes'] / mib:.1f} of {q['max_bytes'] / mib:.0f} MiB"
+                     for k, q in sorted(queued.items()) if q.get("peak_messages"))
+
+
 def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s: float,
                  infos: list[dict[str, Any]] | None = None) -> str:
     """Services (with what they publish/subscribe and their counters when they answered hyloc/@info),
@@ -86,6 +94,9 @@ def format_table(services: list[tuple[str, str]], rates: list[KeyRate], window_s
                          f"dropped {c.get('dropped', 0)} bad {c.get('bad', 0)}{lost}")
             lines.append(f"      publishes {_short(info.get('publishes', []), robot)}; "
                          f"subscribes {_short(info.get('subscribes', []), robot)}")
+            backlog = _backlog(info.get("queued", {}), robot)  # older services send no `queued`
+            if backlog:
+                lines.append(f"      queued {backlog}")
     if not services:
         lines.append("  (none)")
     lines.append(f"keys over the last {window_s:.1f} s ({len(rates)}):")

@@ -55,10 +55,14 @@ SESSION = SIM_TEST[0]
 LOAD_S = 36.0  # seconds of --rate max replay (about 4 passes of the 300-scan session)
 WARMUP_S = 8.0  # first queues filled, first model calls, allocator arenas grown
 RSS_PERIOD_S = 0.5
-#: queues are bounded by count (bev/mcl scans 64, gp BEVs 64, slow subscriber SLOW_CAPACITY) and the recorder
-#: writes faster than the bus delivers here, so past the warm-up RSS may move only by allocator noise
+#: queues are bounded by count (bev/mcl scans 64, gp BEVs 64, slow subscriber SLOW_CAPACITY), so past the
+#: warm-up RSS may move only by allocator noise, plus what waits in the recorder's queue: it falls behind in
+#: bursts (a zstd chunk closing while 2 cores serve 7 processes), on a slower CI machine by 13 MiB in the last
+#: third. That is a backlog, not a leak: each process's bounds get the most its queues ever held (@info
+#: `queued`), and the recorder's queue is capped at RECORDER_QUEUE_BYTES (its default, 2 GiB, would not bound it).
 RSS_GROWTH_BOUND_MIB = 32.0
 RSS_DRIFT_BOUND_MIB = 12.0
+RECORDER_QUEUE_BYTES = 32 * 2**20  # the most the recorder may fall behind by here; past it, it drops (counted)
 SLOW_CAPACITY = 32
 SLOW_SLEEP_S = 0.002  # ~500 samples/s: far below what --rate max publishes
 #: mcl: a scan whose BEV bev dropped has no seed; waiting the default 1 s for it would only slow the drain
@@ -151,6 +155,12 @@ def counters(infos: list[dict], service: str) -> dict[str, int]:
     return dict(info["counters"])
 
 
+def backlog_peaks(infos: list[dict], service: str) -> dict[str, tuple[int, int]]:
+    """Per queue of `service`, the most messages and bytes that ever waited in it (its @info `queued`)."""
+    [info] = [i for i in infos if i["service"] == service]
+    return {k: (q["peak_messages"], q["peak_bytes"]) for k, q in info["queued"].items()}
+
+
 def lost_on(infos: list[dict], service: str) -> dict[str, int]:
     """Messages `service` counted lost on the way, per key (its @info `lost`)."""
     [info] = [i for i in infos if i["service"] == service]
@@ -213,6 +223,7 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     model = created_model(tmp_path / "gp.pt", world, BEV, images)
     (tmp_path / "bev.json").write_text(json.dumps({"bev": json.loads(BEV.model_dump_json())}))
     (tmp_path / "mcl.json").write_text(json.dumps(MCL_CONFIG))
+    (tmp_path / "record.json").write_text(json.dumps({"queue_bytes": RECORDER_QUEUE_BYTES}))
     out = tmp_path / "load.mcap"
     port = free_port()
     # every process logs Zenoh's warnings: a transport Zenoh closes under load would lose messages no counter sees
@@ -221,7 +232,7 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     r = router(port)
     procs: dict[str, Proc] = {}
     try:
-        procs["recorder"] = hyloc("record", "-o", str(out), port=port)
+        procs["recorder"] = hyloc("record", "-o", str(out), "--config", str(tmp_path / "record.json"), port=port)
         procs["bev"] = hyloc("bev", "--config", str(tmp_path / "bev.json"), port=port)
         procs["gp"] = hyloc("gp", "serve", "--model", str(model), "--map", str(tiny.map_path), port=port,
                             name="gp serve")
@@ -285,10 +296,11 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     missing = {k: pub[k] - got[k] for k in pub}
     missing["mcl/*"] = mcl["out"] - sum(got[k] for k in mcl_keys)
     figs = {name: rss_figures(s, t_load0, t_load1) for name, s in rss.samples.items() if s}
+    peaks = {s: backlog_peaks(infos, s) for s in ("bev", "gp", "mcl", "recorder", "slowsub")}
     report = json.dumps({k: {f: round(v, 1) for f, v in d.items()} for k, d in figs.items()})
     print(f"load: {rep_out} items + {rep_status} replay/status in {LOAD_S:g} s: published {dict(pub)} + mcl "
           f"{mcl['out']}; recorded {dict(got)}; missing {missing}; bev {bev}, gp {gp}, mcl {mcl}, recorder {rec}, "
-          f"slowsub {slow}; lost on the way {lost}; RSS MiB {report}")
+          f"slowsub {slow}; lost on the way {lost}; backlog peaks (messages, bytes) {peaks}; RSS MiB {report}")
 
     # ---- every message published reaches each subscriber or is counted lost on the way (a gap in its seq: a
     # transport the router closed when the receiver stalled past Zenoh's wait_before_close, test_bus_loss);
@@ -318,10 +330,12 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     assert all(v >= 0 for v in missing.values()) and sum(missing.values()) == r_dropped + r_lost, (missing, r_dropped)
     assert set(got) <= set(pub) | set(mcl_keys), set(got)
 
-    # ---- memory: bounded after the warm-up
+    # ---- memory: bounded after the warm-up, but for what the queues held (measured; the recorder's capped)
+    assert max(b for _, b in peaks["recorder"].values()) <= RECORDER_QUEUE_BYTES, peaks
     for name, f in figs.items():
-        assert f["after_peak"] - f["warm_peak"] <= RSS_GROWTH_BOUND_MIB, (name, report)
-        assert f["last_mean"] - f["mid_mean"] <= RSS_DRIFT_BOUND_MIB, (name, report)
+        backlog = max((b for _, b in peaks.get(name, {}).values()), default=0) / 2**20
+        assert f["after_peak"] - f["warm_peak"] <= RSS_GROWTH_BOUND_MIB + backlog, (name, backlog, report)
+        assert f["last_mean"] - f["mid_mean"] <= RSS_DRIFT_BOUND_MIB + backlog, (name, backlog, report)
 
 
 if __name__ == "__main__":
