@@ -8,7 +8,7 @@ import pytest
 
 from common.geometry import euler_to_matrix, matrix_to_euler
 from services.mcl.ndt_score import resmoothed
-from services.mcl.refine import PATTERN_ROUNDS, TILT_STEP, pattern_search, refine_pose
+from services.mcl.refine import MIN_HELD_OUT, PATTERN_ROUNDS, TILT_STEP, even_indices, pattern_search, refine_pose
 from tests.toy_score import cells, lock_at, peaks_score, tilted
 
 
@@ -122,3 +122,47 @@ def test_a_pose_at_the_optimum_stays_there_with_no_gain() -> None:
     T, gain = refine_pose(score, soa, soa.shape[1], lock_at(3.0, 4.0, 0.5), cells=64)
     assert np.linalg.norm(T[:3, 3] - [3.0, 4.0, 0.0]) <= 0.06 + 1e-9
     assert -1e-9 <= gain < 1e-3
+
+
+def _aisle_score(searched_x: np.ndarray, bump_x: float, others_pin_x: bool):  # type: ignore[no-untyped-def]
+    """A scan along an aisle: every cell pins y (0.3 m wide); the cells whose x (row 0) is in searched_x also
+    peak at x = bump_x (a noise bump half a metre along), the others are flat in x (others_pin_x: they peak
+    at bump_x too, a real optimum). The score is the mean over the cells given, as the D2D score is."""
+
+    def score(R, t, soa, n):  # type: ignore[no-untyped-def]
+        bumped = np.isin(soa[0, :n], searched_x)
+        fx = np.exp(-0.5 * (t[:, None, 0] - bump_x) ** 2 / 0.3**2)
+        per_cell = np.where(bumped[None] | others_pin_x, fx, 1.0) * np.exp(-0.5 * t[:, None, 1] ** 2 / 0.3**2)
+        return per_cell.mean(axis=1)
+
+    return score
+
+
+@pytest.mark.parametrize("real", [False, True])
+def test_a_gain_only_the_searched_cells_see_is_refused_on_the_held_out_ones(real: bool) -> None:
+    """Where the scan pins the pose only across the travel, a bump along it that only the cells the search scored
+    on show wins there: judged on all cells it still gains (they include the searched ones), on the held-out
+    cells it gains nothing. A real optimum (every cell peaks there) gains on the held-out cells as well."""
+    soa = cells(200, smoothing=0.05)
+    searched_x = soa[0, even_indices(200, 64)]
+    score = _aisle_score(searched_x, 0.5, others_pin_x=real)
+    T0 = lock_at(0.0, 0.0, 0.0)
+    T_all, gain_all = refine_pose(score, soa, 200, T0, cells=64)
+    T_out, gain_out = refine_pose(score, soa, 200, T0, cells=64, held_out=True)
+    np.testing.assert_allclose(T_out, T_all)  # the search is the same; only the judge differs
+    assert T_all[0, 3] == pytest.approx(0.5, abs=0.07)
+    each = 1 - np.exp(-0.5 * (0.5 / 0.3) ** 2)  # what a cell peaking at the bump gains there: 0.75
+    if real:
+        assert gain_all == pytest.approx(each, abs=0.02) and gain_out == pytest.approx(each, abs=0.02)
+    else:  # 64 of 200 cells gain: 0.24 on all of them, nothing on the 136 the search left out
+        assert gain_all == pytest.approx(64 / 200 * each, abs=0.02) and abs(gain_out) < 1e-9
+
+
+def test_too_few_held_out_cells_judge_on_all() -> None:
+    """With fewer than MIN_HELD_OUT cells left out of the search, the gain is judged on all of them."""
+    soa = cells(64 + MIN_HELD_OUT - 1, smoothing=0.05)
+    n = soa.shape[1]
+    score = _aisle_score(soa[0, even_indices(n, 64)], 0.5, others_pin_x=False)
+    _, gain_all = refine_pose(score, soa, n, lock_at(0.0, 0.0, 0.0), cells=64)
+    _, gain_out = refine_pose(score, soa, n, lock_at(0.0, 0.0, 0.0), cells=64, held_out=True)
+    assert gain_out == gain_all > 0.1

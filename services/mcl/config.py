@@ -189,6 +189,14 @@ class MclConfig(ServiceConfig):
                     "with one move a round, 2.8 m with three). With more moves a tight wrong set's published pose "
                     "can leave its set for a better place nearby, and the look-alike check's rigid move carries "
                     "the set by that gap (two tiny-world tests; 3 keeps the published pose on its set)")
+    refine_held_out: bool = Field(
+        default=True,
+        description="judge the refinement's gain (refine_min_gain) on the scan cells its search did not score on "
+                    "(services.mcl.refine.refine_pose). Why: the search keeps the best of hundreds of poses on its "
+                    "cells, so its gain there is biased up; in a yard aisle, where the scan pins the pose only "
+                    "across the travel, it published poses 0.4-0.8 m along the aisle for single updates, and a "
+                    "lock on the truth was counted falsely `localised` (bench/RESULTS.md, nineteenth session). "
+                    "The same outcomes as judging on all cells on the yard's 360 and the campus's 100 runs measured")
     refine_min_gain: float = Field(
         default=0.02, ge=0,
         description="publish the refined pose only when it explains more than this fraction of the scan more "

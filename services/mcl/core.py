@@ -32,7 +32,8 @@ One update, in the order DESIGN §7 gives:
     mode: the particles within mode_radius_m of a mean shift started at the heaviest particle (the paper
     averages all particles; fresh seeds spread over tens of metres would drag that mean and spread); then
     the published pose is that mean refined on this scan by a deterministic pattern search on the exact score,
-    where that explains noticeably more of the scan (services.mcl.refine, refine_cells; the set untouched);
+    where that explains noticeably more of the scan, judged on the cells the search did not score on
+    (services.mcl.refine, refine_cells, refine_held_out; the set untouched);
  6. resample (low variance) to N_sys2 every update (`uniform`: ×0.6 of the set per update, down to
     uniform_min_particles). Only once localised, resampling is gated on n_eff: when the propagated set
     still has n_eff >= neff_gate·N and no seed scores better than its best particle, it keeps its
@@ -181,8 +182,9 @@ class Estimate:
     lookalike_margin, on an update that would declare `localised`, how much better (fraction of the scan) the
     best place near the lock explains the scan than the lock (nan: no check; > MclConfig.lookalike.margin: the
     declaration was refused and the set moved there; >= −lookalike.lead: withheld as ambiguous; see
-    _check_lookalike); refine_gain how much more of the scan (exact score) the refined pose explains than the
-    mode's mean (nan: refinement off), T_map_base being the refined pose when it is > MclConfig.refine_min_gain.
+    _check_lookalike); refine_gain how much more of the scan (exact score; on the cells the search left out,
+    refine_held_out) the refined pose explains than the mode's mean (nan: refinement off), T_map_base being the
+    refined pose when it is > MclConfig.refine_min_gain.
     """
 
     stamp_ns: int
@@ -776,7 +778,7 @@ class NdtMcl:
         if cfg.refine_cells == 0:
             return mode, float("nan")
         T, gain = refine_pose(self._score, scan.soa, scan.n_cells, mode.T_map_base, cfg.refine_cells,
-                              cfg.refine_moves, cfg.refine_tilt)
+                              cfg.refine_moves, cfg.refine_tilt, cfg.refine_held_out)
         reach = np.inf if cfg.refine_reach_sigma is None else max(PATTERN_ROUNDS[0][0],
                                                                     cfg.refine_reach_sigma * mode.spread_m)
         if not gain > cfg.refine_min_gain or np.linalg.norm(T[:3, 3] - mode.T_map_base[:3, 3]) > reach:

@@ -8,7 +8,8 @@ that: bench/RESULTS.md, thirteenth session). The pose that explains the scan bes
 about 0.5 ms: a pattern search from the mean on the exact score (coarse and smoothed first, so a mean within about a
 metre climbs into the basin). The set is left as it is; only the published pose is the refined one, and only
 where it explains noticeably more of the scan (MclConfig.refine_min_gain), so a converged set's mean, already
-at the optimum to the search's finest step, stays the estimate.
+at the optimum to the search's finest step, stays the estimate. That gain is judged on the scan cells the search
+did not score on (MclConfig.refine_held_out), so a bump that only its own cells show does not move the pose.
 
 Deterministic on purpose (like the look-alike check, services.mcl.lookalike, which shares the search): it draws
 no random numbers and moves no particle. The set feels it only through what starts from the published pose (the
@@ -51,11 +52,16 @@ _TILT_STENCIL, _TILT_CENTRE = _stencil(2)  # (9, 2): roll, pitch
 TILT_STEP = 0.25
 
 
+def even_indices(n_cells: int, m: int) -> NDArray[np.intp]:
+    """m of n_cells cell indices taken evenly (all of them when m >= n_cells)."""
+    return np.arange(n_cells) if m >= n_cells else np.linspace(0, n_cells - 1, m).astype(np.intp)
+
+
 def even_subset(soa: NDArray[np.float32], n_cells: int, m: int) -> NDArray[np.float32]:
     """m of the cells (10, m) taken evenly (the update's cells are already a random draw): no random numbers."""
     if m >= n_cells:
         return soa[:, :n_cells]
-    return np.ascontiguousarray(soa[:, np.linspace(0, n_cells - 1, m).astype(np.intp)])
+    return np.ascontiguousarray(soa[:, even_indices(n_cells, m)])
 
 
 def attitudes(R0: F64, yaw: F64, tilt: F64 | None = None) -> F64:
@@ -104,13 +110,25 @@ def pattern_search(score: ScoreFn, soa: NDArray[np.float32], R0: F64, pos: F64, 
     return pos, attitudes(R0, yaw, rp)
 
 
+#: the fewest cells the search left out that its gain is measured on (refine_pose's held_out); fewer: all cells
+MIN_HELD_OUT = 64
+
+
 def refine_pose(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_map_base: F64,
-                cells: int, moves: int = 1, tilt: bool = False) -> tuple[F64, float]:
+                cells: int, moves: int = 1, tilt: bool = False, held_out: bool = False) -> tuple[F64, float]:
     """The pose (4, 4) the pattern search (moves, tilt: pattern_search) reaches from T_map_base (4, 4) on `cells`
-    of the scan's cells (10, C), and its gain: how much more of the scan (exact score on all n_cells cells, a
-    fraction) it explains than T_map_base does. Without tilt roll and pitch stay T_map_base's."""
+    of the scan's cells (10, C), and its gain: how much more of the scan (exact score, a fraction) it explains
+    than T_map_base does, on all n_cells cells, or with held_out on the cells the search did not see (at least
+    MIN_HELD_OUT of them; else all). Why held out: the search picks the best of hundreds of poses on its cells, so
+    its gain there is biased up; where the scan pins the pose only loosely (a street or a container aisle along
+    the travel) a noise bump half a metre along it wins on those cells, and not on others. Without tilt roll and
+    pitch stay T_map_base's."""
     R0 = T_map_base[:3, :3]
+    searched = even_indices(n_cells, cells)
     pos, R = pattern_search(score, even_subset(soa, n_cells, cells), R0, T_map_base[None, :3, 3], moves, tilt)
-    exact = resmoothed(soa[:, :n_cells], 0.0, 0.0)
-    s = score(np.concatenate([R, R0[None]]), np.concatenate([pos, T_map_base[None, :3, 3]]), exact, n_cells)
+    judge = np.setdiff1d(np.arange(n_cells), searched) if held_out else np.arange(n_cells)
+    if len(judge) < MIN_HELD_OUT:
+        judge = np.arange(n_cells)
+    exact = resmoothed(np.ascontiguousarray(soa[:, judge]), 0.0, 0.0)
+    s = score(np.concatenate([R, R0[None]]), np.concatenate([pos, T_map_base[None, :3, 3]]), exact, len(judge))
     return make_transform(R[0], pos[0]), float(s[0] - s[1])
