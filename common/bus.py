@@ -653,7 +653,18 @@ class Bus:
                 "subscribes": sorted(set(self._subscribes)), "counters": self.stats.totals(),
                 "received": self.stats.received(), "lost": self.stats.lost_by_key(),
                 "unnumbered": self.stats.unnumbered_by_key(),
-                "queued": {q.key_expr: q.backlog() for q in self._queues}}
+                "queued": self._backlogs()}
+
+    def _backlogs(self) -> dict[str, dict[str, int]]:
+        """Each queue's backlog by its key expression (a second queue on the same one as `<expr>#2`, ...)."""
+        out: dict[str, dict[str, int]] = {}
+        for q in self._queues:
+            name, n = q.key_expr, 1
+            while name in out:
+                n += 1
+                name = f"{q.key_expr}#{n}"
+            out[name] = q.backlog()
+        return out
 
     def _on_info(self, query: zenoh.Query) -> None:
         # reply on the concrete key: replies on the query's wildcard would be consolidated into one

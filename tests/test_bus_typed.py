@@ -140,3 +140,6 @@ def test_info_shows_each_queue_backlog_and_its_peak(buses) -> None:
     assert info["queued"] == {key: {"messages": 3, "bytes": sum(map(len, sent[1:4])), "peak_messages": 4,
                                     "peak_bytes": sum(map(len, sent[:4])), "capacity": 4, "max_bytes": 2**20}}
     assert info["counters"]["dropped"] == 2
+    sub_bus.subscribe(key, capacity=4)  # a second queue on the same key is listed too, not merged into the first
+    [info] = pub_bus.service_infos(timeout=2.0)
+    assert list(info["queued"]) == [key, f"{key}#2"] and info["queued"][f"{key}#2"]["peak_messages"] == 0

@@ -333,7 +333,7 @@ def test_rate_max_with_a_slow_subscriber_bounded_memory_and_every_message_accoun
     # ---- memory: bounded after the warm-up, but for what the queues held (measured; the recorder's capped)
     assert max(b for _, b in peaks["recorder"].values()) <= RECORDER_QUEUE_BYTES, peaks
     for name, f in figs.items():
-        backlog = max((b for _, b in peaks.get(name, {}).values()), default=0) / 2**20
+        backlog = sum(b for _, b in peaks.get(name, {}).values()) / 2**20  # at most what all its queues held
         assert f["after_peak"] - f["warm_peak"] <= RSS_GROWTH_BOUND_MIB + backlog, (name, backlog, report)
         assert f["last_mean"] - f["mid_mean"] <= RSS_DRIFT_BOUND_MIB + backlog, (name, backlog, report)
 
