@@ -126,9 +126,12 @@ def refine_pose(score: ScoreFn, soa: NDArray[np.float32], n_cells: int, T_map_ba
     R0 = T_map_base[:3, :3]
     searched = even_indices(n_cells, cells)
     pos, R = pattern_search(score, even_subset(soa, n_cells, cells), R0, T_map_base[None, :3, 3], moves, tilt)
-    judge = np.setdiff1d(np.arange(n_cells), searched) if held_out else np.arange(n_cells)
-    if len(judge) < MIN_HELD_OUT:
-        judge = np.arange(n_cells)
-    exact = resmoothed(np.ascontiguousarray(soa[:, judge]), 0.0, 0.0)
-    s = score(np.concatenate([R, R0[None]]), np.concatenate([pos, T_map_base[None, :3, 3]]), exact, len(judge))
+    judged = soa[:, :n_cells]
+    if held_out and n_cells - len(searched) >= MIN_HELD_OUT:
+        left_out = np.ones(n_cells, bool)
+        left_out[searched] = False
+        judged = judged[:, left_out]
+    exact = resmoothed(judged, 0.0, 0.0)  # a C-ordered copy
+    s = score(np.concatenate([R, R0[None]]), np.concatenate([pos, T_map_base[None, :3, 3]]), exact,
+              exact.shape[1])
     return make_transform(R[0], pos[0]), float(s[0] - s[1])

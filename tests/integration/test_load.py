@@ -150,21 +150,24 @@ def published_per_key(root: Path, n: int) -> Counter[str]:
     return out
 
 
-def counters(infos: list[dict], service: str) -> dict[str, int]:
+def info_of(infos: list[dict], service: str) -> dict:
+    """The one @info of `service` among the answers."""
     [info] = [i for i in infos if i["service"] == service]
-    return dict(info["counters"])
+    return info
+
+
+def counters(infos: list[dict], service: str) -> dict[str, int]:
+    return dict(info_of(infos, service)["counters"])
 
 
 def backlog_peaks(infos: list[dict], service: str) -> dict[str, tuple[int, int]]:
     """Per queue of `service`, the most messages and bytes that ever waited in it (its @info `queued`)."""
-    [info] = [i for i in infos if i["service"] == service]
-    return {k: (q["peak_messages"], q["peak_bytes"]) for k, q in info["queued"].items()}
+    return {k: (q["peak_messages"], q["peak_bytes"]) for k, q in info_of(infos, service)["queued"].items()}
 
 
 def lost_on(infos: list[dict], service: str) -> dict[str, int]:
     """Messages `service` counted lost on the way, per key (its @info `lost`)."""
-    [info] = [i for i in infos if i["service"] == service]
-    return dict(info["lost"])
+    return dict(info_of(infos, service)["lost"])
 
 
 def status_infos(port: int) -> list[dict]:
